@@ -1,0 +1,16 @@
+# Double-integrator safety filter (paper Sec. VI-A, eq. 21). ROS 2 parameters file:
+#   safety_filter --ros-args --params-file config/double_integrator.yaml
+safety_filter:
+  ros__parameters:
+    model: double_integrator
+    model_params: {a_max: 0.5}
+    library_file: double_integrator_library.yaml
+    horizon: 5.0            # s; pi_stop needs 4 s to stop from 2 m/s at 0.5 m/s^2
+    dt: 0.05                # s
+    integrator: rk4         # euler | rk4
+    alpha: 1.0              # alpha(H) = alpha * H (per-policy 'alpha' in the library overrides)
+    qp_backend: closed_form # closed_form | osqp | qpsolvers (with qp_solver)
+    qp_solver: osqp
+    robot_radius: 0.55      # m: 0.5 m robot + 0.05 m margin for the O(dt^2) discretisation gap
+    max_obstacles: 8
+    fallback_command: [0.0, 0.0]

@@ -1,0 +1,87 @@
+"""Constraint function h(x, t; snapshot) whose 0-superlevel set is the perceived safe set (eq. 6).
+
+h is the hard minimum of
+  * moving disks/spheres: ||p - (p_o + v_o t)|| - (r_o + r_robot), obstacle at rollout time t,
+  * half-planes n . p >= offset + r_robot (road edges, walls),
+  * state bounds lower_j <= x_j <= upper_j (e.g. |beta| <= 45 deg), unused with +-inf.
+A hard min is used on purpose: a smooth min (log-sum-exp) over-estimates the min and
+must never certify safety.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax.numpy as jnp
+import numpy as np
+
+from .snapshot import Snapshot
+
+# Value standing in for "no constraint" (masked rows); finite so that gradients stay finite.
+FAR = 1.0e6
+
+
+class ConstraintParams(NamedTuple):
+    """Traced constraint parameters.
+
+    Attributes:
+      robot_radius: () robot radius added to every obstacle and half-plane.
+      halfplanes: (K, 4) rows [nx, ny, nz, offset]: n . p - offset - r_robot >= 0, n unit.
+      halfplane_mask: (K,) bool.
+      state_lower, state_upper: (n,) state bounds (use -inf/+inf for none).
+    """
+
+    robot_radius: jnp.ndarray
+    halfplanes: jnp.ndarray
+    halfplane_mask: jnp.ndarray
+    state_lower: jnp.ndarray
+    state_upper: jnp.ndarray
+
+
+def make_constraint_params(n: int, robot_radius: float = 0.0, halfplanes=None,
+                           state_lower=None, state_upper=None) -> ConstraintParams:
+    """Build ConstraintParams from plain lists (validated here, before jit)."""
+    hp = np.zeros((0, 4)) if halfplanes is None or len(halfplanes) == 0 else np.asarray(halfplanes, float)
+    if hp.ndim != 2 or hp.shape[1] != 4:
+        raise ValueError(f"halfplanes: each entry must be [nx, ny, nz, offset], got shape {hp.shape}")
+    norms = np.linalg.norm(hp[:, :3], axis=1) if hp.size else np.zeros(0)
+    if np.any(norms < 1e-9):
+        raise ValueError("halfplanes: normal vector must be non-zero")
+    if hp.size:
+        hp = np.concatenate([hp[:, :3] / norms[:, None], hp[:, 3:] / norms[:, None]], axis=1)
+    mask = np.ones(hp.shape[0], dtype=bool)
+    if hp.shape[0] == 0:  # keep one masked row so shapes are never empty
+        hp, mask = np.array([[1.0, 0.0, 0.0, 0.0]]), np.zeros(1, dtype=bool)
+    lo = np.full(n, -np.inf) if state_lower is None else np.asarray(state_lower, float)
+    hi = np.full(n, np.inf) if state_upper is None else np.asarray(state_upper, float)
+    if lo.shape != (n,) or hi.shape != (n,):
+        raise ValueError(f"state_lower/state_upper must have {n} entries")
+    if robot_radius < 0:
+        raise ValueError("robot_radius must be >= 0")
+    return ConstraintParams(jnp.asarray(float(robot_radius)), jnp.asarray(hp), jnp.asarray(mask),
+                            jnp.asarray(lo), jnp.asarray(hi))
+
+
+def _safe_norm(v):
+    """Euclidean norm with a finite gradient at 0."""
+    sq = jnp.sum(v * v, axis=-1)
+    safe = jnp.where(sq > 1e-18, sq, 1.0)
+    return jnp.where(sq > 1e-18, jnp.sqrt(safe), 0.0)
+
+
+def constraint_terms(x, t, snapshot: Snapshot, cp: ConstraintParams, position_indices):
+    """All constraint values at state x (n,) and rollout time t (); returns (M + K + 2n,)."""
+    p = x[jnp.asarray(position_indices)]
+    d = p.shape[0]
+    centres = snapshot.obstacles[:, :d] + t * snapshot.obstacles[:, 3:3 + d]
+    h_obs = _safe_norm(p[None, :] - centres) - snapshot.obstacles[:, 6] - cp.robot_radius
+    h_obs = jnp.where(snapshot.obstacle_mask, h_obs, FAR)
+    h_hp = cp.halfplanes[:, :d] @ p - cp.halfplanes[:, 3] - cp.robot_radius
+    h_hp = jnp.where(cp.halfplane_mask, h_hp, FAR)
+    h_lo = jnp.where(jnp.isfinite(cp.state_lower), x - cp.state_lower, FAR)
+    h_hi = jnp.where(jnp.isfinite(cp.state_upper), cp.state_upper - x, FAR)
+    return jnp.concatenate([h_obs, h_hp, h_lo, h_hi])
+
+
+def h(x, t, snapshot: Snapshot, cp: ConstraintParams, position_indices):
+    """h(x, t) = hard min of all constraint terms (paper eq. 2, 6)."""
+    return jnp.min(constraint_terms(x, t, snapshot, cp, position_indices))

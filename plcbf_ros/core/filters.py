@@ -1,0 +1,271 @@
+"""The PL-CBF safety filter (paper Alg. 1) as one jitted step, plus the same-interface baselines.
+
+    step(x, snapshot, u_nom[, plan]) -> (u, FilterInfo)
+
+For every policy pi_i of the library (vmapped per policy type, lax.scan over the horizon):
+  H_i = min_t h(phi_t^{pi_i}(x), t)                    (eq. 4, 9), gradient by forward-mode AD,
+  a_i = g(x)^T grad H_i, b_i = -alpha_i H_i - grad H_i . f(x)   (K_cbf = {u in U: a_i . u >= b_i}, eq. 11)
+  V_i = Vol(K_cbf(x; pi_i)) exactly (volume.py)
+  i*  = argmax_{i: H_i > 0} V_i (eq. 12; ties broken by the larger H_i)
+  u*  = argmin_{u in U, a_i* . u >= b_i*} ||u - u_nom||^2  (eq. 13, closed form in the same jit)
+
+Defined behaviour off the nominal path (``FilterInfo.status``):
+  * no policy with H_i > 0: the policy with the largest H_i is used for the QP (NO_SAFE_POLICY);
+  * QP infeasible: the selected policy's own control pi_i*(x) is applied (QP_INFEASIBLE);
+  * non-finite nominal: the selected policy's control replaces u_nom (NONFINITE_NOMINAL);
+  * non-finite state or snapshot: the configured ``fallback_u`` is applied (NONFINITE_*).
+The command returned is always finite and inside the input box.
+"""
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import qp as qp_mod
+from .constraints import ConstraintParams, make_constraint_params
+from .models import ControlAffineModel, Env
+from .policies import Library, PolicyContext
+from .rollout import INTEGRATORS, value_and_gradient
+from .snapshot import Snapshot, make_snapshot
+from .status import Status
+from .volume import admissible_fraction
+
+QP_BACKENDS = ("closed_form", "osqp", "qpsolvers")
+
+
+class FilterParams(NamedTuple):
+    """Traced parameters: changing any of them never recompiles."""
+
+    alphas: jnp.ndarray            # (P,)
+    policy_params: tuple           # per policy group, dict of stacked arrays
+    constraints: ConstraintParams
+    u_min: jnp.ndarray             # (m,)
+    u_max: jnp.ndarray             # (m,)
+    fallback_u: jnp.ndarray        # (m,) command for non-finite state/snapshot
+
+
+class FilterInfo(NamedTuple):
+    """Diagnostics of one step (arrays; P policies, N horizon steps).
+
+    Attributes:
+      H: (P,) H_T per policy. grad_H: (P, n). safe: (P,) H > 0. volume: (P,) admissible fraction
+      of the input box (0 for policies outside the safe set). selected: () index i*.
+      u_policy: (P, m) pi_i(x). u_nom: (m,) nominal used. intervention: () ||u - u_nom||.
+      qp_feasible: (). status: () Status code. rollouts: (P, N + 1, n) predicted states.
+    """
+
+    H: jnp.ndarray
+    grad_H: jnp.ndarray
+    safe: jnp.ndarray
+    volume: jnp.ndarray
+    selected: jnp.ndarray
+    u_policy: jnp.ndarray
+    u_nom: jnp.ndarray
+    intervention: jnp.ndarray
+    qp_feasible: jnp.ndarray
+    status: jnp.ndarray
+    rollouts: jnp.ndarray
+
+
+class Analysis(NamedTuple):
+    """Everything up to the QP (shared by the closed-form and the external-solver paths)."""
+
+    H: jnp.ndarray
+    grad_H: jnp.ndarray
+    safe: jnp.ndarray
+    volume: jnp.ndarray
+    selected: jnp.ndarray
+    u_policy: jnp.ndarray
+    a: jnp.ndarray
+    b: jnp.ndarray
+    u_nom: jnp.ndarray
+    status: jnp.ndarray       # status before the QP
+    bad_input: jnp.ndarray    # state or snapshot non-finite
+    rollouts: jnp.ndarray
+
+
+@dataclasses.dataclass(frozen=True)
+class FilterSpec:
+    """Static structure of a filter (shapes, policy functions): changing it recompiles."""
+
+    model: ControlAffineModel
+    library: Library
+    horizon_steps: int
+    dt: float
+    integrator: str = "rk4"
+    max_obstacles: int = 8
+    max_plan: int = 1
+    unroll: int = 1
+    qp_backend: str = "closed_form"
+    qp_solver: str = "osqp"
+
+    def check(self) -> None:
+        if self.integrator not in INTEGRATORS:
+            raise ValueError(f"integrator: unknown '{self.integrator}' (known: {list(INTEGRATORS)})")
+        if self.horizon_steps < 1:
+            raise ValueError("horizon: must be at least one step (horizon >= dt)")
+        if not self.dt > 0:
+            raise ValueError("dt: must be > 0")
+        if self.max_obstacles < 1:
+            raise ValueError("max_obstacles: must be >= 1")
+        if self.max_plan < 1:
+            raise ValueError("max_plan: must be >= 1")
+        if self.qp_backend not in QP_BACKENDS:
+            raise ValueError(f"qp_backend: unknown '{self.qp_backend}' (known: {list(QP_BACKENDS)})")
+
+
+def _all_finite(*trees):
+    leaves = [jnp.all(jnp.isfinite(leaf)) for t in trees for leaf in jax.tree_util.tree_leaves(t)
+              if jnp.issubdtype(jnp.asarray(leaf).dtype, jnp.floating)]
+    return jnp.all(jnp.stack(leaves))
+
+
+def analyze(spec: FilterSpec, params: FilterParams, x, snapshot: Snapshot, u_nom, plan, plan_len) -> Analysis:
+    """Rollouts, H_T and gradients of all policies, volumes and selection (Alg. 1 lines 1-5)."""
+    model, lib = spec.model, spec.library
+    x_ok = jnp.all(jnp.isfinite(x))
+    snap_ok = _all_finite(snapshot.obstacles, snapshot.friction)
+    nom_ok = jnp.all(jnp.isfinite(u_nom)) & jnp.all(jnp.isfinite(plan))
+    bad_input = ~(x_ok & snap_ok)
+    # Sanitise so every intermediate stays finite; the output is overridden below anyway.
+    x = jnp.where(x_ok, x, 0.0)
+    snapshot = Snapshot(jnp.where(snap_ok, snapshot.obstacles, 0.0), snapshot.obstacle_mask,
+                        jnp.where(snap_ok, snapshot.friction, 1.0))
+    u_nom_clean = jnp.where(jnp.isfinite(u_nom), u_nom, 0.0)
+    plan = jnp.where(jnp.isfinite(plan), plan, 0.0)
+    env = Env(mu=snapshot.friction)
+    ctx = PolicyContext(params.u_min, params.u_max, u_nom_clean, plan, plan_len)
+    parts = []
+    for group, gparams in zip(lib.groups, params.policy_params):
+        def one(p, fn=group.fn):
+            return value_and_gradient(model, fn, p, x, env, ctx, snapshot, params.constraints, spec.dt,
+                                      spec.horizon_steps, spec.integrator, spec.unroll)
+        parts.append(jax.vmap(one)(gparams))
+    order = jnp.asarray(lib.order)
+    H, grad_H, xs, u_pol = (jnp.concatenate([p[i] for p in parts])[order] for i in range(4))
+    f = model.f(x, env)
+    G = model.g(x, env)
+    a = grad_H @ G                                  # (P, m) = (g^T grad H)^T
+    b = -params.alphas * H - grad_H @ f             # (P,)
+    safe = H > 0
+    vol = jnp.where(safe, admissible_fraction(a, b, params.u_min, params.u_max), 0.0)
+    any_safe = jnp.any(safe)
+    best_vol = jnp.max(jnp.where(safe, vol, -1.0))
+    candidates = safe & (vol >= best_vol - 1e-9)
+    sel = jnp.where(any_safe, jnp.argmax(jnp.where(candidates, H, -jnp.inf)), jnp.argmax(H))
+    u_nom_eff = jnp.where(nom_ok, u_nom_clean, u_pol[sel])
+    status = jnp.where(bad_input, jnp.where(x_ok, int(Status.NONFINITE_SNAPSHOT), int(Status.NONFINITE_STATE)),
+                       jnp.where(~nom_ok, int(Status.NONFINITE_NOMINAL),
+                                 jnp.where(any_safe, int(Status.OK), int(Status.NO_SAFE_POLICY))))
+    return Analysis(H, grad_H, safe, vol, sel, u_pol, a, b, u_nom_eff, status, bad_input, xs)
+
+
+def finalize(params: FilterParams, an: Analysis, u_qp, feasible):
+    """Apply the fallback rules to a QP solution and assemble the command and FilterInfo."""
+    u_pol_sel = an.u_policy[an.selected]
+    u = jnp.where(feasible, u_qp, u_pol_sel)
+    u = jnp.where(an.bad_input, jnp.clip(params.fallback_u, params.u_min, params.u_max), u)
+    u = jnp.clip(u, params.u_min, params.u_max)
+    status = jnp.where((an.status == int(Status.OK)) & ~feasible, int(Status.QP_INFEASIBLE), an.status)
+    status = jnp.where((an.status == int(Status.NO_SAFE_POLICY)) & ~feasible, int(Status.QP_INFEASIBLE), status)
+    info = FilterInfo(an.H, an.grad_H, an.safe, an.volume, an.selected, an.u_policy, an.u_nom,
+                      jnp.linalg.norm(u - an.u_nom), feasible, status, an.rollouts)
+    return u, info
+
+
+def pure_step(spec: FilterSpec, params: FilterParams, x, snapshot, u_nom, plan, plan_len):
+    """One complete PL-CBF step with the closed-form QP (jit this with ``spec`` closed over)."""
+    an = analyze(spec, params, x, snapshot, u_nom, plan, plan_len)
+    u_qp, feasible = qp_mod.solve_box_halfspace(an.u_nom, an.a[an.selected], an.b[an.selected],
+                                                params.u_min, params.u_max)
+    return finalize(params, an, u_qp, feasible)
+
+
+class SafetyFilter:
+    """A PL-CBF (or single-policy PCBF) filter with the ``step(x, snapshot, u_nom)`` interface.
+
+    The jitted function is built once; ``params`` may be replaced (same shapes) without
+    recompiling. NumPy arrays in, NumPy command and FilterInfo (NumPy leaves) out.
+    """
+
+    def __init__(self, spec: FilterSpec, params: FilterParams):
+        spec.check()
+        from ..precision import warn_if_float32
+
+        warn_if_float32()
+        self.spec = spec
+        self.params = params
+        self.policy_names = spec.library.names
+        self._pure = jax.jit(lambda p, x, s, u, pl, n: pure_step(spec, p, x, s, u, pl, n))
+        self._analyze = jax.jit(lambda p, x, s, u, pl, n: analyze(spec, p, x, s, u, pl, n))
+        self._finalize = jax.jit(finalize)
+        self._osqp = None
+        if spec.qp_backend == "osqp":
+            self._osqp = qp_mod.PersistentOSQP(spec.model.m)
+
+    @property
+    def n(self):
+        return self.spec.model.n
+
+    @property
+    def m(self):
+        return self.spec.model.m
+
+    def empty_snapshot(self, friction: float = 1.0) -> Snapshot:
+        return make_snapshot(None, friction, self.spec.max_obstacles)
+
+    def _plan_arrays(self, u_nom, plan):
+        padded = np.zeros((self.spec.max_plan, self.m))
+        if plan is None or len(plan) == 0:
+            padded[0] = u_nom
+            return padded, np.int32(1)
+        plan = np.asarray(plan, float).reshape(-1, self.m)[: self.spec.max_plan]
+        padded[: len(plan)] = plan
+        return padded, np.int32(len(plan))
+
+    def step(self, x, snapshot: Snapshot, u_nom, plan=None):
+        """Filter one nominal command. Returns (u (m,) np.ndarray, FilterInfo of np arrays)."""
+        x = np.asarray(x, dtype=np.float64).reshape(self.n)
+        u_nom = np.asarray(u_nom, dtype=np.float64).reshape(self.m)
+        plan_arr, plan_len = self._plan_arrays(u_nom, plan)
+        if self.spec.qp_backend == "closed_form":
+            u, info = self._pure(self.params, x, snapshot, u_nom, plan_arr, plan_len)
+        else:
+            an = self._analyze(self.params, x, snapshot, u_nom, plan_arr, plan_len)
+            an_np = jax.device_get(an)
+            sel = int(an_np.selected)
+            lo, hi = np.asarray(self.params.u_min), np.asarray(self.params.u_max)
+            args = (an_np.u_nom, an_np.a[sel], float(an_np.b[sel]), lo, hi)
+            try:
+                if self._osqp is not None:
+                    sol = self._osqp.solve(*args)
+                else:
+                    sol = qp_mod.solve_qpsolvers(*args, solver=self.spec.qp_solver)
+            except Exception:  # solver failure is reported as infeasible, never raised
+                sol = None
+            feasible = sol is not None and bool(np.all(np.isfinite(sol)))
+            u_qp = sol if feasible else np.zeros(self.m)
+            u, info = self._finalize(self.params, an, u_qp, np.bool_(feasible))
+        return np.asarray(u), jax.device_get(info)
+
+    def timed_step(self, x, snapshot, u_nom, plan=None):
+        """step() plus its wall time in ms (blocking until the result is ready)."""
+        t0 = time.perf_counter()
+        u, info = self.step(x, snapshot, u_nom, plan)
+        return u, info, (time.perf_counter() - t0) * 1e3
+
+
+def make_params(model: ControlAffineModel, library: Library, robot_radius: float = 0.0, halfplanes=None,
+                state_lower=None, state_upper=None, fallback_u=None) -> FilterParams:
+    """Assemble FilterParams from a model, a validated library and constraint settings."""
+    fb = np.zeros(model.m) if fallback_u is None else np.asarray(fallback_u, float)
+    if fb.shape != (model.m,) or not np.all(np.isfinite(fb)):
+        raise ValueError(f"fallback_command: must be {model.m} finite numbers")
+    cp = make_constraint_params(model.n, robot_radius, halfplanes, state_lower, state_upper)
+    return FilterParams(jnp.asarray(library.alphas), library.params, cp, jnp.asarray(model.u_min, dtype=float),
+                        jnp.asarray(model.u_max, dtype=float), jnp.asarray(fb))

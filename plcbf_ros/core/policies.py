@@ -1,0 +1,219 @@
+"""Fallback policies pi(x, k, params, ctx) and the policy library Pi (paper eq. 8).
+
+A policy is a pure function of the state x (n,), the rollout step index k (), its own
+parameters (a dict of arrays) and a PolicyContext (input box, the nominal command/plan).
+Policy types are registered with a parameter schema; a library is built from a YAML list
+
+    - {name: stop, type: stop, params: {v_eps: 0.1}, alpha: 1.0}
+
+and validated eagerly: an unknown type, a missing or an extra parameter, or a wrong size
+raises a ValueError naming the key (``library[2].params.goal``). Policies of one type are
+stacked and vmapped together, so a 64-maneuver library costs one vmapped rollout.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable, NamedTuple
+
+import jax.numpy as jnp
+import numpy as np
+
+from .models import ControlAffineModel
+
+
+class PolicyContext(NamedTuple):
+    """Traced inputs every policy may read.
+
+    Attributes:
+      u_min, u_max: (m,) input box.
+      u_nom: (m,) the nominal command received this step.
+      plan: (K, m) the nominal planner's planned input sequence (row 0 = now); plan_len () valid rows.
+    """
+
+    u_min: jnp.ndarray
+    u_max: jnp.ndarray
+    u_nom: jnp.ndarray
+    plan: jnp.ndarray
+    plan_len: jnp.ndarray
+
+
+@dataclasses.dataclass(frozen=True)
+class PolicyType:
+    """A registered policy type.
+
+    Attributes:
+      fn: pi(x, k, params, ctx) -> u (m,) (clipped to the box by the rollout).
+      schema: parameter name -> shape kind: 'scalar', 'input' (m,), 'position' (d,), 'state' (n,).
+      models: model names it applies to (None = any model).
+      defaults: optional default values for parameters.
+    """
+
+    fn: Callable
+    schema: dict
+    models: tuple | None = None
+    defaults: dict = dataclasses.field(default_factory=dict)
+
+
+POLICY_TYPES: dict = {}
+
+
+def register_policy(type_name: str, schema: dict, models=None, defaults=None):
+    """Decorator registering a policy function under ``type_name``."""
+
+    def deco(fn):
+        POLICY_TYPES[type_name] = PolicyType(fn, dict(schema), None if models is None else tuple(models),
+                                             dict(defaults or {}))
+        return fn
+
+    return deco
+
+
+# ----------------------------------------------------------------------------------------------
+# Generic policies
+# ----------------------------------------------------------------------------------------------
+@register_policy("nominal", schema={})
+def nominal_plan(x, k, params, ctx: PolicyContext):
+    """pi_nom: the nominal plan rolled out open loop, holding its last input past its end.
+
+    Without a plan (plan_len = 1, row 0 = u_nom) this holds the current nominal command, so
+    pi_nom(x_0) = u_nom and, when its rollout is certified, the QP returns u_nom (Sec. V-D).
+    """
+    idx = jnp.clip(k, 0, jnp.maximum(ctx.plan_len - 1, 0))
+    return ctx.plan[idx]
+
+
+@register_policy("constant_input", schema={"u": "input"})
+def constant_input(x, k, params, ctx):
+    """A constant input (e.g. the double integrator's pi_up = [0, +a_max]); clipped to the box."""
+    return params["u"]
+
+
+# ----------------------------------------------------------------------------------------------
+# Double integrator (paper Sec. VI-A)
+# ----------------------------------------------------------------------------------------------
+@register_policy("stop", schema={"v_eps": "scalar"}, models=("double_integrator",), defaults={"v_eps": 0.1})
+def di_stop(x, k, params, ctx):
+    """pi_stop = -a_max sign(v) per axis until rest, smoothed: -a_max clip(v / v_eps, -1, 1)."""
+    v = x[2:4]
+    return -ctx.u_max * jnp.clip(v / params["v_eps"], -1.0, 1.0)
+
+
+@register_policy("go_to_goal", schema={"goal": "position", "kp": "scalar", "kd": "scalar"},
+                 models=("double_integrator",), defaults={"kp": 0.5, "kd": 1.0})
+def di_go_to_goal(x, k, params, ctx):
+    """PD attraction to a fixed goal, u = kp (goal - p) - kd v (saturated by the box)."""
+    return params["kp"] * (params["goal"] - x[0:2]) - params["kd"] * x[2:4]
+
+
+# ----------------------------------------------------------------------------------------------
+# Library
+# ----------------------------------------------------------------------------------------------
+@dataclasses.dataclass(frozen=True)
+class PolicyGroup:
+    """Policies of one type, stacked: ``indices`` are their positions in the library."""
+
+    type_name: str
+    fn: Callable
+    indices: tuple
+
+
+@dataclasses.dataclass(frozen=True)
+class Library:
+    """A validated policy library.
+
+    Attributes:
+      names: policy names in library order.
+      types: policy type per entry.
+      groups: static grouping by type (vmapped together).
+      params: per group, a dict of stacked arrays (G_i, ...) (traced).
+      alphas: (P,) class-K gains, alpha(H) = alpha * H.
+      order: (P,) permutation mapping concatenated group outputs back to library order.
+    """
+
+    names: tuple
+    types: tuple
+    groups: tuple
+    params: tuple
+    alphas: np.ndarray
+    order: np.ndarray
+
+    def __len__(self):
+        return len(self.names)
+
+    def index(self, name: str) -> int:
+        return self.names.index(name)
+
+
+def _shape_for(kind: str, model: ControlAffineModel):
+    return {"scalar": (), "input": (model.m,), "position": (len(model.position_indices),),
+            "state": (model.n,)}[kind]
+
+
+def build_library(entries, model: ControlAffineModel, default_alpha: float = 1.0, key: str = "library") -> Library:
+    """Validate a list of policy entries (dicts with name, type, params, optional alpha)."""
+    if not isinstance(entries, (list, tuple)) or len(entries) == 0:
+        raise ValueError(f"{key}: must be a non-empty list of policies")
+    names, types, values, alphas = [], [], [], []
+    for i, entry in enumerate(entries):
+        where = f"{key}[{i}]"
+        if not isinstance(entry, dict):
+            raise ValueError(f"{where}: must be a mapping with name, type, params")
+        extra = set(entry) - {"name", "type", "params", "alpha"}
+        if extra:
+            raise ValueError(f"{where}: unknown key(s) {sorted(extra)} (allowed: name, type, params, alpha)")
+        for req in ("name", "type"):
+            if req not in entry:
+                raise ValueError(f"{where}.{req}: missing")
+        name, type_name = str(entry["name"]), str(entry["type"])
+        if name in names:
+            raise ValueError(f"{where}.name: duplicate policy name '{name}'")
+        if type_name not in POLICY_TYPES:
+            raise ValueError(f"{where}.type: unknown policy type '{type_name}' (known: {sorted(POLICY_TYPES)})")
+        ptype = POLICY_TYPES[type_name]
+        if ptype.models is not None and model.name not in ptype.models:
+            raise ValueError(f"{where}.type: policy type '{type_name}' does not apply to model '{model.name}' "
+                             f"(applies to {list(ptype.models)})")
+        given = entry.get("params") or {}
+        if not isinstance(given, dict):
+            raise ValueError(f"{where}.params: must be a mapping")
+        extra = set(given) - set(ptype.schema)
+        if extra:
+            raise ValueError(f"{where}.params.{sorted(extra)[0]}: unknown parameter for type '{type_name}' "
+                             f"(expected {sorted(ptype.schema)})")
+        vals = {}
+        for pname, kind in ptype.schema.items():
+            if pname not in given and pname not in ptype.defaults:
+                raise ValueError(f"{where}.params.{pname}: missing (type '{type_name}' needs {sorted(ptype.schema)})")
+            raw = given.get(pname, ptype.defaults.get(pname))
+            try:
+                arr = np.asarray(raw, dtype=np.float64)
+            except (TypeError, ValueError):
+                raise ValueError(f"{where}.params.{pname}: must be numeric, got {raw!r}") from None
+            shape = _shape_for(kind, model)
+            if arr.shape != shape:
+                raise ValueError(f"{where}.params.{pname}: expected shape {shape} ({kind}), got {arr.shape}")
+            if not np.all(np.isfinite(arr)):
+                raise ValueError(f"{where}.params.{pname}: must be finite")
+            vals[pname] = arr
+        alpha = entry.get("alpha", default_alpha)
+        try:
+            alpha = float(alpha)
+        except (TypeError, ValueError):
+            raise ValueError(f"{where}.alpha: must be a number, got {alpha!r}") from None
+        if not alpha > 0:
+            raise ValueError(f"{where}.alpha: must be > 0, got {alpha}")
+        names.append(name)
+        types.append(type_name)
+        values.append(vals)
+        alphas.append(alpha)
+    groups, params = [], []
+    for type_name in dict.fromkeys(types):
+        idx = tuple(i for i, t in enumerate(types) if t == type_name)
+        groups.append(PolicyGroup(type_name, POLICY_TYPES[type_name].fn, idx))
+        schema = POLICY_TYPES[type_name].schema
+        stacked = {p: jnp.asarray(np.stack([values[i][p] for i in idx])) for p in schema}
+        stacked["_index"] = jnp.asarray(np.asarray(idx, dtype=np.int32))   # library index (always >= 1 leaf)
+        params.append(stacked)
+    concat = [i for g in groups for i in g.indices]
+    order = np.argsort(np.asarray(concat))
+    return Library(tuple(names), tuple(types), tuple(groups), tuple(params), np.asarray(alphas, float), order)

@@ -1,0 +1,1 @@
+"""Command-line programs (demo, evaluation) built on the ROS-free core and scenarios."""

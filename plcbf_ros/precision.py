@@ -1,0 +1,24 @@
+"""Numerical precision switch for entry points.
+
+The exact volume formula (core/volume.py) and the closed-form QP want float64. JAX defaults to
+float32, and turning on x64 is a process-wide setting, so the library never flips it at import;
+every program of ours (nodes, CLIs, benchmarks, the test suite) calls ``enable_x64()`` first.
+"""
+import logging
+
+import jax
+
+
+def enable_x64() -> None:
+    jax.config.update("jax_enable_x64", True)
+
+
+def x64_enabled() -> bool:
+    return bool(jax.config.jax_enable_x64)
+
+
+def warn_if_float32(logger: logging.Logger | None = None) -> None:
+    if not x64_enabled():
+        (logger or logging.getLogger("plcbf_ros")).warning(
+            "jax_enable_x64 is off: the filter runs in float32 (volume tolerance 1e-2); "
+            "call plcbf_ros.precision.enable_x64() before building filters")

@@ -1,0 +1,354 @@
+"""MCAP bags of ROS 2 messages, readable by ``ros2 bag play`` and Foxglove.
+
+Files use the MCAP ``ros2`` profile: one schema per message type (name
+``pkg/msg/Type``, encoding ``ros2msg``, data = the complete .msg definition as
+rosbag2 records it) and one channel per topic with message encoding ``cdr``.
+Messages are CDR bytes from ``rclpy.serialization.serialize_message``.
+
+.msg files are looked up in the share/ directories of the packages: the ament
+index (``AMENT_PREFIX_PATH``), ``<sys.prefix>/share`` (where the PyPI ROS
+wheels install them in a virtualenv), the user data dir, and
+``/opt/ros/jazzy/share``.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+import re
+import sys
+import sysconfig
+from pathlib import Path
+from typing import Dict, Iterable, Iterator, Optional, Tuple
+
+from mcap import writer as _mcap_writer
+from mcap.reader import make_reader
+from mcap.writer import CompressionType, Writer
+
+SEPARATOR = "=" * 80
+_PRIMITIVES = frozenset({
+    "bool", "byte", "char", "float32", "float64", "int8", "uint8", "int16", "uint16",
+    "int32", "uint32", "int64", "uint64", "string", "wstring"})
+_NAME = r"[A-Za-z][A-Za-z0-9_]*"
+_TYPE_RE = re.compile(rf"^({_NAME})(?:/({_NAME}))?(?:/({_NAME}))?$")
+_ROS_DISTRO_SHARE = Path("/opt/ros/jazzy/share")
+
+
+class BagError(Exception):
+    """A bag cannot be written or read (corrupt/truncated file, unknown type, misuse)."""
+
+
+# ------------------------------------------------------------------ definitions
+
+def _share_dirs(package: str) -> list:
+    """Candidate share/<package> directories, most specific first, deduplicated."""
+    found = []
+    try:
+        from ament_index_python.packages import get_package_share_directory
+        found.append(Path(get_package_share_directory(package)))
+    except (ImportError, LookupError, OSError, ValueError):
+        pass  # AMENT_PREFIX_PATH unset or package not indexed
+    prefixes = [p for p in os.environ.get("AMENT_PREFIX_PATH", "").split(os.pathsep) if p]
+    prefixes.append(sys.prefix)
+    for scheme in (None, f"{os.name}_user"):
+        try:
+            prefixes.append(sysconfig.get_path("data", scheme) if scheme else
+                            sysconfig.get_path("data"))
+        except KeyError:
+            pass
+    found += [Path(p) / "share" / package for p in prefixes]
+    found.append(_ROS_DISTRO_SHARE / package)
+    unique = []
+    for d in found:
+        if d not in unique:
+            unique.append(d)
+    return unique
+
+
+@functools.lru_cache(maxsize=None)
+def _msg_text(package: str, name: str) -> Optional[str]:
+    for share in _share_dirs(package):
+        path = share / "msg" / f"{name}.msg"
+        if path.is_file():
+            return path.read_text(encoding="utf-8")
+    return None
+
+
+def _load(package: str, name: str) -> str:
+    text = _msg_text(package, name)
+    if text is None:
+        dirs = ", ".join(str(d) for d in _share_dirs(package))
+        raise BagError(f"no definition for {package}/msg/{name}: {name}.msg not found "
+                       f"under msg/ of {dirs}")
+    return text
+
+
+def split_type(type_name: str) -> Tuple[str, str]:
+    """('pkg', 'Type') from 'pkg/msg/Type' or 'pkg/Type'."""
+    match = _TYPE_RE.match(type_name.strip())
+    if not match or match.group(2) is None or (match.group(3) and match.group(2) != "msg"):
+        raise BagError(f"not a message type name: {type_name!r} (expected pkg/msg/Type)")
+    package, middle, last = match.groups()
+    return package, last or middle
+
+
+def normalize_type(type_name: str) -> str:
+    """'pkg/msg/Type' for 'pkg/msg/Type' or 'pkg/Type'."""
+    package, name = split_type(type_name)
+    return f"{package}/msg/{name}"
+
+
+def _dependencies(text: str, package: str) -> list:
+    """Complex field types of a .msg text as (pkg, Type), declaration order, unique."""
+    deps = []
+    for line in text.splitlines():
+        tokens = line.split()
+        if not tokens or tokens[0].startswith("#"):
+            continue
+        base = re.split(r"[\[<]", tokens[0], maxsplit=1)[0]  # drop [N], [<=N], <=N
+        if base in _PRIMITIVES:
+            continue
+        parts = base.split("/")
+        if len(parts) == 1:
+            dep = (package, base)
+            if base == "Header" and _msg_text(package, base) is None:
+                dep = ("std_msgs", "Header")
+        else:
+            dep = split_type(base)
+        if dep not in deps:
+            deps.append(dep)
+    return deps
+
+
+@functools.lru_cache(maxsize=None)
+def message_definition(type_name: str) -> str:
+    """Complete ``ros2msg`` definition: the type's .msg text, then every dependency.
+
+    Dependencies follow depth-first in declaration order, each once, each
+    preceded by a line of 80 '=' and a line ``MSG: pkg/Type`` (the layout
+    rosbag2 records and the MCAP ros2 profile specifies).
+    """
+    root = split_type(type_name)
+    seen = {root}
+
+    def expand(package: str, name: str) -> str:
+        text = _load(package, name)
+        pieces = [text]
+        for dep in _dependencies(text, package):
+            if dep in seen:
+                continue
+            seen.add(dep)
+            pieces.append(f"\n{SEPARATOR}\nMSG: {dep[0]}/{dep[1]}\n")
+            pieces.append(expand(*dep))
+        return "".join(pieces)
+
+    return expand(*root)
+
+
+def ros_type_name(msg) -> str:
+    """'pkg/msg/Type' of an rclpy message instance or class."""
+    cls = msg if isinstance(msg, type) else type(msg)
+    parts = cls.__module__.split(".")
+    if len(parts) < 2 or parts[1] != "msg" or not hasattr(cls, "get_fields_and_field_types"):
+        raise BagError(f"{cls.__module__}.{cls.__name__} is not a ROS 2 message class")
+    return f"{parts[0]}/msg/{cls.__name__}"
+
+
+# ---------------------------------------------------------------------- writing
+
+def available_compression() -> str:
+    """Best chunk compression the installed mcap supports: 'zstd', 'lz4' or 'none'."""
+    if getattr(_mcap_writer, "zstandard", None) is not None:
+        return "zstd"
+    if getattr(_mcap_writer, "lz4", None) is not None:
+        return "lz4"
+    return "none"
+
+
+_COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
+                "none": CompressionType.NONE}
+
+
+class BagWriter:
+    """Write serialized ROS 2 messages to an MCAP file (``ros2`` profile).
+
+    >>> with BagWriter("run.mcap") as bag:
+    ...     bag.write_msg("/joint_states", msg, log_time_ns)
+
+    ``compression``: 'zstd', 'lz4', 'none', or None for the best available.
+    ``counts`` maps each topic to the number of messages written.
+    """
+
+    def __init__(self, path, compression: Optional[str] = None, chunk_size: int = 1 << 20):
+        self.path = os.fspath(path)
+        self.compression = compression or available_compression()
+        if self.compression not in _COMPRESSION:
+            raise BagError(f"unknown compression {self.compression!r}")
+        self.counts: Dict[str, int] = {}
+        self._topics: Dict[str, Tuple[str, int]] = {}  # topic -> (type, channel id)
+        self._schemas: Dict[str, int] = {}
+        self._sequence: Dict[str, int] = {}
+        self._closed = False
+        self._stream = open(self.path, "wb")
+        try:
+            self._writer = Writer(self._stream, chunk_size=chunk_size,
+                                  compression=_COMPRESSION[self.compression])
+            self._writer.start(profile="ros2", library="plcbf_ros")
+        except Exception as err:
+            self._stream.close()
+            self._closed = True
+            raise BagError(f"cannot start MCAP writer for {self.path}: {err}") from err
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise BagError(f"bag {self.path} is closed")
+
+    def add_topic(self, topic: str, type_name: str) -> int:
+        """Register ``topic`` with message type ``type_name``; returns the channel id.
+
+        Registering the same topic again with the same type is a no-op.
+        """
+        self._check_open()
+        type_name = normalize_type(type_name)
+        if topic in self._topics:
+            known, channel = self._topics[topic]
+            if known != type_name:
+                raise BagError(f"topic {topic} already registered as {known}, not {type_name}")
+            return channel
+        schema = self._schemas.get(type_name)
+        if schema is None:
+            data = message_definition(type_name).encode("utf-8")
+            schema = self._writer.register_schema(name=type_name, encoding="ros2msg", data=data)
+            self._schemas[type_name] = schema
+        channel = self._writer.register_channel(topic=topic, message_encoding="cdr",
+                                                schema_id=schema)
+        self._topics[topic] = (type_name, channel)
+        self.counts[topic] = 0
+        self._sequence[topic] = 0
+        return channel
+
+    def write(self, topic: str, serialized: bytes, log_time_ns: int,
+              publish_time_ns: Optional[int] = None) -> None:
+        """Append one CDR-serialized message to a registered topic."""
+        self._check_open()
+        if topic not in self._topics:
+            raise BagError(f"topic {topic} is not registered (call add_topic first)")
+        log_time_ns = int(log_time_ns)
+        publish_time_ns = log_time_ns if publish_time_ns is None else int(publish_time_ns)
+        if log_time_ns < 0 or publish_time_ns < 0:
+            raise ValueError("message times must be non-negative nanoseconds")
+        channel = self._topics[topic][1]
+        self._writer.add_message(channel_id=channel, log_time=log_time_ns,
+                                 data=bytes(serialized), publish_time=publish_time_ns,
+                                 sequence=self._sequence[topic])
+        self._sequence[topic] = (self._sequence[topic] + 1) & 0xFFFFFFFF
+        self.counts[topic] += 1
+
+    def write_msg(self, topic: str, msg, log_time_ns: int,
+                  publish_time_ns: Optional[int] = None) -> None:
+        """Serialize an rclpy message and write it, registering the topic if needed."""
+        from rclpy.serialization import serialize_message
+        self.add_topic(topic, ros_type_name(msg))
+        self.write(topic, serialize_message(msg), log_time_ns, publish_time_ns)
+
+    def add_metadata(self, name: str, data: Dict[str, str]) -> None:
+        """Add an MCAP metadata record (string key/values)."""
+        self._check_open()
+        self._writer.add_metadata(name, {str(k): str(v) for k, v in data.items()})
+
+    def close(self) -> None:
+        """Write the summary and close the file (idempotent)."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self._writer.finish()
+        finally:
+            self._stream.close()
+
+    def __enter__(self) -> "BagWriter":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+# ---------------------------------------------------------------------- reading
+
+_MAGIC = b"\x89MCAP0\r\n"
+
+
+def _open(path) -> object:
+    """Open a finished MCAP file, checking the magic bytes at both ends."""
+    try:
+        stream = open(os.fspath(path), "rb")
+    except OSError as err:
+        raise BagError(f"cannot open bag {path}: {err}") from err
+    try:
+        head = stream.read(len(_MAGIC))
+        size = stream.seek(0, os.SEEK_END)
+        tail = b""
+        if size >= 2 * len(_MAGIC):
+            stream.seek(size - len(_MAGIC))
+            tail = stream.read(len(_MAGIC))
+        stream.seek(0)
+    except OSError as err:
+        stream.close()
+        raise BagError(f"cannot read bag {path}: {err}") from err
+    if head != _MAGIC:
+        stream.close()
+        raise BagError(f"{os.fspath(path)} is not an MCAP file (bad magic at start, "
+                       f"{size} bytes)")
+    if tail != _MAGIC:
+        stream.close()
+        raise BagError(f"{os.fspath(path)} is truncated: no MCAP magic at the end "
+                       f"({size} bytes; writer not closed or file cut short)")
+    return stream
+
+
+def _corrupt(path, err: Exception) -> BagError:
+    return BagError(f"{os.fspath(path)} is corrupt (unreadable MCAP): "
+                    f"{type(err).__name__}: {err}")
+
+
+def read_bag(path, topics: Optional[Iterable[str]] = None
+             ) -> Iterator[Tuple[str, str, int, object]]:
+    """Yield (topic, type_name, log_time_ns, decoded message) in log-time order.
+
+    Messages are decoded with ``mcap_ros2`` from the schemas stored in the file
+    (no ROS installation needed).  A truncated or corrupt file raises
+    :class:`BagError`.
+    """
+    from mcap_ros2.decoder import DecoderFactory
+
+    topics = list(topics) if topics is not None else None
+    with _open(path) as stream:
+        try:
+            reader = make_reader(stream, validate_crcs=True,
+                                 decoder_factories=[DecoderFactory()])
+            for schema, channel, message, decoded in reader.iter_decoded_messages(
+                    topics=topics, log_time_order=True):
+                yield channel.topic, schema.name if schema else "", message.log_time, decoded
+        except BagError:
+            raise
+        except Exception as err:  # mcap/zstd/struct errors of a damaged file
+            raise _corrupt(path, err) from err
+
+
+def topic_counts(path) -> Dict[str, int]:
+    """Messages per topic, from the file's statistics (or by scanning if absent)."""
+    with _open(path) as stream:
+        try:
+            reader = make_reader(stream, validate_crcs=True)
+            summary = reader.get_summary()
+            if summary is not None and summary.statistics is not None:
+                counts = {ch.topic: 0 for ch in summary.channels.values()}
+                for channel_id, n in summary.statistics.channel_message_counts.items():
+                    counts[summary.channels[channel_id].topic] += n
+                return counts
+            counts: Dict[str, int] = {}
+            for _, channel, _ in reader.iter_messages(log_time_order=False):
+                counts[channel.topic] = counts.get(channel.topic, 0) + 1
+            return counts
+        except Exception as err:
+            raise _corrupt(path, err) from err

@@ -1,0 +1,1 @@
+"""ROS-free scenario worlds (obstacles, sensing, nominal planners, metrics); nodes only wrap them."""

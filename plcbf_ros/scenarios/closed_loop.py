@@ -1,0 +1,79 @@
+"""Generic closed-loop episode: world + nominal planner + (optional) safety filter, no ROS.
+
+The same functions are used by the evaluation CLIs and wrapped by the ROS nodes.
+"""
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import numpy as np
+
+from ..core.snapshot import make_snapshot
+from ..core.status import Status
+
+
+@dataclasses.dataclass
+class Episode:
+    """Recorded closed loop. Arrays are per control step (T steps, T + 1 states)."""
+
+    states: np.ndarray
+    u_nom: np.ndarray
+    u: np.ndarray
+    selected: np.ndarray
+    status: np.ndarray
+    H: np.ndarray
+    intervention: np.ndarray
+    filter_ms: np.ndarray
+    clearance: np.ndarray
+    collided: bool
+    policy_names: tuple
+
+    def summary(self) -> dict:
+        ms = self.filter_ms[1:] if len(self.filter_ms) > 1 else self.filter_ms   # first call compiles
+        return {
+            "steps": int(len(self.u)),
+            "collided": bool(self.collided),
+            "min_clearance_m": float(np.min(self.clearance)),
+            "interventions": int(np.sum(self.intervention > 1e-9)),
+            "max_intervention": float(np.max(self.intervention, initial=0.0)),
+            "fallback_steps": int(np.sum(self.status != int(Status.OK))),
+            "filter_ms_p50": float(np.percentile(ms, 50)) if len(ms) else 0.0,
+            "filter_ms_p99": float(np.percentile(ms, 99)) if len(ms) else 0.0,
+            "selected_counts": {name: int(np.sum(self.selected == i)) for i, name in enumerate(self.policy_names)},
+        }
+
+
+def run_episode(world, planner, safety_filter=None, steps: int = 400, stop_on_collision: bool = True) -> Episode:
+    """Simulate ``steps`` control steps of length world.dt.
+
+    world: has ``x0``, ``dt``, ``step(x, u)``, ``visible_obstacles(x, t)``, ``friction(x)``, ``clearance(x, t)``.
+    planner: ``command(x, t) -> u_nom``.
+    safety_filter: a SafetyFilter (or None for the unfiltered nominal).
+    """
+    x = np.array(world.x0, dtype=float)
+    xs, unom, us, sel, stat, Hs, interv, ms, clear = [x.copy()], [], [], [], [], [], [], [], [world.clearance(x, 0.0)]
+    collided = clear[0] < 0
+    names = safety_filter.policy_names if safety_filter is not None else ("none",)
+    for k in range(steps):
+        t = k * world.dt
+        u_nom = np.asarray(planner.command(x, t), float)
+        if safety_filter is None:
+            u, s, H, i_sel, dt_ms = u_nom, int(Status.OK), np.zeros(1), 0, 0.0
+        else:
+            snap = make_snapshot(world.visible_obstacles(x, t), world.friction(x), safety_filter.spec.max_obstacles,
+                                 reference_position=x[list(safety_filter.spec.model.position_indices)])
+            t0 = time.perf_counter()
+            u, info = safety_filter.step(x, snap, u_nom)
+            dt_ms = (time.perf_counter() - t0) * 1e3
+            s, H, i_sel = int(info.status), np.asarray(info.H), int(info.selected)
+        x = world.step(x, u)
+        c = world.clearance(x, t + world.dt)
+        xs.append(x.copy()); unom.append(u_nom); us.append(np.asarray(u)); sel.append(i_sel); stat.append(s)
+        Hs.append(H); interv.append(float(np.linalg.norm(np.asarray(u) - u_nom))); ms.append(dt_ms); clear.append(c)
+        if c < 0:
+            collided = True
+            if stop_on_collision:
+                break
+    return Episode(np.array(xs), np.array(unom), np.array(us), np.array(sel), np.array(stat), np.array(Hs),
+                   np.array(interv), np.array(ms), np.array(clear), bool(collided), tuple(names))

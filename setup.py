@@ -1,0 +1,45 @@
+"""ament_python package definition (colcon build + ros2 run) that also pip-installs into a venv."""
+from glob import glob
+from pathlib import Path
+
+from setuptools import find_packages, setup
+
+PACKAGE = "plcbf_ros"
+HERE = Path(__file__).resolve().parent
+
+
+def requirements():
+    """Dependencies are declared once, in requirements.txt; ROS wheels go to the 'ros' extra."""
+    lines = [ln.split("#")[0].strip() for ln in (HERE / "requirements.txt").read_text().splitlines()]
+    lines = [ln for ln in lines if ln]
+    core = [ln for ln in lines if not ln.startswith("ros-") and not ln.startswith("pytest")]
+    ros = [ln for ln in lines if ln.startswith("ros-")]
+    test = [ln for ln in lines if ln.startswith("pytest")]
+    return core, ros, test
+
+
+CORE, ROS, TEST = requirements()
+
+setup(
+    name=PACKAGE,
+    version="0.1.0",
+    packages=find_packages(exclude=["test", "test.*", "bench"]),
+    data_files=[
+        ("share/ament_index/resource_index/packages", ["resource/" + PACKAGE]),
+        ("share/" + PACKAGE, ["package.xml"]),
+        ("share/" + PACKAGE + "/config", glob("config/*.yaml")),
+    ],
+    install_requires=CORE,
+    extras_require={"ros": ROS, "test": TEST},
+    zip_safe=True,
+    maintainer="plcbf_ros developers",
+    maintainer_email="dev@plcbf-ros.invalid",
+    description="Policy Library Control Barrier Function (PL-CBF) runtime safety filter for ROS 2",
+    license="Apache-2.0",
+    python_requires=">=3.10",
+    entry_points={
+        "console_scripts": [
+            "plcbf-demo = plcbf_ros.eval.demo:main",
+        ],
+    },
+)
