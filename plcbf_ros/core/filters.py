@@ -30,7 +30,7 @@ from . import qp as qp_mod
 from .constraints import ConstraintParams, make_constraint_params
 from .models import ControlAffineModel, Env
 from .policies import Library, PolicyContext
-from .rollout import INTEGRATORS, value_and_gradient
+from .rollout import INTEGRATORS, library_values_and_gradients
 from .snapshot import Snapshot, make_snapshot
 from .status import Status
 from .volume import admissible_fraction
@@ -140,14 +140,11 @@ def analyze(spec: FilterSpec, params: FilterParams, x, snapshot: Snapshot, u_nom
     plan = jnp.where(jnp.isfinite(plan), plan, 0.0)
     env = Env(mu=snapshot.friction)
     ctx = PolicyContext(params.u_min, params.u_max, u_nom_clean, plan, plan_len)
-    parts = []
-    for group, gparams in zip(lib.groups, params.policy_params):
-        def one(p, fn=group.fn):
-            return value_and_gradient(model, fn, p, x, env, ctx, snapshot, params.constraints, spec.dt,
-                                      spec.horizon_steps, spec.integrator, spec.unroll)
-        parts.append(jax.vmap(one)(gparams))
+    H, grad_H, xs, u_pol = library_values_and_gradients(
+        model, lib.groups, params.policy_params, x, env, ctx, snapshot, params.constraints, spec.dt,
+        spec.horizon_steps, spec.integrator, spec.unroll)
     order = jnp.asarray(lib.order)
-    H, grad_H, xs, u_pol = (jnp.concatenate([p[i] for p in parts])[order] for i in range(4))
+    H, grad_H, xs, u_pol = H[order], grad_H[order], xs[order], u_pol[order]
     f = model.f(x, env)
     G = model.g(x, env)
     a = grad_H @ G                                  # (P, m) = (g^T grad H)^T

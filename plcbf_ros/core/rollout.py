@@ -1,8 +1,10 @@
-"""Closed-loop rollouts phi_t^pi(x) and the finite-horizon value H_T^pi(x) (paper eq. 4, 9).
+"""Closed-loop rollouts phi_t^pi(x) and the finite-horizon values H_T^pi(x) (paper eq. 4, 9).
 
 H_T^pi(x) = min over the rollout samples t = 0, dt, ..., T of h(phi_t^pi(x), t) (hard min,
-t = 0 included). Its gradient comes from forward-mode autodiff (``jax.jacfwd``) through the
-integrator: one forward scan carries the n tangents, no reverse pass over the horizon.
+t = 0 included). All policies of a library advance inside ONE lax.scan over the horizon (each
+policy type vmapped over its parameter sets), so the per-iteration cost of the scan is paid once
+per step, not once per policy type. Gradients come from forward-mode autodiff (``jax.jacfwd``):
+the same scan carries the n tangents, with no reverse pass over the horizon.
 """
 from __future__ import annotations
 
@@ -35,38 +37,81 @@ def integrate_step(model: ControlAffineModel, u_of, x, k, env: Env, dt, integrat
     return model.project(x_next)
 
 
-def rollout(model: ControlAffineModel, fn, params, x0, env: Env, ctx: PolicyContext, snapshot: Snapshot,
-            cp: constraints.ConstraintParams, dt, steps: int, integrator: str, unroll: int = 1):
-    """Roll out one policy.
+def library_rollout(model: ControlAffineModel, groups, group_params, x0, env: Env, ctx: PolicyContext,
+                    snapshot: Snapshot, cp: constraints.ConstraintParams, dt, steps: int, integrator: str,
+                    unroll: int = 1):
+    """Roll out every policy of a library from x0.
 
+    Args:
+      groups: static tuple of PolicyGroup (one function per policy type).
+      group_params: per group, a dict of stacked parameter arrays (G_i, ...).
     Returns:
-      xs (steps + 1, n) states, hs (steps + 1,) constraint values, u0 (m,) the policy's input at x0.
+      per group: xs (G_i, steps + 1, n), hs (G_i, steps + 1), u0 (G_i, m) = pi(x0).
     """
-    def u_of(x, k):
-        return jnp.clip(fn(x, k, params, ctx), ctx.u_min, ctx.u_max)
+    def u_fn(fn):
+        def u_of(x, k, p):
+            return jnp.clip(fn(x, k, p, ctx), ctx.u_min, ctx.u_max)
+        return u_of
+
+    u_ofs = [u_fn(g.fn) for g in groups]
 
     def h_at(x, k):
         return constraints.h(x, k * dt, snapshot, cp, model.position_indices)
 
-    def body(x, k):
-        x_next = integrate_step(model, u_of, x, k, env, dt, integrator)
-        return x_next, (x_next, h_at(x_next, k + 1))
+    def advance(u_of, p, x, k):
+        x_next = integrate_step(model, lambda z, kk: u_of(z, kk, p), x, k, env, dt, integrator)
+        return x_next, h_at(x_next, k + 1)
 
-    _, (xs, hs) = jax.lax.scan(body, x0, jnp.arange(steps), unroll=unroll)
-    xs = jnp.concatenate([x0[None], xs])
-    hs = jnp.concatenate([h_at(x0, 0)[None], hs])
-    return xs, hs, u_of(x0, 0)
+    def body(carry, k):
+        out = tuple(jax.vmap(lambda p, x, u_of=u_of: advance(u_of, p, x, k))(p, xs)
+                    for u_of, p, xs in zip(u_ofs, group_params, carry))
+        nxt = tuple(o[0] for o in out)
+        return nxt, (nxt, tuple(o[1] for o in out))
+
+    init = tuple(jnp.broadcast_to(x0, (p["_index"].shape[0],) + x0.shape) for p in group_params)
+    _, (traj, hs) = jax.lax.scan(body, init, jnp.arange(steps), unroll=unroll)
+    h0 = h_at(x0, 0)
+    out = []
+    for gi, (u_of, p) in enumerate(zip(u_ofs, group_params)):
+        xs = jnp.concatenate([init[gi][None], traj[gi]]).swapaxes(0, 1)            # (G, N+1, n)
+        hh = jnp.concatenate([jnp.broadcast_to(h0, (1, init[gi].shape[0])), hs[gi]]).T  # (G, N+1)
+        u0 = jax.vmap(lambda pp: u_of(x0, 0, pp))(p)
+        out.append((xs, hh, u0))
+    return out
 
 
-def value_and_gradient(model, fn, params, x0, env, ctx, snapshot, cp, dt, steps, integrator, unroll=1):
-    """H_T^pi(x0), grad_x H_T^pi(x0) (n,), the rollout xs and pi(x0).
+def library_values(model, groups, group_params, x0, env, ctx, snapshot, cp, dt, steps, integrator, unroll=1):
+    """H_T of every policy, in concatenated group order, with rollouts and pi(x0) as auxiliaries."""
+    parts = library_rollout(model, groups, group_params, x0, env, ctx, snapshot, cp, dt, steps, integrator, unroll)
+    H = jnp.concatenate([jnp.min(hh, axis=1) for _, hh, _ in parts])
+    xs = jnp.concatenate([x for x, _, _ in parts])
+    u0 = jnp.concatenate([u for _, _, u in parts])
+    return H, (H, xs, u0)
+
+
+def library_values_and_gradients(model, groups, group_params, x0, env, ctx, snapshot, cp, dt, steps, integrator,
+                                 unroll=1):
+    """H (P,), grad_x H (P, n), rollouts (P, N+1, n), pi(x0) (P, m), in concatenated group order.
 
     The gradient of the hard min is the gradient of h at the active (minimising) sample.
     """
     def value(x):
-        xs, hs, u0 = rollout(model, fn, params, x, env, ctx, snapshot, cp, dt, steps, integrator, unroll)
-        H = jnp.min(hs)
-        return H, (H, xs, u0)
+        return library_values(model, groups, group_params, x, env, ctx, snapshot, cp, dt, steps, integrator, unroll)
 
     grad, (H, xs, u0) = jax.jacfwd(value, has_aux=True)(x0)
     return H, grad, xs, u0
+
+
+def value_and_gradient(model, fn, params, x0, env, ctx, snapshot, cp, dt, steps, integrator, unroll=1):
+    """Single-policy convenience: H_T^pi(x0), grad (n,), rollout (N+1, n), pi(x0) (m,).
+
+    ``params`` is one policy's parameter dict (unstacked).
+    """
+    from .policies import PolicyGroup
+
+    group = PolicyGroup("single", fn, (0,))
+    stacked = {k: jnp.asarray(v)[None] for k, v in params.items()}
+    stacked.setdefault("_index", jnp.zeros(1, dtype=jnp.int32))
+    H, grad, xs, u0 = library_values_and_gradients(model, (group,), (stacked,), x0, env, ctx, snapshot, cp, dt,
+                                                   steps, integrator, unroll)
+    return H[0], grad[0], xs[0], u0[0]

@@ -295,6 +295,10 @@ def _open(path) -> object:
     except OSError as err:
         stream.close()
         raise BagError(f"cannot read bag {path}: {err}") from err
+    if size < len(_MAGIC):
+        stream.close()
+        raise BagError(f"{os.fspath(path)} is truncated ({size} bytes, no MCAP magic; "
+                       "writer not closed?)")
     if head != _MAGIC:
         stream.close()
         raise BagError(f"{os.fspath(path)} is not an MCAP file (bad magic at start, "

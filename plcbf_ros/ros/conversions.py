@@ -41,8 +41,8 @@ OBSTACLE_FIELDS = ("x", "y", "z", "vx", "vy", "vz", "radius")
 #: Marker appearance for the selected policy and the others.
 SELECTED_WIDTH = 0.05
 OTHER_WIDTH = 0.015
-SELECTED_COLOR = (0.1, 0.85, 0.1, 1.0)
-OTHER_COLOR = (0.6, 0.6, 0.6, 0.6)
+SELECTED_COLOR = (0.125, 0.875, 0.125, 1.0)  # exact in float32, so
+OTHER_COLOR = (0.625, 0.625, 0.625, 0.625)   # markers survive a CDR round trip unchanged
 
 _FIELD_DTYPES = {PointField.FLOAT32: "f4", PointField.FLOAT64: "f8"}
 _MAX_LISTED = 5

@@ -145,8 +145,9 @@ def test_plan_errors():
     _error(cv.plan_from_msg, swapped, 2, reason="bad_layout", contains=("labels",))
     _error(cv.plan_from_msg, cv.plan_to_msg(np.zeros((3, 2))), 3, reason="bad_size",
            contains=("2 inputs", "expected 3"))
-    strides = _plan_msg([("steps", 2, 2), ("inputs", 2, 1)], [0.0] * 4)
-    _error(cv.plan_from_msg, strides, 2, reason="bad_layout", contains=("strides",))
+    for dims in ([("steps", 2, 4), ("inputs", 2, 1)], [("steps", 2, 2), ("inputs", 2, 2)]):
+        _error(cv.plan_from_msg, _plan_msg(dims, [0.0] * 4), 2, reason="bad_layout",
+               contains=("strides", "expected (4, 2)"))
     short = _plan_msg([("steps", 3, 6), ("inputs", 2, 2)], [0.0] * 5)
     _error(cv.plan_from_msg, short, 2, reason="bad_size", contains=("5 values",))
     empty = _plan_msg([("steps", 0, 0), ("inputs", 2, 2)], [])

@@ -1,0 +1,118 @@
+"""Benchmark of one filter step (warm-up excluded), ending with one JSON line.
+
+    .venv/bin/python bench/filter_step.py --scenario double_integrator [--steps 2000]
+
+Times SafetyFilter.step (NumPy in, NumPy out, result ready) over states sampled from a filtered
+closed-loop episode, for the closed-form QP (the default, ``p50_ms``), the persistent-OSQP backend
+(``qpsolvers_osqp_p50_ms``: the same step, QP through one OSQP object updated each call) and
+``qpsolvers.solve_qp(solver='osqp')`` (rebuilt every call), and reports compile time apart from
+p50/p99 step time, with the machine.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from plcbf_ros.precision import enable_x64  # noqa: E402
+
+
+def machine() -> dict:
+    cpu = platform.processor() or "unknown"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    import jax
+
+    return {"cpu": cpu, "cores": os.cpu_count(), "jax": jax.__version__, "device": str(jax.devices()[0])}
+
+
+def scenario_inputs(name: str, overrides: dict):
+    """(filter factory, list of (x, snapshot, u_nom, plan)) for a scenario."""
+    from plcbf_ros.core.config import load_filter
+    from plcbf_ros.core.snapshot import make_snapshot
+
+    if name == "double_integrator":
+        from plcbf_ros.scenarios.closed_loop import run_episode
+        from plcbf_ros.scenarios.double_integrator import DoubleIntegratorWorld, GoToGoalPlanner
+
+        def factory(**extra):
+            return load_filter(Path(__file__).resolve().parents[1] / "config" / "double_integrator.yaml",
+                               overrides={**overrides, **extra})
+
+        world, planner = DoubleIntegratorWorld(), GoToGoalPlanner()
+        ep = run_episode(world, planner, factory(), steps=400)
+        f = factory()
+        inputs = [(x, make_snapshot(world.visible_obstacles(x, 0.0), 1.0, f.spec.max_obstacles), planner.command(x), None)
+                  for x in ep.states[:-1]]
+        return factory, inputs
+    raise SystemExit(f"unknown scenario '{name}' (known: double_integrator)")
+
+
+def time_steps(filt, inputs, n_steps: int):
+    t0 = time.perf_counter()
+    filt.step(*inputs[0])
+    compile_s = time.perf_counter() - t0
+    for k in range(20):
+        filt.step(*inputs[k % len(inputs)])
+    ms = np.empty(n_steps)
+    for k in range(n_steps):
+        x, s, u, p = inputs[k % len(inputs)]
+        t = time.perf_counter()
+        filt.step(x, s, u, p)
+        ms[k] = (time.perf_counter() - t) * 1e3
+    return compile_s, ms
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scenario", default="double_integrator")
+    ap.add_argument("--steps", type=int, default=2000)
+    ap.add_argument("--unroll", type=int, default=None, help="override lax.scan unroll")
+    args = ap.parse_args(argv)
+    enable_x64()
+    overrides = {} if args.unroll is None else {"unroll": args.unroll}
+    factory, inputs = scenario_inputs(args.scenario, overrides)
+    filt = factory()
+    compile_s, ms = time_steps(filt, inputs, args.steps)
+    _, ms_osqp = time_steps(factory(qp_backend="osqp"), inputs, max(args.steps // 2, 200))
+    _, ms_qps = time_steps(factory(qp_backend="qpsolvers", qp_solver="osqp"), inputs, max(args.steps // 4, 200))
+    res = {
+        "scenario": args.scenario,
+        "policies": len(filt.policy_names),
+        "horizon_steps": filt.spec.horizon_steps,
+        "integrator": filt.spec.integrator,
+        "unroll": filt.spec.unroll,
+        "steps_timed": int(len(ms)),
+        "compile_s": round(compile_s, 3),
+        "p50_ms": round(float(np.percentile(ms, 50)), 4),
+        "p99_ms": round(float(np.percentile(ms, 99)), 4),
+        "mean_ms": round(float(np.mean(ms)), 4),
+        "qpsolvers_osqp_p50_ms": round(float(np.percentile(ms_osqp, 50)), 4),
+        "qpsolvers_osqp_p99_ms": round(float(np.percentile(ms_osqp, 99)), 4),
+        "qpsolvers_solve_qp_osqp_p50_ms": round(float(np.percentile(ms_qps, 50)), 4),
+        "osqp_over_closed_form_p50": round(float(np.percentile(ms_osqp, 50) / np.percentile(ms, 50)), 3),
+        "machine": machine(),
+    }
+    print(f"{args.scenario}: {res['policies']} policies x {res['horizon_steps']} steps ({res['integrator']}), "
+          f"compile {compile_s:.2f} s; closed-form QP p50 {res['p50_ms']} ms p99 {res['p99_ms']} ms; "
+          f"persistent OSQP p50 {res['qpsolvers_osqp_p50_ms']} ms (x{res['osqp_over_closed_form_p50']}); "
+          f"qpsolvers.solve_qp(osqp) p50 {res['qpsolvers_solve_qp_osqp_p50_ms']} ms")
+    print(json.dumps(res))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,40 @@
+"""Test-suite setup: float64 JAX before anything imports the library's jitted code.
+
+``jax_numpy_rank_promotion='raise'`` is deliberately NOT enabled: the library relies on implicit
+rank promotion (e.g. ``plcbf_ros/core/volume.py`` ``c = a * w`` with a (P, m) and w (m,), and
+``plcbf_ros/core/qp.py`` ``jnp.clip(u_nom[None, :] + ..., lo, hi)`` with (2m+1, m) vs (m,)), so
+raising would break every filter step.
+"""
+from plcbf_ros.precision import enable_x64
+
+enable_x64()
+
+from pathlib import Path  # noqa: E402
+
+import pytest  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+DI_CONFIG = REPO / "config" / "double_integrator.yaml"
+
+
+@pytest.fixture(scope="session")
+def di_config_path():
+    return DI_CONFIG
+
+
+@pytest.fixture(scope="session")
+def di_filter():
+    """The shipped double-integrator filter (closed-form QP), compiled once per session.
+
+    Tests that change ``params`` must restore them (use the ``restore_params`` fixture).
+    """
+    from plcbf_ros.core.config import load_filter
+
+    return load_filter(DI_CONFIG)
+
+
+@pytest.fixture
+def restore_params(di_filter):
+    saved = di_filter.params
+    yield di_filter
+    di_filter.params = saved
