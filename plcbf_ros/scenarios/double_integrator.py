@@ -55,6 +55,13 @@ class DoubleIntegratorWorld:
     def friction(self, x) -> float:
         return 1.0
 
+    state_names = ("px", "py", "vx", "vy")
+    input_names = ("ax", "ay")
+
+    def brake(self, x) -> np.ndarray:
+        """What the robot does without a fresh command: decelerate to rest."""
+        return -self.a_max * np.clip(np.asarray(x[2:4], float) / 0.1, -1.0, 1.0)
+
     def goal_reached(self, x, tol: float = 0.5) -> bool:
         return bool(np.linalg.norm(np.asarray(x[0:2]) - self.goal) < tol)
 

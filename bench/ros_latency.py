@@ -1,0 +1,184 @@
+"""ROS transport + filter latency: a bare relay vs the safety_filter node, in the same run.
+
+    .venv/bin/python bench/ros_latency.py [--count 2000] [--rate 100]
+
+This process publishes `count` nominal commands at `rate` Hz (plus a fixed state far from the
+obstacle and an empty obstacle cloud at 20 Hz) and receives `cmd` back, from (a) the
+`command_relay` node and (b) the `safety_filter` node (double-integrator config), each a separate
+process on an isolated DDS domain. The nominal is safe there, so the filter returns it unchanged
+(zero intervention) and every reply is matched to its command by value. Per command:
+  e2e = reply received - nominal published (perf_counter in this process),
+  overhead = e2e - the filter's own solve time (from its /diagnostics).
+Ends with one JSON line.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+
+def run_target(module: str, args: list, count: int, rate: float, domain: int, warmup: int = 50) -> dict:
+    os.environ["ROS_DOMAIN_ID"] = str(domain)
+    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
+    from rclpy.executors import SingleThreadedExecutor
+    from sensor_msgs.msg import JointState, PointCloud2
+    from std_msgs.msg import Float64MultiArray
+
+    from plcbf_ros.ros import conversions as conv
+    from plcbf_ros.nodes.common import qos_by_name
+
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    proc = subprocess.Popen([sys.executable, "-m", module, "--ros-args", *args], env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT, start_new_session=True)
+    rclpy.init()
+    node = rclpy.create_node("latency_bench")
+    q = qos_by_name("reliable", "qos", depth=100)
+    pub_nom = node.create_publisher(Float64MultiArray, "nominal_cmd", q)
+    pub_state = node.create_publisher(JointState, "state", q)
+    pub_obs = node.create_publisher(PointCloud2, "obstacles", q)
+    sent, got, solve = {}, {}, {}
+    lock = threading.Lock()
+
+    def key(values):
+        return tuple(round(float(v), 12) for v in values)
+
+    def on_cmd(msg):
+        t = time.perf_counter()
+        with lock:
+            got.setdefault(key(msg.data), t)
+
+    def on_diag(msg):
+        for st in msg.status:
+            vals = {kv.key: kv.value for kv in st.values}
+            if "solve_time_ms" in vals and "nominal" in vals:
+                with lock:
+                    solve[key(float(v) for v in vals["nominal"].split(","))] = float(vals["solve_time_ms"])
+
+    node.create_subscription(Float64MultiArray, "cmd", on_cmd, q)
+    node.create_subscription(DiagnosticArray, "/diagnostics", on_diag, q)
+    ex = SingleThreadedExecutor()
+    ex.add_node(node)
+    spinner = threading.Thread(target=ex.spin, daemon=True)
+    spinner.start()
+    x = np.array([-20.0, 5.0, 0.0, 0.0])
+
+    def publish_world():
+        stamp = node.get_clock().now().to_msg()
+        pub_state.publish(conv.joint_state_from_state(x, ("px", "py", "vx", "vy"), stamp))
+        pub_obs.publish(conv.obstacles_to_cloud(np.array([[0, 0, 0, 0, 0, 0, 1.0]]), "map", stamp))
+
+    # Wait until the target answers (JIT warm-up, discovery).
+    deadline = time.monotonic() + 120
+    probe = 0
+    while True:
+        publish_world()
+        u = np.array([1e-3, -1e-3 * (probe + 1)])
+        pub_nom.publish(conv.command_to_msg(u))
+        time.sleep(0.05)
+        with lock:
+            if key(u) in got or len(got) > 0:
+                break
+        probe += 1
+        if time.monotonic() > deadline or proc.poll() is not None:
+            raise SystemExit(f"{module} did not answer")
+    with lock:
+        got.clear()
+        solve.clear()
+    period = 1.0 / rate
+    t_next = time.perf_counter()
+    last_world = 0.0
+    for k in range(count + warmup):
+        if time.perf_counter() - last_world > 0.05:
+            publish_world()
+            last_world = time.perf_counter()
+        u = np.array([0.1 + 1e-6 * k, -0.05 - 1e-6 * k])
+        delay = t_next - time.perf_counter()
+        if delay > 0:
+            time.sleep(delay)    # sleeping releases the GIL for the receiving thread (no busy wait)
+        t_pub = time.perf_counter()
+        pub_nom.publish(conv.command_to_msg(u))
+        if k >= warmup:
+            sent[key(u)] = t_pub
+        t_next += period
+    time.sleep(0.5)
+    ex.shutdown()
+    node.destroy_node()
+    rclpy.try_shutdown()
+    proc.terminate()
+    try:
+        proc.wait(10)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+    with lock:
+        e2e = np.array([(got[k] - t) * 1e3 for k, t in sent.items() if k in got])
+        over = np.array([(got[k] - t) * 1e3 - solve[k] for k, t in sent.items() if k in got and k in solve])
+        sv = np.array([solve[k] for k in sent if k in solve])
+    return {"e2e": e2e, "overhead": over, "solve": sv, "missed": len(sent) - len(e2e)}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--count", type=int, default=2000)
+    ap.add_argument("--rate", type=float, default=100.0)
+    args = ap.parse_args(argv)
+    base = 100 + os.getpid() % 100
+    # Each target in its own interpreter: rclpy cannot be re-initialised on another domain cleanly.
+    results = {}
+    for name, module, extra in (("relay", "plcbf_ros.nodes.relay", []),
+                                ("filter", "plcbf_ros.nodes.safety_filter",
+                                 ["--params-file", str(ROOT / "config" / "double_integrator.yaml"),
+                                  "-p", "nominal_timeout:=0.0", "-p", "rollout_marker_period:=1000.0"])):
+        out = subprocess.run([sys.executable, __file__, "--child", name, module, str(base + len(results)),
+                              str(args.count), str(args.rate), json.dumps(extra)],
+                             capture_output=True, text=True, timeout=900)
+        if out.returncode != 0:
+            print(out.stdout, out.stderr, file=sys.stderr)
+            return 1
+        results[name] = json.loads(out.stdout.strip().splitlines()[-1])
+    r, f = results["relay"], results["filter"]
+    res = {
+        "count": args.count, "rate_hz": args.rate,
+        "p50_ms": f["e2e_p50"], "p99_ms": f["e2e_p99"], "filter_p50_ms": f["solve_p50"],
+        "filter_p99_ms": f["solve_p99"], "overhead_p50_ms": f["overhead_p50"], "overhead_p99_ms": f["overhead_p99"],
+        "relay_p50_ms": r["e2e_p50"], "relay_p99_ms": r["e2e_p99"],
+        "overhead_ratio": round(f["overhead_p99"] / r["e2e_p99"], 3) if r["e2e_p99"] else None,
+        "missed": f["missed"], "relay_missed": r["missed"],
+    }
+    print(f"relay: p50 {r['e2e_p50']} ms p99 {r['e2e_p99']} ms | filter node: e2e p50 {f['e2e_p50']} ms "
+          f"p99 {f['e2e_p99']} ms, compute p50 {f['solve_p50']} ms, overhead p99 {f['overhead_p99']} ms "
+          f"(ratio {res['overhead_ratio']}), missed {f['missed']}")
+    print(json.dumps(res))
+    return 0
+
+
+def child(argv) -> int:
+    name, module, domain, count, rate, extra = argv
+    r = run_target(module, json.loads(extra), int(count), float(rate), int(domain))
+
+    def pct(a, q):
+        return round(float(np.percentile(a, q)), 4) if len(a) else None
+
+    print(json.dumps({"name": name, "e2e_p50": pct(r["e2e"], 50), "e2e_p99": pct(r["e2e"], 99),
+                      "overhead_p50": pct(r["overhead"], 50) if len(r["overhead"]) else pct(r["e2e"], 50),
+                      "overhead_p99": pct(r["overhead"], 99) if len(r["overhead"]) else pct(r["e2e"], 99),
+                      "solve_p50": pct(r["solve"], 50), "solve_p99": pct(r["solve"], 99), "missed": r["missed"]}))
+    return 0
+
+
+if __name__ == "__main__":
+    if len(sys.argv) > 1 and sys.argv[1] == "--child":
+        sys.exit(child(sys.argv[2:]))
+    sys.exit(main())

@@ -1,0 +1,219 @@
+"""`plcbf-launch <scenario>`: simulator, nominal planner and safety filter as separate processes.
+
+There is no `ros2 launch` in the PyPI wheels, so this is our own launcher. It isolates the run on
+its own DDS domain (ROS_DOMAIN_ID, ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST), records every topic
+into DIR/run.mcap with an in-process recorder, stops every process cleanly at the end of the
+episode (or on Ctrl-C), and writes DIR/summary.json and DIR/run.png.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+NODE_MODULES = {"simulator": "plcbf_ros.nodes.simulator", "nominal_planner": "plcbf_ros.nodes.nominal_planner",
+                "safety_filter": "plcbf_ros.nodes.safety_filter"}
+
+
+def isolated_env(domain_id=None) -> dict:
+    env = dict(os.environ)
+    env["ROS_DOMAIN_ID"] = str(domain_id if domain_id is not None else 1 + (os.getpid() % 200))
+    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    env.setdefault("PYTHONUNBUFFERED", "1")
+    return env
+
+
+def _start(name, args, env, out: Path):
+    log = open(out / f"{name}.log", "w")
+    cmd = [sys.executable, "-m", NODE_MODULES[name], "--ros-args", *args]
+    proc = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+    return proc, log
+
+
+def _stop(procs, timeout=8.0):
+    for p, _ in procs.values():
+        if p.poll() is None:
+            try:
+                os.killpg(p.pid, signal.SIGINT)
+            except ProcessLookupError:
+                pass
+    deadline = time.monotonic() + timeout
+    for p, log in procs.values():
+        try:
+            p.wait(max(0.1, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
+        log.close()
+    return {n: p.returncode for n, (p, _) in procs.items()}
+
+
+def _diag_values(msg) -> dict:
+    for st in msg.status:
+        if "safety_filter" in st.name or "PL-CBF" in st.name:
+            return {kv.key: kv.value for kv in st.values} | {"_level": st.level[0] if isinstance(st.level, bytes) else int(st.level)}
+    return {}
+
+
+def run(scenario: str, out: Path, duration: float, params_file=None, rate_factor: float = 1.0,
+        max_steps=None, domain_id=None, quiet=False) -> dict:
+    """Run one episode over ROS; returns the summary dict (also written to out/summary.json)."""
+    from ..core.config import resolve_path
+    from ..scenarios import get_scenario
+
+    sc = get_scenario(scenario)
+    out.mkdir(parents=True, exist_ok=True)
+    params = resolve_path(params_file or sc.filter_config, key="--params")
+    env = isolated_env(domain_id)
+    os.environ.update({k: env[k] for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")})
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
+    from rclpy.serialization import deserialize_message  # noqa: F401
+    from sensor_msgs.msg import JointState, PointCloud2
+    from std_msgs.msg import Float64, Float64MultiArray, String
+
+    from ..ros.recorder import Recorder
+
+    world = sc.world()
+    steps_cap = int(max_steps if max_steps is not None else round(duration / world.dt))
+    rclpy.init()
+    traj, diags, selected = [], [], []
+
+    def on_message(topic, decode):
+        if topic == "/state":
+            traj.append(np.asarray(decode().position, float))
+        elif topic == "/diagnostics":
+            v = _diag_values(decode())
+            if "solve_time_ms" in v or "status_code" in v:
+                diags.append(v)
+        elif topic.endswith("selected_policy"):
+            selected.append(decode().data)
+
+    topics = {"/state": JointState, "/obstacles": PointCloud2, "/friction": Float64, "/nominal_cmd": Float64MultiArray,
+              "/nominal_plan": Float64MultiArray, "/cmd": Float64MultiArray, "/diagnostics": DiagnosticArray,
+              "/safety_filter/selected_policy": String, "/simulator/clearance": Float64}
+    rec = Recorder(out / "run.mcap", topics, on_message=on_message)
+    procs = {}
+    interrupted = False
+    failure = None
+    t_start = time.monotonic()
+    try:
+        procs["safety_filter"] = _start("safety_filter", ["--params-file", str(params)], env, out)
+        ready_by = time.monotonic() + 90.0     # imports + JIT warm-up; ready once it reports status
+        while rec.received["/diagnostics"] == 0:
+            rclpy.spin_once(rec, timeout_sec=0.1)
+            if procs["safety_filter"][0].poll() is not None or time.monotonic() > ready_by:
+                raise RuntimeError(f"safety_filter did not become ready; see {out / 'safety_filter.log'}")
+        procs["nominal_planner"] = _start("nominal_planner", ["-p", f"scenario:={scenario}"], env, out)
+        procs["simulator"] = _start("simulator", ["-p", f"scenario:={scenario}", "-p", f"max_steps:={steps_cap}",
+                                                  "-p", f"rate_factor:={float(rate_factor)}",
+                                                  "-p", f"summary_path:={out / 'sim_summary.json'}"], env, out)
+        wall_limit = 60.0 + 2.0 * duration / rate_factor
+        last_print = 0.0
+        while procs["simulator"][0].poll() is None:
+            rclpy.spin_once(rec, timeout_sec=0.05)
+            now = time.monotonic() - t_start
+            dead = [n for n in ("safety_filter", "nominal_planner") if procs[n][0].poll() is not None]
+            if dead:
+                raise RuntimeError(f"{dead[0]} exited early (code {procs[dead[0]][0].returncode}); "
+                                   f"see {out / (dead[0] + '.log')}")
+            if now > wall_limit:
+                raise RuntimeError(f"episode did not finish within {wall_limit:.0f} s")
+            if not quiet and now - last_print >= 1.0:
+                last_print = now
+                steps = max(0, len(traj) - 1)
+                sel = selected[-1] if selected else "-"
+                print(f"\r  [{scenario}] {now:5.1f} s wall | state msgs {len(traj):5d} | cmd {rec.received['/cmd']:5d}"
+                      f" | policy {sel:<10s}", end="", flush=True)
+        end = time.monotonic() + 0.5          # drain what is still in flight
+        while time.monotonic() < end:
+            rclpy.spin_once(rec, timeout_sec=0.05)
+    except KeyboardInterrupt:
+        interrupted = True
+    except RuntimeError as exc:
+        failure = str(exc)
+        print(f"\n  error: {failure}", file=sys.stderr)
+    finally:
+        codes = _stop(procs) if procs else {}
+        for _ in range(10):
+            rclpy.spin_once(rec, timeout_sec=0.02)
+        rec.close()
+        received, written, e2e, errors = dict(rec.received), rec.written, list(rec.e2e_ms), list(rec.errors)
+        missed, startup_unanswered = rec.missed, rec.startup_unanswered
+        rec.destroy_node()
+        rclpy.try_shutdown()
+    if not quiet:
+        print()
+    sim_path = out / "sim_summary.json"
+    sim = json.loads(sim_path.read_text()) if sim_path.exists() else {}
+    solve = [float(d["solve_time_ms"]) for d in diags if "solve_time_ms" in d]
+    interv = [float(d["intervention_norm"]) for d in diags if d.get("intervention_norm", "n/a") != "n/a"]
+    codes_seen = sorted({int(d["status_code"]) for d in diags if "status_code" in d})
+    summary = {
+        "scenario": scenario,
+        "collided": bool(sim.get("collided", True)),
+        "min_clearance_m": sim.get("min_clearance_m"),
+        "goal_reached": sim.get("goal_reached"),
+        "steps": sim.get("steps", 0),
+        "interventions": int(sum(v > 1e-9 for v in interv)),
+        "filter_ms_p50": float(np.percentile(solve[1:], 50)) if len(solve) > 1 else None,
+        "filter_ms_p99": float(np.percentile(solve[1:], 99)) if len(solve) > 1 else None,
+        "e2e_ms_p50": float(np.percentile(e2e, 50)) if e2e else None,
+        "e2e_ms_p99": float(np.percentile(e2e, 99)) if e2e else None,
+        "missed_commands": int(missed),
+        "startup_unanswered_nominals": int(startup_unanswered),
+        "status_codes_seen": codes_seen,
+        "messages_received": received,
+        "messages_written": written,
+        "recorder_errors": errors,
+        "exit_codes": codes,
+        "interrupted": interrupted,
+        "error": failure,
+        "wall_s": round(time.monotonic() - t_start, 2),
+        "bag": str(out / "run.mcap"),
+    }
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    try:
+        from .plots import plot_run
+
+        plot_run(out / "run.png", world, np.array(traj) if traj else np.zeros((0, 4)), diags, selected)
+        summary["plot"] = str(out / "run.png")
+        (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    except Exception as exc:  # a plot failure must not lose the run
+        summary["plot_error"] = repr(exc)
+    return summary
+
+
+def main(argv=None) -> int:
+    from ..scenarios import scenario_names
+
+    ap = argparse.ArgumentParser(prog="plcbf-launch", description=__doc__.splitlines()[0])
+    ap.add_argument("scenario", choices=scenario_names())
+    ap.add_argument("--duration", type=float, default=40.0, help="episode length in simulated seconds")
+    ap.add_argument("--out", type=Path, default=None, help="output directory (default out/<scenario>-<time>)")
+    ap.add_argument("--params", default=None, help="safety_filter parameters file (default config/<scenario>.yaml)")
+    ap.add_argument("--rate-factor", type=float, default=1.0, help="simulated seconds per wall second")
+    args = ap.parse_args(argv)
+    out = args.out or Path("out") / f"{args.scenario}-{time.strftime('%Y%m%d-%H%M%S')}"
+    print(f"plcbf-launch {args.scenario}: simulator + nominal_planner + safety_filter, outputs in {out}")
+    s = run(args.scenario, out, args.duration, args.params, args.rate_factor)
+    if s["error"]:
+        print(f"  FAILED: {s['error']}")
+        return 1
+    print(f"  collided={s['collided']} goal_reached={s['goal_reached']} steps={s['steps']} "
+          f"min_clearance={s['min_clearance_m']:.3f} m interventions={s['interventions']} "
+          f"filter p50/p99 {s['filter_ms_p50']:.3f}/{s['filter_ms_p99']:.3f} ms "
+          f"e2e p99 {s['e2e_ms_p99']:.3f} ms missed={s['missed_commands']}")
+    print(f"  outputs: {out}/summary.json, {out}/run.mcap, {out}/run.png (node logs: {out}/*.log)")
+    return 0 if not s["collided"] and not s["interrupted"] else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

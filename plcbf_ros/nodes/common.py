@@ -1,0 +1,76 @@
+"""Helpers shared by the nodes: parameters as a nested dict, QoS by name, the jazzy main loop."""
+from __future__ import annotations
+
+import sys
+
+import rclpy
+from rclpy.executors import ExternalShutdownException
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+QOS_NAMES = ("reliable", "best_effort")
+
+
+def qos_by_name(name: str, key: str, depth: int = 10) -> QoSProfile:
+    if name not in QOS_NAMES:
+        raise ValueError(f"{key}: unknown QoS '{name}' (known: {list(QOS_NAMES)})")
+    rel = ReliabilityPolicy.RELIABLE if name == "reliable" else ReliabilityPolicy.BEST_EFFORT
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth, reliability=rel)
+
+
+def declare_defaults(node, defaults: dict) -> None:
+    """Declare each parameter not already given (by --params-file overrides)."""
+    for name, value in defaults.items():
+        if not node.has_parameter(name):
+            node.declare_parameter(name, value)
+
+
+def parameters_as_dict(node, skip=("use_sim_time", "start_type_description_service")) -> dict:
+    """All declared parameters, dotted names rebuilt into nested dicts (model_params.a_max)."""
+    out: dict = {}
+    for name, param in node._parameters.items():
+        if name in skip:
+            continue
+        parts = name.split(".")
+        d = out
+        for p in parts[:-1]:
+            d = d.setdefault(p, {})
+        value = param.value
+        if isinstance(value, (list, tuple)) or type(value).__name__ == "array":
+            value = list(value)
+        d[parts[-1]] = value
+    return out
+
+
+def now_s(node) -> float:
+    return node.get_clock().now().nanoseconds * 1e-9
+
+
+def spin_main(make_node, args=None) -> int:
+    """jazzy-style main: init, spin, catch Ctrl-C / external shutdown, destroy, try_shutdown."""
+    rclpy.init(args=args)
+    node = None
+    code = 0
+    try:
+        node = make_node()
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except StartupError as exc:
+        print(f"[{exc.node_name}] startup failed: {exc}", file=sys.stderr, flush=True)
+        code = 2
+    finally:
+        if node is not None:
+            close = getattr(node, "close", None)
+            if close is not None:
+                close()
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return code
+
+
+class StartupError(RuntimeError):
+    """Invalid configuration detected at start-up (message names the parameter)."""
+
+    def __init__(self, node_name: str, message: str):
+        super().__init__(message)
+        self.node_name = node_name

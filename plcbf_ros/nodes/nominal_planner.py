@@ -1,0 +1,48 @@
+"""`nominal_planner` node: the scenario's obstacle-unaware nominal planner (ROS-free logic).
+
+Publishes one nominal_cmd (Float64MultiArray) per received state, i.e. at the simulator's
+control rate. It knows nothing about obstacles: the safety filter sits between it and the robot.
+"""
+from __future__ import annotations
+
+import sys
+
+from rclpy.node import Node
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
+
+from ..ros import conversions as conv
+from ..scenarios import get_scenario
+from .common import StartupError, declare_defaults, spin_main
+
+DEFAULTS = {"scenario": "double_integrator"}
+
+
+class NominalPlannerNode(Node):
+    def __init__(self, **kwargs):
+        super().__init__("nominal_planner", automatically_declare_parameters_from_overrides=True, **kwargs)
+        declare_defaults(self, DEFAULTS)
+        try:
+            sc = get_scenario(self.get_parameter("scenario").value)
+        except ValueError as exc:
+            raise StartupError(self.get_name(), str(exc)) from None
+        self.world = sc.world()
+        self.planner = sc.planner()
+        self.pub = self.create_publisher(Float64MultiArray, "nominal_cmd", 10)
+        self.create_subscription(JointState, "state", self._on_state, 10)
+
+    def _on_state(self, msg):
+        try:
+            x = conv.state_from_joint_state(msg, self.world.state_names)
+        except conv.MessageError as exc:
+            self.get_logger().error(f"state ignored: {exc}", throttle_duration_sec=2.0)
+            return
+        self.pub.publish(conv.command_to_msg(self.planner.command(x)))
+
+
+def main(args=None) -> int:
+    return spin_main(NominalPlannerNode, args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,229 @@
+"""`safety_filter` node: nominal_cmd in, PL-CBF filtered cmd out (Alg. 1 per nominal command).
+
+Subscribes (relative names, so the node runs under a namespace):
+  state (sensor_msgs/JointState, names = model state names), obstacles (sensor_msgs/PointCloud2,
+  fields x y z vx vy vz radius), friction (std_msgs/Float64), nominal_cmd and nominal_plan
+  (std_msgs/Float64MultiArray).
+Publishes: cmd (std_msgs/Float64MultiArray), /diagnostics (diagnostic_msgs/DiagnosticArray),
+  ~/selected_policy (std_msgs/String), ~/rollouts (visualization_msgs/MarkerArray, rate-limited),
+  ~/selected_rollout (nav_msgs/Path).
+All timing uses the node clock (use_sim_time works; nothing is published before the first /clock).
+"""
+from __future__ import annotations
+
+import sys
+
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray
+from nav_msgs.msg import Path
+from rclpy.node import Node
+from sensor_msgs.msg import JointState, PointCloud2
+from std_msgs.msg import Float64, Float64MultiArray, String
+from visualization_msgs.msg import MarkerArray
+
+from ..core.config import ConfigError, build_filter, NODE_ONLY_KEYS
+from ..core.status import Status
+from ..precision import enable_x64
+from ..ros import conversions as conv
+from ..runtime import FALLBACK_MODES, Decision, FilterRuntime
+from .common import StartupError, declare_defaults, now_s, parameters_as_dict, qos_by_name, spin_main
+
+NODE_DEFAULTS = {
+    "state_topic": "state", "obstacles_topic": "obstacles", "friction_topic": "friction",
+    "nominal_topic": "nominal_cmd", "plan_topic": "nominal_plan", "cmd_topic": "cmd",
+    "state_qos": "reliable", "obstacles_qos": "reliable", "friction_qos": "reliable", "nominal_qos": "reliable",
+    "state_timeout": 0.5, "obstacles_timeout": 0.0, "friction_timeout": 0.0, "nominal_timeout": 0.5,
+    "fallback_mode": "safest_policy", "rollout_marker_period": 0.2, "status_period": 0.5,
+    "frame_id": "map", "warn_throttle": 2.0,
+}
+
+_REASON_STATUS = {"bad_names": Status.BAD_NAMES, "bad_size": Status.BAD_SIZE, "bad_layout": Status.BAD_SIZE,
+                  "bad_cloud": Status.BAD_CLOUD, "non_finite": None}
+
+
+class SafetyFilterNode(Node):
+    def __init__(self, **kwargs):
+        super().__init__("safety_filter", automatically_declare_parameters_from_overrides=True, **kwargs)
+        declare_defaults(self, NODE_DEFAULTS)
+        params = parameters_as_dict(self)
+        self.cfg = {k: params[k] for k in NODE_DEFAULTS}
+        try:
+            self._validate_node_params()
+            core_cfg = {k: v for k, v in params.items() if k not in NODE_DEFAULTS and k not in NODE_ONLY_KEYS}
+            self.filter = build_filter(core_cfg)
+            timeouts = {k: float(self.cfg[f"{k}_timeout"]) for k in ("state", "obstacles", "friction", "nominal")}
+            fb = params.get("fallback_command")
+            self.runtime = FilterRuntime(self.filter, timeouts, self.cfg["fallback_mode"], fb)
+        except (ConfigError, ValueError) as exc:
+            self.get_logger().fatal(f"invalid parameter: {exc}")
+            raise StartupError(self.get_name(), str(exc)) from None
+        model = self.filter.spec.model
+        self.state_names = list(model.state_names)
+        # JIT warm-up before anything is subscribed: the first real command is not late.
+        self.filter.step(np.zeros(model.n), self.filter.empty_snapshot(), np.zeros(model.m))
+        self.runtime.fallback(Status.NO_STATE, "warm-up")
+
+        self.pub_cmd = self.create_publisher(Float64MultiArray, self.cfg["cmd_topic"], 10)
+        self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self.pub_sel = self.create_publisher(String, "~/selected_policy", 10)
+        self.pub_markers = self.create_publisher(MarkerArray, "~/rollouts", 1)
+        self.pub_path = self.create_publisher(Path, "~/selected_rollout", 1)
+        q = {k: qos_by_name(self.cfg[f"{k}_qos"], f"{k}_qos") for k in ("state", "obstacles", "friction", "nominal")}
+        self.create_subscription(JointState, self.cfg["state_topic"], self._on_state, q["state"])
+        self.create_subscription(PointCloud2, self.cfg["obstacles_topic"], self._on_obstacles, q["obstacles"])
+        self.create_subscription(Float64, self.cfg["friction_topic"], self._on_friction, q["friction"])
+        self.create_subscription(Float64MultiArray, self.cfg["nominal_topic"], self._on_nominal, q["nominal"])
+        self.create_subscription(Float64MultiArray, self.cfg["plan_topic"], self._on_plan, q["nominal"])
+        self.create_timer(float(self.cfg["status_period"]), self._on_timer)
+        self._last_markers = -np.inf
+        self.get_logger().info(
+            f"ready: model '{model.name}', {len(self.filter.policy_names)} policies {list(self.filter.policy_names)}, "
+            f"horizon {self.filter.spec.horizon_steps} x {self.filter.spec.dt} s, QP '{self.filter.spec.qp_backend}'")
+
+    def _validate_node_params(self):
+        for k in ("state", "obstacles", "friction", "nominal"):
+            v = self.cfg[f"{k}_timeout"]
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or v < 0:
+                raise ConfigError(f"{k}_timeout: must be a number >= 0 (0 disables), got {v!r}")
+            qos_by_name(self.cfg[f"{k}_qos"], f"{k}_qos")
+        if self.cfg["fallback_mode"] not in FALLBACK_MODES:
+            raise ConfigError(f"fallback_mode: unknown '{self.cfg['fallback_mode']}' (known: {list(FALLBACK_MODES)})")
+        for k in ("rollout_marker_period", "status_period", "warn_throttle"):
+            v = self.cfg[k]
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or v <= 0:
+                raise ConfigError(f"{k}: must be a number > 0, got {v!r}")
+
+    # ------------------------------------------------------------------------------ inputs
+    def _time(self):
+        t = now_s(self)
+        return None if t <= 0.0 else t    # sim time not started: do nothing
+
+    def _input_error(self, key, exc: conv.MessageError, default: Status):
+        status = _REASON_STATUS.get(exc.reason) or default
+        self.runtime.on_input_error(key, status, str(exc))
+        self.get_logger().error(f"{key}: {exc}", throttle_duration_sec=float(self.cfg["warn_throttle"]))
+
+    def _on_state(self, msg):
+        t = self._time()
+        if t is None:
+            return
+        try:
+            self.runtime.on_state(conv.state_from_joint_state(msg, self.state_names), t)
+        except conv.MessageError as exc:
+            self._input_error("state", exc, Status.NONFINITE_STATE)
+
+    def _on_obstacles(self, msg):
+        t = self._time()
+        if t is None:
+            return
+        try:
+            self.runtime.on_obstacles(conv.obstacles_from_cloud(msg), t)
+        except conv.MessageError as exc:
+            self._input_error("obstacles", exc, Status.NONFINITE_SNAPSHOT)
+
+    def _on_friction(self, msg):
+        t = self._time()
+        if t is not None:
+            self.runtime.on_friction(float(msg.data), t)
+
+    def _on_plan(self, msg):
+        t = self._time()
+        if t is None:
+            return
+        try:
+            self.runtime.on_plan(conv.plan_from_msg(msg, self.filter.m), t)
+        except conv.MessageError as exc:
+            self.get_logger().error(f"nominal_plan ignored: {exc}", throttle_duration_sec=float(self.cfg["warn_throttle"]))
+
+    def _on_nominal(self, msg):
+        t = self._time()
+        if t is None:
+            return
+        try:
+            u_nom = conv.command_from_msg(msg, self.filter.m)
+        except conv.MessageError as exc:
+            self.get_logger().error(f"nominal_cmd: {exc}", throttle_duration_sec=float(self.cfg["warn_throttle"]))
+            u_nom = None
+        try:
+            d = self.runtime.on_nominal(u_nom, t)
+        except Exception as exc:  # last line of defence: never die, never publish NaN
+            d = Decision(self.runtime.fallback_command.copy(), Status.INTERNAL_ERROR, f"runtime raised {exc!r}")
+        self._publish(d)
+
+    def _on_timer(self):
+        t = self._time()
+        if t is None:
+            return
+        decision, status, detail = self.runtime.periodic(t)
+        if decision is not None:
+            self._publish(decision)
+        else:
+            self.pub_diag.publish(self._diagnostics(status, detail, None))
+
+    # ----------------------------------------------------------------------------- outputs
+    def _publish(self, d: Decision):
+        """Publish cmd first (it is what matters), then diagnostics and visualisation."""
+        u = np.asarray(d.u, float)
+        if u.shape != (self.filter.m,) or not np.all(np.isfinite(u)):
+            u = self.runtime.fallback_command.copy()
+        self.pub_cmd.publish(conv.command_to_msg(u))
+        try:
+            self._publish_extras(d, u)
+        except Exception as exc:   # diagnostics/markers must never take the node down
+            self.get_logger().error(f"diagnostics/visualisation failed: {exc!r}", throttle_duration_sec=2.0)
+
+    def _publish_extras(self, d: Decision, u):
+        self.pub_diag.publish(self._diagnostics(d.status, d.detail, d, u))
+        throttle = float(self.cfg["warn_throttle"])
+        if d.level == 1:      # one call site per severity (rclpy requires it)
+            self.get_logger().warn(f"{d.status.reason}: {d.detail}", throttle_duration_sec=throttle)
+        elif d.level == 2:
+            self.get_logger().error(f"{d.status.reason}: {d.detail}", throttle_duration_sec=throttle)
+        if d.info is not None:
+            sel = int(d.info.selected)
+            self.pub_sel.publish(String(data=self.filter.policy_names[sel]))
+            t = now_s(self)
+            if t - self._last_markers >= float(self.cfg["rollout_marker_period"]):
+                self._last_markers = t
+                pos = np.asarray(d.info.rollouts)[:, :, list(self.filter.spec.model.position_indices)]
+                stamp = self.get_clock().now().to_msg()
+                if np.all(np.isfinite(pos)):
+                    self.pub_markers.publish(conv.rollout_markers(pos, sel, list(self.filter.policy_names),
+                                                                  self.cfg["frame_id"], stamp))
+                    self.pub_path.publish(conv.path_from_positions(pos[sel], self.cfg["frame_id"], stamp))
+
+    def _diagnostics(self, status: Status, detail: str, d, u=None) -> DiagnosticArray:
+        from .. import runtime as rt
+
+        values = {"status_code": int(status), "reason": status.reason}
+        if d is not None and d.info is not None:
+            info = d.info
+            sel = int(info.selected)
+            values.update({
+                "selected_policy": self.filter.policy_names[sel],
+                "intervention_norm": float(np.linalg.norm(u - d.u_nom)) if d.u_nom is not None else "n/a",
+                "solve_time_ms": float(d.solve_ms),
+                "qp_feasible": bool(info.qp_feasible),
+                "no_safe_policy": not bool(np.any(info.safe)),
+            })
+            for name, h, v in zip(self.filter.policy_names, np.asarray(info.H), np.asarray(info.volume)):
+                values[f"H.{name}"] = float(h)
+                values[f"volume.{name}"] = float(v)
+        if u is not None:
+            values["cmd"] = [float(v) for v in u]
+        if d is not None and d.u_nom is not None:
+            values["nominal"] = [float(v) for v in d.u_nom]
+        msg = DiagnosticArray()
+        msg.header.stamp = self.get_clock().now().to_msg()
+        msg.status = [conv.diagnostic_status(f"{self.get_name()}: PL-CBF safety filter", self.get_fully_qualified_name(),
+                                             rt.level_of(status), detail, values)]
+        return msg
+
+
+def main(args=None) -> int:
+    enable_x64()
+    return spin_main(SafetyFilterNode, args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

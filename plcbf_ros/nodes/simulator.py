@@ -1,0 +1,148 @@
+"""`simulator` node: integrates a scenario world (ROS-free, plcbf_ros.scenarios) at a fixed rate.
+
+Publishes state (JointState), obstacles inside the sensing range (PointCloud2), friction
+(Float64), /clock (simulated time) and ~/clearance (Float64, true clearance to the nearest
+obstacle). Subscribes cmd (Float64MultiArray) and holds the last command; without a fresh command
+(cmd_timeout, wall seconds) the robot brakes. Simulated time only advances once the first command
+has arrived, so start-up order does not matter. The episode ends on collision (if
+stop_on_collision), goal reached, or max_steps; the node then writes ``summary_path`` (JSON) and exits.
+"""
+from __future__ import annotations
+
+import json
+import sys
+import time
+
+import numpy as np
+import rclpy
+from rclpy.task import Future
+from rclpy.node import Node
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import JointState, PointCloud2
+from std_msgs.msg import Float64, Float64MultiArray
+
+from ..ros import conversions as conv
+from ..scenarios import get_scenario
+from .common import StartupError, declare_defaults, qos_by_name
+
+DEFAULTS = {"scenario": "double_integrator", "rate_factor": 1.0, "cmd_timeout": 0.5, "max_steps": 800,
+            "stop_on_collision": True, "stop_on_goal": True, "summary_path": "", "frame_id": "map",
+            "publish_clock": True}
+
+
+class SimulatorNode(Node):
+    def __init__(self, **kwargs):
+        super().__init__("simulator", automatically_declare_parameters_from_overrides=True, **kwargs)
+        declare_defaults(self, DEFAULTS)
+        p = {k: self.get_parameter(k).value for k in DEFAULTS}
+        try:
+            self.world = get_scenario(p["scenario"]).world()
+            if not p["rate_factor"] > 0:
+                raise ValueError(f"rate_factor: must be > 0, got {p['rate_factor']}")
+        except ValueError as exc:
+            raise StartupError(self.get_name(), str(exc)) from None
+        self.p = p
+        self.x = np.array(self.world.x0, float)
+        self.t = 0.0
+        self.steps = 0
+        self.u = None
+        self.u_stamp = -np.inf
+        self.started = False
+        self.collided = False
+        self.min_clearance = self.world.clearance(self.x, 0.0)
+        self.brake_steps = 0
+        self.done = Future()
+        self.pub_state = self.create_publisher(JointState, "state", qos_by_name("reliable", "state_qos"))
+        self.pub_obs = self.create_publisher(PointCloud2, "obstacles", 10)
+        self.pub_fric = self.create_publisher(Float64, "friction", 10)
+        self.pub_clear = self.create_publisher(Float64, "~/clearance", 10)
+        self.pub_clock = self.create_publisher(Clock, "/clock", 10) if p["publish_clock"] else None
+        self.create_subscription(Float64MultiArray, "cmd", self._on_cmd, 10)
+        self.create_timer(self.world.dt / float(p["rate_factor"]), self._tick)
+        self.get_logger().info(f"simulating '{p['scenario']}' at {1.0 / self.world.dt:.0f} Hz x {p['rate_factor']}")
+
+    def _on_cmd(self, msg):
+        try:
+            u = conv.command_from_msg(msg, len(self.world.input_names))
+        except conv.MessageError as exc:
+            self.get_logger().error(f"cmd ignored: {exc}", throttle_duration_sec=2.0)
+            return
+        self.u, self.u_stamp = u, time.monotonic()
+        self.started = True
+
+    def _publish(self):
+        stamp_ns = int(round(self.t * 1e9))
+        if self.pub_clock is not None:
+            c = Clock()
+            c.clock = conv.to_time_msg(stamp_ns)
+            self.pub_clock.publish(c)
+        stamp = self.get_clock().now().to_msg()
+        self.pub_state.publish(conv.joint_state_from_state(self.x, self.world.state_names, stamp, self.p["frame_id"]))
+        self.pub_obs.publish(conv.obstacles_to_cloud(self.world.visible_obstacles(self.x, self.t), self.p["frame_id"], stamp))
+        self.pub_fric.publish(Float64(data=float(self.world.friction(self.x))))
+        self.pub_clear.publish(Float64(data=float(self.world.clearance(self.x, self.t))))
+
+    def _tick(self):
+        if self.done.done():
+            return
+        if self.started:
+            fresh = time.monotonic() - self.u_stamp <= float(self.p["cmd_timeout"])
+            u = self.u if fresh else self.world.brake(self.x)
+            self.brake_steps += 0 if fresh else 1
+            self.x = self.world.step(self.x, u)
+            self.t += self.world.dt
+            self.steps += 1
+            c = self.world.clearance(self.x, self.t)
+            self.min_clearance = min(self.min_clearance, c)
+            if c < 0 and not self.collided:
+                self.collided = True
+                self.get_logger().error(f"collision at t = {self.t:.2f} s, clearance {c:.3f} m")
+        self._publish()
+        goal = self.world.goal_reached(self.x)
+        if (self.collided and self.p["stop_on_collision"]) or (goal and self.p["stop_on_goal"]) \
+                or self.steps >= int(self.p["max_steps"]):
+            self.finish(goal)
+
+    def summary(self, goal=None) -> dict:
+        return {"scenario": self.p["scenario"], "collided": bool(self.collided),
+                "min_clearance_m": float(self.min_clearance), "steps": int(self.steps), "sim_time_s": self.t,
+                "goal_reached": bool(self.world.goal_reached(self.x) if goal is None else goal),
+                "brake_steps_without_cmd": int(self.brake_steps), "final_state": [float(v) for v in self.x]}
+
+    def finish(self, goal=None):
+        if self.done.done():
+            return
+        s = self.summary(goal)
+        if self.p["summary_path"]:
+            with open(self.p["summary_path"], "w") as fh:
+                json.dump(s, fh)
+        self.get_logger().info(f"episode finished: {s}")
+        self.done.set_result(s)
+
+    def close(self):
+        self.finish()
+
+
+def main(args=None) -> int:
+    from rclpy.executors import ExternalShutdownException
+
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = SimulatorNode()
+        rclpy.spin_until_future_complete(node, node.done)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except StartupError as exc:
+        print(f"[simulator] startup failed: {exc}", file=sys.stderr, flush=True)
+        return 2
+    finally:
+        if node is not None:
+            node.close()
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

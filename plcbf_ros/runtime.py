@@ -1,0 +1,234 @@
+"""Input supervision around a SafetyFilter: freshness, validity and fallback (ROS-free).
+
+The ROS node converts messages and forwards them here with the node-clock time; this class
+decides what command to publish and why (a Status code plus a human-readable detail), in the
+spirit of Nav2's collision monitor: stale or invalid data never yields a NaN or a crash, it
+yields the configured fallback with an error reason, and good data restores normal operation.
+
+Fallback command (``fallback_mode``):
+  * ``safest_policy``: the control of the policy with the largest H_T, evaluated on the latest
+    good state (even if stale) and the latest good obstacles; the fixed command if no state
+    was ever received or that evaluation fails.
+  * ``command``: always the fixed ``fallback_command``.
+"""
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Optional
+
+import numpy as np
+
+from .core.snapshot import make_snapshot
+from .core.status import Status
+
+FALLBACK_MODES = ("safest_policy", "command")
+
+LEVEL_OK, LEVEL_WARN, LEVEL_ERROR = 0, 1, 2
+
+
+def level_of(status: Status) -> int:
+    if status == Status.OK:
+        return LEVEL_OK
+    if status in (Status.NO_SAFE_POLICY, Status.QP_INFEASIBLE):
+        return LEVEL_WARN
+    return LEVEL_ERROR
+
+
+@dataclasses.dataclass
+class Decision:
+    """What to publish for one nominal command."""
+
+    u: np.ndarray
+    status: Status
+    detail: str
+    info: object = None          # FilterInfo (NumPy leaves) when a filter step ran
+    solve_ms: float = 0.0
+    u_nom: Optional[np.ndarray] = None
+
+    @property
+    def level(self) -> int:
+        return level_of(self.status)
+
+
+@dataclasses.dataclass
+class _Input:
+    value: object = None          # last good value
+    stamp: Optional[float] = None  # time of the last good value
+    fault: Optional[Status] = None  # fault of the most recent message, cleared by a good one
+    detail: str = ""
+
+
+class FilterRuntime:
+    """Keeps the latest inputs and turns each nominal command into a safe Decision.
+
+    Args:
+      safety_filter: a core SafetyFilter.
+      timeouts: seconds per input ('state', 'obstacles', 'friction', 'nominal'); 0 disables.
+        With obstacles/friction timeout 0 and no message yet, no obstacles / default friction.
+      fallback_mode: see module docstring. fallback_command: (m,) finite.
+    """
+
+    def __init__(self, safety_filter, timeouts: dict, fallback_mode: str = "safest_policy",
+                 fallback_command=None, default_friction: float = 1.0):
+        if fallback_mode not in FALLBACK_MODES:
+            raise ValueError(f"fallback_mode: unknown '{fallback_mode}' (known: {list(FALLBACK_MODES)})")
+        for k, v in timeouts.items():
+            if k not in ("state", "obstacles", "friction", "nominal"):
+                raise ValueError(f"{k}_timeout: unknown input")
+            if not v >= 0:
+                raise ValueError(f"{k}_timeout: must be >= 0 (0 disables), got {v}")
+        self.filter = safety_filter
+        self.m = safety_filter.m
+        self.timeouts = {"state": 0.0, "obstacles": 0.0, "friction": 0.0, "nominal": 0.0, **timeouts}
+        self.fallback_mode = fallback_mode
+        fb = np.zeros(self.m) if fallback_command is None else np.asarray(fallback_command, float).reshape(-1)
+        if fb.shape != (self.m,) or not np.all(np.isfinite(fb)):
+            raise ValueError(f"fallback_command: must be {self.m} finite numbers")
+        lo, hi = np.asarray(safety_filter.params.u_min), np.asarray(safety_filter.params.u_max)
+        self.fallback_command = np.clip(fb, lo, hi)
+        self.default_friction = float(default_friction)
+        self.inputs = {k: _Input() for k in ("state", "obstacles", "friction", "plan")}
+        self.last_nominal_stamp: Optional[float] = None
+        self.last_decision: Optional[Decision] = None
+
+    # ----------------------------------------------------------------------------- inputs
+    def _good(self, key, value, t):
+        inp = self.inputs[key]
+        inp.value, inp.stamp, inp.fault, inp.detail = value, t, None, ""
+
+    def _bad(self, key, status: Status, detail: str):
+        inp = self.inputs[key]
+        inp.fault, inp.detail = status, detail
+
+    def on_state(self, x, t: float):
+        self._good("state", np.asarray(x, float), t)
+
+    def on_obstacles(self, obstacles, t: float):
+        self._good("obstacles", np.asarray(obstacles, float).reshape(-1, 7), t)
+
+    def on_friction(self, mu: float, t: float):
+        if not np.isfinite(mu) or mu <= 0:
+            self._bad("friction", Status.NONFINITE_SNAPSHOT, f"friction {mu} is not a positive finite number")
+        else:
+            self._good("friction", float(mu), t)
+
+    def on_plan(self, plan, t: float):
+        self._good("plan", np.asarray(plan, float), t)
+
+    def on_input_error(self, key: str, status: Status, detail: str):
+        """A message on input ``key`` could not be used (bad names, size, cloud, non-finite)."""
+        self._bad(key, status, detail)
+
+    # ----------------------------------------------------------------------------- checks
+    def _stale(self, key, t) -> bool:
+        timeout = self.timeouts[key]
+        stamp = self.inputs[key].stamp
+        return timeout > 0 and (stamp is None or t - stamp > timeout)
+
+    def input_problem(self, t: float):
+        """(Status, detail) of the first problem with state/obstacles/friction, or None."""
+        st = self.inputs["state"]
+        if st.fault is not None:
+            return st.fault, f"state: {st.detail}"
+        if st.value is None:
+            return Status.NO_STATE, "no state received yet"
+        if self._stale("state", t):
+            return Status.STALE_STATE, f"state is {t - st.stamp:.3f} s old (state_timeout {self.timeouts['state']} s)"
+        ob = self.inputs["obstacles"]
+        if ob.fault is not None:
+            return ob.fault, f"obstacles: {ob.detail}"
+        if self._stale("obstacles", t):
+            age = "never received" if ob.stamp is None else f"{t - ob.stamp:.3f} s old"
+            return Status.STALE_OBSTACLES, f"obstacles {age} (obstacles_timeout {self.timeouts['obstacles']} s)"
+        fr = self.inputs["friction"]
+        if fr.fault is not None:
+            return fr.fault, f"friction: {fr.detail}"
+        if self._stale("friction", t):
+            age = "never received" if fr.stamp is None else f"{t - fr.stamp:.3f} s old"
+            return Status.STALE_FRICTION, f"friction {age} (friction_timeout {self.timeouts['friction']} s)"
+        return None
+
+    def _snapshot(self):
+        obs = self.inputs["obstacles"].value
+        mu = self.inputs["friction"].value
+        x = self.inputs["state"].value
+        pos = None if x is None else x[list(self.filter.spec.model.position_indices)]
+        return make_snapshot(obs, self.default_friction if mu is None else mu, self.filter.spec.max_obstacles,
+                             reference_position=pos)
+
+    def _plan(self, t):
+        pl = self.inputs["plan"]
+        if pl.value is None or (self.timeouts["nominal"] > 0 and t - pl.stamp > self.timeouts["nominal"]):
+            return None
+        return pl.value
+
+    # ---------------------------------------------------------------------------- decisions
+    def fallback(self, status: Status, detail: str, u_nom=None) -> Decision:
+        """The fallback Decision for an input problem."""
+        u = self.fallback_command
+        info, ms = None, 0.0
+        x = self.inputs["state"].value
+        if self.fallback_mode == "safest_policy" and x is not None:
+            try:
+                t0 = time.perf_counter()
+                _, info = self.filter.step(x, self._snapshot(), self.fallback_command)
+                ms = (time.perf_counter() - t0) * 1e3
+                cand = np.asarray(info.u_policy)[int(np.argmax(info.H))]
+                if np.all(np.isfinite(cand)):
+                    u = cand
+            except Exception as exc:  # never let the fallback itself fail
+                detail = f"{detail}; safest-policy fallback failed ({exc!r}), fixed command used"
+                info = None
+        return Decision(self._finite(u), status, detail, info, ms, u_nom)
+
+    def _finite(self, u):
+        u = np.asarray(u, float).reshape(-1)
+        if u.shape != (self.m,) or not np.all(np.isfinite(u)):
+            return self.fallback_command.copy()
+        return u
+
+    def on_nominal(self, u_nom, t: float) -> Decision:
+        """Filter one nominal command received at time t. ``u_nom`` may be None (unusable message)."""
+        self.last_nominal_stamp = t
+        problem = self.input_problem(t)
+        if problem is not None:
+            d = self.fallback(*problem, u_nom=u_nom)
+        else:
+            bad_nominal = u_nom is None
+            u_in = np.full(self.m, np.nan) if bad_nominal else np.asarray(u_nom, float)
+            try:
+                t0 = time.perf_counter()
+                u, info = self.filter.step(self.inputs["state"].value, self._snapshot(), u_in, self._plan(t))
+                ms = (time.perf_counter() - t0) * 1e3
+                status = Status(int(info.status))
+                detail = status.reason
+                if status == Status.OK:
+                    detail = f"ok: policy '{self.filter.policy_names[int(info.selected)]}'"
+                elif bad_nominal:
+                    detail = "nominal command unusable (size or non-finite); selected policy's control applied"
+                d = Decision(self._finite(u), status, detail, info, ms, None if bad_nominal else u_in)
+            except Exception as exc:
+                d = self.fallback(Status.INTERNAL_ERROR, f"filter step raised {exc!r}", u_nom)
+        self.last_decision = d
+        return d
+
+    def periodic(self, t: float):
+        """For the status timer: (Decision or None, Status, detail).
+
+        Returns a fallback Decision to publish when the nominal command has timed out.
+        """
+        if self.timeouts["nominal"] > 0 and (self.last_nominal_stamp is None
+                                             or t - self.last_nominal_stamp > self.timeouts["nominal"]):
+            if self.last_nominal_stamp is None:
+                return None, Status.STALE_NOMINAL, "waiting for the first nominal command"
+            d = self.fallback(Status.STALE_NOMINAL,
+                              f"nominal is {t - self.last_nominal_stamp:.3f} s old "
+                              f"(nominal_timeout {self.timeouts['nominal']} s)")
+            return d, d.status, d.detail
+        problem = self.input_problem(t)
+        if problem is not None:
+            return None, problem[0], problem[1]
+        if self.last_decision is not None:
+            return None, self.last_decision.status, self.last_decision.detail
+        return None, Status.OK, "ready"
