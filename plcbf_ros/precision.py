@@ -5,6 +5,7 @@ float32, and turning on x64 is a process-wide setting, so the library never flip
 every program of ours (nodes, CLIs, benchmarks, the test suite) calls ``enable_x64()`` first.
 """
 import logging
+import os
 
 import jax
 
@@ -22,3 +23,13 @@ def warn_if_float32(logger: logging.Logger | None = None) -> None:
         (logger or logging.getLogger("plcbf_ros")).warning(
             "jax_enable_x64 is off: the filter runs in float32 (volume tolerance 1e-2); "
             "call plcbf_ros.precision.enable_x64() before building filters")
+
+
+def configure_cpu_runtime() -> None:
+    """Single-threaded XLA CPU kernels unless the user set XLA_FLAGS.
+
+    The filter step is a few hundred microseconds of small ops; intra-op threading only adds
+    wake-ups and, beside other ROS processes on a small machine, tail latency. Must run before
+    the first JAX computation (the backend reads the flags when it starts).
+    """
+    os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1")

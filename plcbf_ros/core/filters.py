@@ -4,7 +4,8 @@
 
 For every policy pi_i of the library (vmapped per policy type, lax.scan over the horizon):
   H_i = min_t h(phi_t^{pi_i}(x), t)                    (eq. 4, 9), gradient by forward-mode AD,
-  a_i = g(x)^T grad H_i, b_i = -alpha_i H_i - grad H_i . f(x)   (K_cbf = {u in U: a_i . u >= b_i}, eq. 11)
+  a_i = g(x)^T grad H_i, b_i = -alpha_i H_i - grad H_i . f(x) - dH_i/dt   (K_cbf = {u in U: a_i . u >= b_i}, eq. 11;
+       dH_i/dt is the explicit time derivative from moving obstacles, zero for a static snapshot)
   V_i = Vol(K_cbf(x; pi_i)) exactly (volume.py)
   i*  = argmax_{i: H_i > 0} V_i (eq. 12; ties broken by the larger H_i)
   u*  = argmin_{u in U, a_i* . u >= b_i*} ||u - u_nom||^2  (eq. 13, closed form in the same jit)
@@ -140,15 +141,15 @@ def analyze(spec: FilterSpec, params: FilterParams, x, snapshot: Snapshot, u_nom
     plan = jnp.where(jnp.isfinite(plan), plan, 0.0)
     env = Env(mu=snapshot.friction)
     ctx = PolicyContext(params.u_min, params.u_max, u_nom_clean, plan, plan_len)
-    H, grad_H, xs, u_pol = library_values_and_gradients(
+    H, grad_H, dH_dt, xs, u_pol = library_values_and_gradients(
         model, lib.groups, params.policy_params, x, env, ctx, snapshot, params.constraints, spec.dt,
         spec.horizon_steps, spec.integrator, spec.unroll)
     order = jnp.asarray(lib.order)
-    H, grad_H, xs, u_pol = H[order], grad_H[order], xs[order], u_pol[order]
+    H, grad_H, dH_dt, xs, u_pol = H[order], grad_H[order], dH_dt[order], xs[order], u_pol[order]
     f = model.f(x, env)
     G = model.g(x, env)
     a = grad_H @ G                                  # (P, m) = (g^T grad H)^T
-    b = -params.alphas * H - grad_H @ f             # (P,)
+    b = -params.alphas * H - grad_H @ f - dH_dt     # (P,); dH_dt != 0 only for moving obstacles
     safe = H > 0
     vol = jnp.where(safe, admissible_fraction(a, b, params.u_min, params.u_max), 0.0)
     any_safe = jnp.any(safe)
@@ -196,7 +197,7 @@ class SafetyFilter:
 
         warn_if_float32()
         self.spec = spec
-        self.params = params
+        self.params = params   # normalised by the setter below
         self.policy_names = spec.library.names
         self._pure = jax.jit(lambda p, x, s, u, pl, n: pure_step(spec, p, x, s, u, pl, n))
         self._analyze = jax.jit(lambda p, x, s, u, pl, n: analyze(spec, p, x, s, u, pl, n))
@@ -204,6 +205,21 @@ class SafetyFilter:
         self._osqp = None
         if spec.qp_backend == "osqp":
             self._osqp = qp_mod.PersistentOSQP(spec.model.m)
+
+    @property
+    def params(self) -> FilterParams:
+        return self._params
+
+    @params.setter
+    def params(self, value: FilterParams):
+        """Replace the traced parameters (same shapes): leaves become strongly typed arrays, so a
+        Python float, np.float64 or array all hit the same compiled step."""
+        self._params = jax.tree_util.tree_map(lambda v: jnp.asarray(np.asarray(v)), value)
+
+    @staticmethod
+    def _normalise_snapshot(s: Snapshot) -> Snapshot:
+        return Snapshot(np.asarray(s.obstacles, dtype=np.float64), np.asarray(s.obstacle_mask, dtype=bool),
+                        np.asarray(s.friction, dtype=np.float64))
 
     @property
     def n(self):
@@ -230,6 +246,7 @@ class SafetyFilter:
         x = np.asarray(x, dtype=np.float64).reshape(self.n)
         u_nom = np.asarray(u_nom, dtype=np.float64).reshape(self.m)
         plan_arr, plan_len = self._plan_arrays(u_nom, plan)
+        snapshot = self._normalise_snapshot(snapshot)
         if self.spec.qp_backend == "closed_form":
             u, info = self._pure(self.params, x, snapshot, u_nom, plan_arr, plan_len)
         else:

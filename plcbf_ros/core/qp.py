@@ -58,7 +58,7 @@ def solve_qpsolvers(u_nom, a, b, lo, hi, solver: str = "osqp"):
     m = len(u_nom)
     kwargs = {}
     if solver == "osqp":
-        kwargs = dict(eps_abs=1e-9, eps_rel=1e-9, polish=True, max_iter=20000)
+        kwargs = dict(eps_abs=1e-9, eps_rel=1e-9, polishing=True, max_iter=20000)
     sol = qpsolvers.solve_qp(np.eye(m), -np.asarray(u_nom, float), G=-np.asarray(a, float)[None, :],
                              h=np.array([-float(b)]), lb=np.asarray(lo, float), ub=np.asarray(hi, float),
                              solver=solver, **kwargs)
@@ -70,6 +70,8 @@ class PersistentOSQP:
 
     Constraint matrix A = [I; a^T] with a fixed dense sparsity pattern, so ``update(Ax=...)``
     never triggers a new factorisation structure (avoids qpsolvers' per-call setup, ~0.5 ms).
+    Warm starting is off: consecutive filter QPs can differ a lot, and a stale warm start once
+    made OSQP hit its iteration limit on a barely feasible problem (reported as infeasible).
     """
 
     def __init__(self, m: int, eps: float = 1e-9):
@@ -83,7 +85,8 @@ class PersistentOSQP:
         self._solver = osqp.OSQP()
         self._solver.setup(P=sp.csc_matrix(np.eye(m)), q=np.zeros(m), A=A,
                            l=np.concatenate([-np.ones(m), [-np.inf]]), u=np.concatenate([np.ones(m), [np.inf]]),
-                           eps_abs=eps, eps_rel=eps, polish=True, verbose=False, max_iter=20000)
+                           eps_abs=eps, eps_rel=eps, polishing=True, verbose=False, max_iter=20000,
+                           warm_starting=False)
 
     def solve(self, u_nom, a, b, lo, hi):
         """Returns u (m,) or None when OSQP reports the problem infeasible or unsolved."""

@@ -39,8 +39,11 @@ def integrate_step(model: ControlAffineModel, u_of, x, k, env: Env, dt, integrat
 
 def library_rollout(model: ControlAffineModel, groups, group_params, x0, env: Env, ctx: PolicyContext,
                     snapshot: Snapshot, cp: constraints.ConstraintParams, dt, steps: int, integrator: str,
-                    unroll: int = 1):
+                    unroll: int = 1, t_offset=0.0):
     """Roll out every policy of a library from x0.
+
+    ``t_offset`` shifts the snapshot clock: sample k sees the obstacles at time t_offset + k dt
+    (differentiating with respect to it gives dH/dt for moving obstacles).
 
     Args:
       groups: static tuple of PolicyGroup (one function per policy type).
@@ -56,7 +59,7 @@ def library_rollout(model: ControlAffineModel, groups, group_params, x0, env: En
     u_ofs = [u_fn(g.fn) for g in groups]
 
     def h_at(x, k):
-        return constraints.h(x, k * dt, snapshot, cp, model.position_indices)
+        return constraints.h(x, t_offset + k * dt, snapshot, cp, model.position_indices)
 
     def advance(u_of, p, x, k):
         x_next = integrate_step(model, lambda z, kk: u_of(z, kk, p), x, k, env, dt, integrator)
@@ -80,9 +83,11 @@ def library_rollout(model: ControlAffineModel, groups, group_params, x0, env: En
     return out
 
 
-def library_values(model, groups, group_params, x0, env, ctx, snapshot, cp, dt, steps, integrator, unroll=1):
+def library_values(model, groups, group_params, x0, env, ctx, snapshot, cp, dt, steps, integrator, unroll=1,
+                   t_offset=0.0):
     """H_T of every policy, in concatenated group order, with rollouts and pi(x0) as auxiliaries."""
-    parts = library_rollout(model, groups, group_params, x0, env, ctx, snapshot, cp, dt, steps, integrator, unroll)
+    parts = library_rollout(model, groups, group_params, x0, env, ctx, snapshot, cp, dt, steps, integrator, unroll,
+                            t_offset)
     H = jnp.concatenate([jnp.min(hh, axis=1) for _, hh, _ in parts])
     xs = jnp.concatenate([x for x, _, _ in parts])
     u0 = jnp.concatenate([u for _, _, u in parts])
@@ -91,19 +96,27 @@ def library_values(model, groups, group_params, x0, env, ctx, snapshot, cp, dt, 
 
 def library_values_and_gradients(model, groups, group_params, x0, env, ctx, snapshot, cp, dt, steps, integrator,
                                  unroll=1):
-    """H (P,), grad_x H (P, n), rollouts (P, N+1, n), pi(x0) (P, m), in concatenated group order.
+    """H (P,), grad_x H (P, n), dH/dt (P,), rollouts (P, N+1, n), pi(x0) (P, m), in group order.
 
-    The gradient of the hard min is the gradient of h at the active (minimising) sample.
+    With moving obstacles H_T depends on time as well as on x: an obstacle predicted at
+    p_o + v_o (t + tau) moves closer as t advances even if the robot stands still, so the CBF
+    condition needs dH/dt = grad_x H . x_dot + dH/dt|_x. The explicit time derivative comes from
+    the same forward-mode pass (one extra tangent, the snapshot clock offset). The gradient of the
+    hard min is the gradient of h at the active (minimising) sample.
     """
-    def value(x):
-        return library_values(model, groups, group_params, x, env, ctx, snapshot, cp, dt, steps, integrator, unroll)
+    n = x0.shape[0]
 
-    grad, (H, xs, u0) = jax.jacfwd(value, has_aux=True)(x0)
-    return H, grad, xs, u0
+    def value(z):
+        return library_values(model, groups, group_params, z[:n], env, ctx, snapshot, cp, dt, steps, integrator,
+                              unroll, t_offset=z[n])
+
+    z0 = jnp.concatenate([x0, jnp.zeros(1, dtype=x0.dtype)])
+    grad, (H, xs, u0) = jax.jacfwd(value, has_aux=True)(z0)
+    return H, grad[:, :n], grad[:, n], xs, u0
 
 
 def value_and_gradient(model, fn, params, x0, env, ctx, snapshot, cp, dt, steps, integrator, unroll=1):
-    """Single-policy convenience: H_T^pi(x0), grad (n,), rollout (N+1, n), pi(x0) (m,).
+    """Single-policy convenience: H_T^pi(x0), grad_x (n,), rollout (N+1, n), pi(x0) (m,).
 
     ``params`` is one policy's parameter dict (unstacked).
     """
@@ -112,6 +125,6 @@ def value_and_gradient(model, fn, params, x0, env, ctx, snapshot, cp, dt, steps,
     group = PolicyGroup("single", fn, (0,))
     stacked = {k: jnp.asarray(v)[None] for k, v in params.items()}
     stacked.setdefault("_index", jnp.zeros(1, dtype=jnp.int32))
-    H, grad, xs, u0 = library_values_and_gradients(model, (group,), (stacked,), x0, env, ctx, snapshot, cp, dt,
-                                                   steps, integrator, unroll)
+    H, grad, _, xs, u0 = library_values_and_gradients(model, (group,), (stacked,), x0, env, ctx, snapshot, cp, dt,
+                                                      steps, integrator, unroll)
     return H[0], grad[0], xs[0], u0[0]

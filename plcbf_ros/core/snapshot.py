@@ -37,6 +37,8 @@ def make_snapshot(obstacles=None, friction: float = 1.0, max_obstacles: int = 8,
     (the robot) are kept; without a reference the first ``max_obstacles`` rows are kept.
     """
     obs = np.zeros((0, 7)) if obstacles is None else np.asarray(obstacles, dtype=np.float64)
+    if obs.size == 0:
+        obs = np.zeros((0, 7))
     if obs.ndim != 2 or obs.shape[1] != 7:
         raise ValueError(f"obstacles must have shape (K, 7) [{' '.join(OBSTACLE_FIELDS)}], got {obs.shape}")
     if obs.shape[0] > max_obstacles:
@@ -53,4 +55,4 @@ def make_snapshot(obstacles=None, friction: float = 1.0, max_obstacles: int = 8,
     padded[: obs.shape[0]] = obs
     mask = np.zeros(max_obstacles, dtype=bool)
     mask[: obs.shape[0]] = True
-    return Snapshot(jnp.asarray(padded), jnp.asarray(mask), jnp.asarray(float(friction)))
+    return Snapshot(jnp.asarray(padded), jnp.asarray(mask), jnp.asarray(np.float64(friction)))

@@ -41,6 +41,28 @@ def parameters_as_dict(node, skip=("use_sim_time", "start_type_description_servi
     return out
 
 
+def _flatten(prefix, value, out):
+    if isinstance(value, dict):
+        for k, v in value.items():
+            _flatten(f"{prefix}.{k}" if prefix else str(k), v, out)
+    else:
+        out[prefix] = value
+
+
+def overrides_from_file(path, node_name: str) -> list:
+    """rclpy Parameters from a ROS 2 parameters file block (nested keys become dotted names).
+
+    For in-process use (tests, embedding); processes use ``--ros-args --params-file``.
+    """
+    from rclpy.parameter import Parameter
+
+    from ..core.config import load_yaml, node_parameters
+
+    flat: dict = {}
+    _flatten("", node_parameters(load_yaml(path), node_name, str(path)), flat)
+    return [Parameter(k, value=v) for k, v in flat.items()]
+
+
 def now_s(node) -> float:
     return node.get_clock().now().nanoseconds * 1e-9
 

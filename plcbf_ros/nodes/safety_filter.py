@@ -11,6 +11,7 @@ All timing uses the node clock (use_sim_time works; nothing is published before 
 """
 from __future__ import annotations
 
+import gc
 import sys
 
 import numpy as np
@@ -23,7 +24,7 @@ from visualization_msgs.msg import MarkerArray
 
 from ..core.config import ConfigError, build_filter, NODE_ONLY_KEYS
 from ..core.status import Status
-from ..precision import enable_x64
+from ..precision import configure_cpu_runtime, enable_x64
 from ..ros import conversions as conv
 from ..runtime import FALLBACK_MODES, Decision, FilterRuntime
 from .common import StartupError, declare_defaults, now_s, parameters_as_dict, qos_by_name, spin_main
@@ -62,6 +63,10 @@ class SafetyFilterNode(Node):
         # JIT warm-up before anything is subscribed: the first real command is not late.
         self.filter.step(np.zeros(model.n), self.filter.empty_snapshot(), np.zeros(model.m))
         self.runtime.fallback(Status.NO_STATE, "warm-up")
+        # Everything allocated so far (JAX, compiled functions) is long-lived: keep the cyclic GC
+        # from re-scanning it on every full collection (those scans were the step-time spikes).
+        gc.collect()
+        gc.freeze()
 
         self.pub_cmd = self.create_publisher(Float64MultiArray, self.cfg["cmd_topic"], 10)
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
@@ -221,6 +226,7 @@ class SafetyFilterNode(Node):
 
 
 def main(args=None) -> int:
+    configure_cpu_runtime()
     enable_x64()
     return spin_main(SafetyFilterNode, args)
 

@@ -40,15 +40,9 @@ def test_filter_static_obstacle(di_filter):
     assert world.goal_reached(ep.states[-1]), ep.states[-1]       # and reached the goal
 
 
-MOVING_REASON = (
-    "filters.analyze builds the CBF constraint as b = -alpha H - grad_x H . f (filters.py, 'b = ...' line), "
-    "omitting the explicit time dependence dH/dt of moving obstacles (the snapshot is re-taken each step): "
-    "with an obstacle at (2, -6) moving +y at 0.6 m/s, dH/dt ~ -0.6 while grad_x H . x_dot ~ -0.2, the QP "
-    "never intervenes and the robot collides at step ~161 (true clearance -0.0047 m)")
-
-
-@pytest.mark.xfail(strict=True, reason=MOVING_REASON)
 def test_filter_moving_obstacle_crossing(di_filter):
+    """Needs the explicit time derivative dH/dt of moving obstacles in the CBF constraint
+    (without it the robot collided at step ~161 with clearance -0.0047 m)."""
     world = DoubleIntegratorWorld(obstacles=np.array([[2.0, -6.0, 0.0, 0.0, 0.6, 0.0, 1.0]]))
     nominal = run_episode(world, GoToGoalPlanner(), None, steps=STEPS)
     assert nominal.collided                                       # the crossing obstacle does hit the nominal

@@ -31,7 +31,7 @@ def reference(u_nom, a, b, lo, hi, solver):
     na = float(np.linalg.norm(a))
     if na > 0:
         a, b = a / na, b / na
-    kw = dict(eps_abs=1e-10, eps_rel=1e-10, polish=True, max_iter=200000) if solver == "osqp" else {}
+    kw = dict(eps_abs=1e-10, eps_rel=1e-10, polishing=True, max_iter=200000) if solver == "osqp" else {}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         try:
@@ -138,13 +138,6 @@ def test_closed_form_simple_exact_cases():
     assert float(qp.feasibility_margin(jnp.array([1.0, -2.0]), 0.5, jnp.array(lo), jnp.array(hi))) == 2.5
 
 
-PERSISTENT_REASON = (
-    "qp.PersistentOSQP carries OSQP's warm start (and adapted rho) across solves: after the feasible "
-    "problems PROBLEMS[315] and PROBLEMS[306], the feasible PROBLEMS[511] (margin 8.7e-6) stops at "
-    "'maximum iterations reached' (20000) and solve() returns None, i.e. a spurious QP_INFEASIBLE; "
-    "a fresh object solves it in 25 iterations, warm_starting=False in 175")
-
-
 def _persistent_sequence():
     solvers = {m: qp.PersistentOSQP(m) for m in (1, 2, 3, 4)}
     order = np.random.default_rng(5).permutation(len(PROBLEMS))     # interleave problems of all kinds
@@ -157,8 +150,9 @@ def _persistent_sequence():
         yield idx, u, ok, sol
 
 
-@pytest.mark.xfail(strict=True, reason=PERSISTENT_REASON)
 def test_persistent_osqp_matches_closed_form():
+    """Regression: a carried warm start once made OSQP stop at its iteration limit on the barely
+    feasible PROBLEMS[511] after [315] and [306] (a spurious infeasible)."""
     for idx, u, ok, sol in _persistent_sequence():
         assert (sol is None) == (not ok), (idx, ok, sol)
         if ok:
@@ -166,7 +160,7 @@ def test_persistent_osqp_matches_closed_form():
 
 
 def test_persistent_osqp_minimal_repro_is_solved_fresh():
-    """The problem of the xfail above is fine on a fresh object (so the failure is the carried state)."""
+    """The barely feasible regression problem on a fresh object."""
     s = qp.PersistentOSQP(2)
     u, ok = closed_form(*PROBLEMS[511])
     with warnings.catch_warnings():
