@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
-import jax.numpy as jnp
+import jax.numpy as jnp  # noqa: F401  (Snapshot leaves may be jax arrays inside jit)
 import numpy as np
 
 OBSTACLE_FIELDS = ("x", "y", "z", "vx", "vy", "vz", "radius")
@@ -31,7 +31,7 @@ class Snapshot(NamedTuple):
 
 def make_snapshot(obstacles=None, friction: float = 1.0, max_obstacles: int = 8,
                   reference_position=None) -> Snapshot:
-    """Pad an (K, 7) obstacle array into a fixed-size Snapshot (NumPy side, before jit).
+    """Pad an (K, 7) obstacle array into a fixed-size Snapshot of NumPy arrays (before jit).
 
     If K > max_obstacles, the obstacles whose surfaces are nearest to ``reference_position``
     (the robot) are kept; without a reference the first ``max_obstacles`` rows are kept.
@@ -55,4 +55,4 @@ def make_snapshot(obstacles=None, friction: float = 1.0, max_obstacles: int = 8,
     padded[: obs.shape[0]] = obs
     mask = np.zeros(max_obstacles, dtype=bool)
     mask[: obs.shape[0]] = True
-    return Snapshot(jnp.asarray(padded), jnp.asarray(mask), jnp.asarray(np.float64(friction)))
+    return Snapshot(padded, mask, np.asarray(friction, dtype=np.float64))

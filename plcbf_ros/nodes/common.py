@@ -67,14 +67,32 @@ def now_s(node) -> float:
     return node.get_clock().now().nanoseconds * 1e-9
 
 
-def spin_main(make_node, args=None) -> int:
+def make_executor(kind: str = "single"):
+    """'single': SingleThreadedExecutor (default). 'events': rclpy's experimental EventsExecutor;
+    with the PyPI jazzy wheels it hung here (no callback ran, the process ignored SIGTERM), so it is
+    opt-in only."""
+    if kind == "events":
+        try:
+            from rclpy.experimental import EventsExecutor
+
+            return EventsExecutor()
+        except ImportError:
+            pass
+    from rclpy.executors import SingleThreadedExecutor
+
+    return SingleThreadedExecutor()
+
+
+def spin_main(make_node, args=None, executor: str = "single") -> int:
     """jazzy-style main: init, spin, catch Ctrl-C / external shutdown, destroy, try_shutdown."""
     rclpy.init(args=args)
     node = None
     code = 0
     try:
         node = make_node()
-        rclpy.spin(node)
+        ex = make_executor(executor)
+        ex.add_node(node)
+        ex.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except StartupError as exc:
