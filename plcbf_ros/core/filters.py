@@ -140,7 +140,8 @@ def analyze(spec: FilterSpec, params: FilterParams, x, snapshot: Snapshot, u_nom
     u_nom_clean = jnp.where(jnp.isfinite(u_nom), u_nom, 0.0)
     plan = jnp.where(jnp.isfinite(plan), plan, 0.0)
     env = Env(mu=snapshot.friction)
-    ctx = PolicyContext(params.u_min, params.u_max, u_nom_clean, plan, plan_len)
+    ctx = PolicyContext(params.u_min, params.u_max, u_nom_clean, plan, jnp.abs(plan_len), plan_len > 0,
+                        snapshot.friction)
     H, grad_H, dH_dt, xs, u_pol = library_values_and_gradients(
         model, lib.groups, params.policy_params, x, env, ctx, snapshot, params.constraints, spec.dt,
         spec.horizon_steps, spec.integrator, spec.unroll)
@@ -233,10 +234,11 @@ class SafetyFilter:
         return make_snapshot(None, friction, self.spec.max_obstacles)
 
     def _plan_arrays(self, u_nom, plan):
+        """Padded plan and its length; a negative length flags 'no plan' (row 0 = u_nom)."""
         padded = np.zeros((self.spec.max_plan, self.m))
         if plan is None or len(plan) == 0:
             padded[0] = u_nom
-            return padded, np.int32(1)
+            return padded, np.int32(-1)
         plan = np.asarray(plan, float).reshape(-1, self.m)[: self.spec.max_plan]
         padded[: len(plan)] = plan
         return padded, np.int32(len(plan))

@@ -105,7 +105,13 @@ def double_integrator(a_max: float = 0.5) -> ControlAffineModel:
     )
 
 
-MODELS: dict = {"double_integrator": double_integrator}
+def _vehicle(**params):
+    from .vehicle import vehicle
+
+    return vehicle(**params)
+
+
+MODELS: dict = {"double_integrator": double_integrator, "vehicle": _vehicle}
 
 
 def make_model(name: str, **params) -> ControlAffineModel:

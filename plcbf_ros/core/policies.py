@@ -28,6 +28,8 @@ class PolicyContext(NamedTuple):
       u_min, u_max: (m,) input box.
       u_nom: (m,) the nominal command received this step.
       plan: (K, m) the nominal planner's planned input sequence (row 0 = now); plan_len () valid rows.
+      has_plan: () True when the planner sent a plan (else plan = [u_nom]).
+      mu: () friction estimate of the snapshot (friction-aware policies may use it).
     """
 
     u_min: jnp.ndarray
@@ -35,6 +37,8 @@ class PolicyContext(NamedTuple):
     u_nom: jnp.ndarray
     plan: jnp.ndarray
     plan_len: jnp.ndarray
+    has_plan: jnp.ndarray = True
+    mu: jnp.ndarray = 1.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -71,15 +75,18 @@ def register_policy(type_name: str, schema: dict, models=None, defaults=None):
 # ----------------------------------------------------------------------------------------------
 # Generic policies
 # ----------------------------------------------------------------------------------------------
-@register_policy("nominal", schema={})
+@register_policy("nominal", schema={"hold_last": "scalar"}, defaults={"hold_last": 1.0})
 def nominal_plan(x, k, params, ctx: PolicyContext):
-    """pi_nom: the nominal plan rolled out open loop, holding its last input past its end.
+    """pi_nom: the nominal plan rolled out open loop (one row per filter step dt).
 
-    Without a plan (plan_len = 1, row 0 = u_nom) this holds the current nominal command, so
-    pi_nom(x_0) = u_nom and, when its rollout is certified, the QP returns u_nom (Sec. V-D).
+    Past the plan's end the last input is held (hold_last = 1) or the input is zero (hold_last = 0,
+    for rate inputs: keep the actuators where they are). Without a plan (row 0 = u_nom) this holds
+    the current nominal command, so pi_nom(x_0) = u_nom and, when its rollout is certified, the QP
+    returns u_nom (Sec. V-D).
     """
     idx = jnp.clip(k, 0, jnp.maximum(ctx.plan_len - 1, 0))
-    return ctx.plan[idx]
+    past_end = k >= ctx.plan_len
+    return jnp.where(past_end & (params.get("hold_last", 1.0) < 0.5), 0.0, ctx.plan[idx])
 
 
 @register_policy("constant_input", schema={"u": "input"})
@@ -235,3 +242,7 @@ def _dispatcher(type_list):
         return u
 
     return pi
+
+
+# Scenario policy modules register themselves on import.
+from . import vehicle_policies  # noqa: E402,F401

@@ -48,7 +48,8 @@ def run_episode(world, planner, safety_filter=None, steps: int = 400, stop_on_co
     """Simulate ``steps`` control steps of length world.dt.
 
     world: has ``x0``, ``dt``, ``step(x, u)``, ``visible_obstacles(x, t)``, ``friction(x)``, ``clearance(x, t)``.
-    planner: ``command(x, t) -> u_nom``.
+    planner: ``command(x, t, mu) -> u_nom`` (mu: the world's friction estimate); if it has a
+      ``plan`` attribute (K, m) after the call, that plan is passed to the filter (nominal policy).
     safety_filter: a SafetyFilter (or None for the unfiltered nominal).
     """
     x = np.array(world.x0, dtype=float)
@@ -57,14 +58,15 @@ def run_episode(world, planner, safety_filter=None, steps: int = 400, stop_on_co
     names = safety_filter.policy_names if safety_filter is not None else ("none",)
     for k in range(steps):
         t = k * world.dt
-        u_nom = np.asarray(planner.command(x, t), float)
+        u_nom = np.asarray(planner.command(x, t, world.friction(x)), float)
+        plan = getattr(planner, "plan", None)
         if safety_filter is None:
             u, s, H, i_sel, dt_ms = u_nom, int(Status.OK), np.zeros(1), 0, 0.0
         else:
             snap = make_snapshot(world.visible_obstacles(x, t), world.friction(x), safety_filter.spec.max_obstacles,
                                  reference_position=x[list(safety_filter.spec.model.position_indices)])
             t0 = time.perf_counter()
-            u, info = safety_filter.step(x, snap, u_nom)
+            u, info = safety_filter.step(x, snap, u_nom, plan)
             dt_ms = (time.perf_counter() - t0) * 1e3
             s, H, i_sel = int(info.status), np.asarray(info.H), int(info.selected)
         x = world.step(x, u)

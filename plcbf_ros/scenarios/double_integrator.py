@@ -79,7 +79,7 @@ class GoToGoalPlanner:
     slow_radius: float = 2.0
     a_max: float = 0.5
 
-    def command(self, x, t: float = 0.0) -> np.ndarray:
+    def command(self, x, t: float = 0.0, mu: float = 1.0) -> np.ndarray:
         d = np.asarray(self.goal, float) - np.asarray(x[0:2], float)
         dist = float(np.linalg.norm(d))
         v_des = np.zeros(2) if dist < 1e-9 else self.v_max * d / dist * min(1.0, dist / self.slow_radius)

@@ -1,0 +1,23 @@
+# Highway safety filter (paper Sec. VI-B, eqs. 22-25). ROS 2 parameters file.
+safety_filter:
+  ros__parameters:
+    model: vehicle
+    library_file: highway_library.yaml
+    horizon: 3.0              # s (60 steps)
+    dt: 0.05
+    integrator: rk4
+    alpha: 5.0
+    qp_backend: closed_form
+    robot_radius: 1.6         # m: 1.5 m vehicle + 0.1 m margin for the sampled-data gap
+    max_obstacles: 4
+    max_plan: 60              # rows of nominal_plan used (MPCC sends 30)
+    # road edges y = +-6 m as half-planes [nx, ny, nz, offset]: n . p >= offset + robot_radius
+    halfplanes: [0.0, 1.0, 0.0, -6.0, 0.0, -1.0, 0.0, -6.0]
+    # loss of control: |r| <= 2 rad/s, |beta| <= 45 deg; other states unbounded (+-1e9)
+    state_lower: [-1.0e9, -1.0e9, -1.0e9, -2.0, -0.7853981633974483, -1.0e9, -1.0e9, -1.0e9]
+    state_upper: [1.0e9, 1.0e9, 1.0e9, 2.0, 0.7853981633974483, 1.0e9, 1.0e9, 1.0e9]
+    fallback_command: [0.0, -8000.0]   # straighten nothing, brake as fast as possible
+    state_timeout: 0.3
+    obstacles_timeout: 0.5
+    friction_timeout: 0.5
+    nominal_timeout: 0.3
