@@ -24,13 +24,15 @@ def di_config_path():
 
 @pytest.fixture(scope="session")
 def di_filter():
-    """The shipped double-integrator filter (closed-form QP), compiled once per session.
+    """The shipped double-integrator filter (closed-form QP), compiled once per session, with the
+    full gradient (gradient='forward') so tests can check grad_H; the default 'lie' mode is checked
+    against it in test_filter.py.
 
     Tests that change ``params`` must restore them (use the ``restore_params`` fixture).
     """
     from plcbf_ros.core.config import load_filter
 
-    return load_filter(DI_CONFIG)
+    return load_filter(DI_CONFIG, overrides={"gradient": "forward"})
 
 
 @pytest.fixture

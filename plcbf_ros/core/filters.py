@@ -31,12 +31,15 @@ from . import qp as qp_mod
 from .constraints import ConstraintParams, make_constraint_params
 from .models import ControlAffineModel, Env
 from .policies import Library, PolicyContext
-from .rollout import INTEGRATORS, library_values_and_gradients
+from .rollout import INTEGRATORS, library_values_and_gradients, library_values_and_lie_derivatives
 from .snapshot import Snapshot, make_snapshot
 from .status import Status
 from .volume import admissible_fraction
 
 QP_BACKENDS = ("closed_form", "osqp", "qpsolvers")
+# 'lie': only L_g H and L_f H + dH/dt (m + 1 forward tangents; the default, grad_H is NaN in FilterInfo);
+# 'forward' / 'reverse': the full gradient (n + 1 tangents, or a backward pass), reported in FilterInfo.grad_H.
+GRADIENT_MODES = ("lie", "forward", "reverse")
 
 
 class FilterParams(NamedTuple):
@@ -54,7 +57,8 @@ class FilterInfo(NamedTuple):
     """Diagnostics of one step (arrays; P policies, N horizon steps).
 
     Attributes:
-      H: (P,) H_T per policy. grad_H: (P, n). safe: (P,) H > 0. volume: (P,) admissible fraction
+      H: (P,) H_T per policy. grad_H: (P, n) (NaN with gradient='lie'). LgH: (P, m) g^T grad H.
+      LfH: (P,) grad H . f + dH/dt. safe: (P,) H > 0. volume: (P,) admissible fraction
       of the input box (0 for policies outside the safe set). selected: () index i*.
       u_policy: (P, m) pi_i(x). u_nom: (m,) nominal used. intervention: () ||u - u_nom||.
       qp_feasible: (). status: () Status code. rollouts: (P, N + 1, n) predicted states.
@@ -62,6 +66,8 @@ class FilterInfo(NamedTuple):
 
     H: jnp.ndarray
     grad_H: jnp.ndarray
+    LgH: jnp.ndarray
+    LfH: jnp.ndarray
     safe: jnp.ndarray
     volume: jnp.ndarray
     selected: jnp.ndarray
@@ -84,6 +90,7 @@ class Analysis(NamedTuple):
     u_policy: jnp.ndarray
     a: jnp.ndarray
     b: jnp.ndarray
+    lfh: jnp.ndarray
     u_nom: jnp.ndarray
     status: jnp.ndarray       # status before the QP
     bad_input: jnp.ndarray    # state or snapshot non-finite
@@ -104,6 +111,7 @@ class FilterSpec:
     unroll: int = 1
     qp_backend: str = "closed_form"
     qp_solver: str = "osqp"
+    gradient: str = "lie"
 
     def check(self) -> None:
         if self.integrator not in INTEGRATORS:
@@ -116,6 +124,8 @@ class FilterSpec:
             raise ValueError("max_obstacles: must be >= 1")
         if self.max_plan < 1:
             raise ValueError("max_plan: must be >= 1")
+        if self.gradient not in GRADIENT_MODES:
+            raise ValueError(f"gradient: unknown '{self.gradient}' (known: {list(GRADIENT_MODES)})")
         if self.qp_backend not in QP_BACKENDS:
             raise ValueError(f"qp_backend: unknown '{self.qp_backend}' (known: {list(QP_BACKENDS)})")
 
@@ -142,15 +152,20 @@ def analyze(spec: FilterSpec, params: FilterParams, x, snapshot: Snapshot, u_nom
     env = Env(mu=snapshot.friction)
     ctx = PolicyContext(params.u_min, params.u_max, u_nom_clean, plan, jnp.abs(plan_len), plan_len > 0,
                         snapshot.friction)
-    H, grad_H, dH_dt, xs, u_pol = library_values_and_gradients(
-        model, lib.groups, params.policy_params, x, env, ctx, snapshot, params.constraints, spec.dt,
-        spec.horizon_steps, spec.integrator, spec.unroll)
-    order = jnp.asarray(lib.order)
-    H, grad_H, dH_dt, xs, u_pol = H[order], grad_H[order], dH_dt[order], xs[order], u_pol[order]
+    args = (model, lib.groups, params.policy_params, x, env, ctx, snapshot, params.constraints, spec.dt,
+            spec.horizon_steps, spec.integrator, spec.unroll)
     f = model.f(x, env)
     G = model.g(x, env)
-    a = grad_H @ G                                  # (P, m) = (g^T grad H)^T
-    b = -params.alphas * H - grad_H @ f - dH_dt     # (P,); dH_dt != 0 only for moving obstacles
+    if spec.gradient == "lie":
+        H, a, lfh, xs, u_pol = library_values_and_lie_derivatives(*args)
+        grad_H = jnp.full((H.shape[0], x.shape[0]), jnp.nan, dtype=x.dtype)
+    else:
+        H, grad_H, dH_dt, xs, u_pol = library_values_and_gradients(*args, spec.gradient)
+        a = grad_H @ G                              # (P, m) = (g^T grad H)^T
+        lfh = grad_H @ f + dH_dt                    # dH_dt != 0 only for moving obstacles
+    order = jnp.asarray(lib.order)
+    H, grad_H, a, lfh, xs, u_pol = H[order], grad_H[order], a[order], lfh[order], xs[order], u_pol[order]
+    b = -params.alphas * H - lfh                    # (P,): K_cbf = {u : a . u >= b} (eq. 11)
     safe = H > 0
     vol = jnp.where(safe, admissible_fraction(a, b, params.u_min, params.u_max), 0.0)
     any_safe = jnp.any(safe)
@@ -161,7 +176,7 @@ def analyze(spec: FilterSpec, params: FilterParams, x, snapshot: Snapshot, u_nom
     status = jnp.where(bad_input, jnp.where(x_ok, int(Status.NONFINITE_SNAPSHOT), int(Status.NONFINITE_STATE)),
                        jnp.where(~nom_ok, int(Status.NONFINITE_NOMINAL),
                                  jnp.where(any_safe, int(Status.OK), int(Status.NO_SAFE_POLICY))))
-    return Analysis(H, grad_H, safe, vol, sel, u_pol, a, b, u_nom_eff, status, bad_input, xs)
+    return Analysis(H, grad_H, safe, vol, sel, u_pol, a, b, lfh, u_nom_eff, status, bad_input, xs)
 
 
 def finalize(params: FilterParams, an: Analysis, u_qp, feasible):
@@ -172,7 +187,7 @@ def finalize(params: FilterParams, an: Analysis, u_qp, feasible):
     u = jnp.clip(u, params.u_min, params.u_max)
     status = jnp.where((an.status == int(Status.OK)) & ~feasible, int(Status.QP_INFEASIBLE), an.status)
     status = jnp.where((an.status == int(Status.NO_SAFE_POLICY)) & ~feasible, int(Status.QP_INFEASIBLE), status)
-    info = FilterInfo(an.H, an.grad_H, an.safe, an.volume, an.selected, an.u_policy, an.u_nom,
+    info = FilterInfo(an.H, an.grad_H, an.a, an.lfh, an.safe, an.volume, an.selected, an.u_policy, an.u_nom,
                       jnp.linalg.norm(u - an.u_nom), feasible, status, an.rollouts)
     return u, info
 

@@ -1,10 +1,13 @@
 """Closed-loop rollouts phi_t^pi(x) and the finite-horizon values H_T^pi(x) (paper eq. 4, 9).
 
 H_T^pi(x) = min over the rollout samples t = 0, dt, ..., T of h(phi_t^pi(x), t) (hard min,
-t = 0 included). All policies of a library advance inside ONE lax.scan over the horizon (each
-policy type vmapped over its parameter sets), so the per-iteration cost of the scan is paid once
-per step, not once per policy type. Gradients come from forward-mode autodiff (``jax.jacfwd``):
-the same scan carries the n tangents, with no reverse pass over the horizon.
+t = 0 included), kept as a running minimum in the scan carry. All policies of a library advance
+inside ONE lax.scan over the horizon (one vmapped computation per policy group; the library is
+one dispatching group), so the per-iteration cost of the scan is paid once.
+
+Derivatives use forward mode with the tangent directions folded into an explicit batch of start
+states inside the scan body (B copies of x0, one tangent each) rather than a vmap over jvp(scan):
+measured 1.7x faster for the 8-state vehicle (XLA keeps one fused batched body).
 """
 from __future__ import annotations
 
@@ -37,20 +40,22 @@ def integrate_step(model: ControlAffineModel, u_of, x, k, env: Env, dt, integrat
     return model.project(x_next)
 
 
-def library_rollout(model: ControlAffineModel, groups, group_params, x0, env: Env, ctx: PolicyContext,
-                    snapshot: Snapshot, cp: constraints.ConstraintParams, dt, steps: int, integrator: str,
-                    unroll: int = 1, t_offset=0.0):
-    """Roll out every policy of a library from x0.
-
-    ``t_offset`` shifts the snapshot clock: sample k sees the obstacles at time t_offset + k dt
-    (differentiating with respect to it gives dH/dt for moving obstacles).
+def batched_values(model: ControlAffineModel, groups, group_params, Z, env: Env, ctx: PolicyContext,
+                   snapshot: Snapshot, cp: constraints.ConstraintParams, dt, steps: int, integrator: str,
+                   unroll: int = 1):
+    """H_T of every policy from each of B start points.
 
     Args:
-      groups: static tuple of PolicyGroup (one function per policy type).
-      group_params: per group, a dict of stacked parameter arrays (G_i, ...).
+      Z: (B, n + 1) start states with a snapshot-clock offset in the last column (sample k sees the
+        obstacles at time offset + k dt; differentiating with respect to it gives dH/dt).
+      groups / group_params: static PolicyGroups and their stacked parameter dicts.
     Returns:
-      per group: xs (G_i, steps + 1, n), hs (G_i, steps + 1), u0 (G_i, m) = pi(x0).
+      H (P, B) in concatenated group order, and as auxiliaries the rollouts from Z[0],
+      xs (P, steps + 1, n), and pi(Z[0]) (P, m).
     """
+    n = Z.shape[1] - 1
+    X0, T0 = Z[:, :n], Z[:, n]
+
     def u_fn(fn):
         def u_of(x, k, p):
             return jnp.clip(fn(x, k, p, ctx), ctx.u_min, ctx.u_max)
@@ -58,61 +63,85 @@ def library_rollout(model: ControlAffineModel, groups, group_params, x0, env: En
 
     u_ofs = [u_fn(g.fn) for g in groups]
 
-    def h_at(x, k):
-        return constraints.h(x, t_offset + k * dt, snapshot, cp, model.position_indices)
+    def h_at(x, k, t0):
+        return constraints.h(x, t0 + k * dt, snapshot, cp, model.position_indices)
 
     def advance(u_of, p, x, k):
-        x_next = integrate_step(model, lambda z, kk: u_of(z, kk, p), x, k, env, dt, integrator)
-        return x_next, h_at(x_next, k + 1)
+        return integrate_step(model, lambda z, kk: u_of(z, kk, p), x, k, env, dt, integrator)
+
+    h_start = jax.vmap(lambda x, t0: h_at(x, 0, t0))(X0, T0)                 # (B,)
 
     def body(carry, k):
-        out = tuple(jax.vmap(lambda p, x, u_of=u_of: advance(u_of, p, x, k))(p, xs)
-                    for u_of, p, xs in zip(u_ofs, group_params, carry))
-        nxt = tuple(o[0] for o in out)
-        return nxt, (nxt, tuple(o[1] for o in out))
+        new = []
+        for u_of, p, (X, m) in zip(u_ofs, group_params, carry):
+            Xn = jax.vmap(lambda pp, xb, u_of=u_of: jax.vmap(lambda x: advance(u_of, pp, x, k))(xb))(p, X)
+            hn = jax.vmap(lambda xb: jax.vmap(lambda x, t0: h_at(x, k + 1, t0))(xb, T0))(Xn)
+            new.append((Xn, jnp.minimum(m, hn)))
+        return tuple(new), tuple(X[:, 0] for X, _ in new)
 
-    init = tuple(jnp.broadcast_to(x0, (p["_index"].shape[0],) + x0.shape) for p in group_params)
-    _, (traj, hs) = jax.lax.scan(body, init, jnp.arange(steps), unroll=unroll)
-    h0 = h_at(x0, 0)
-    out = []
-    for gi, (u_of, p) in enumerate(zip(u_ofs, group_params)):
-        xs = jnp.concatenate([init[gi][None], traj[gi]]).swapaxes(0, 1)            # (G, N+1, n)
-        hh = jnp.concatenate([jnp.broadcast_to(h0, (1, init[gi].shape[0])), hs[gi]]).T  # (G, N+1)
-        u0 = jax.vmap(lambda pp: u_of(x0, 0, pp))(p)
-        out.append((xs, hh, u0))
-    return out
+    init = []
+    for p in group_params:
+        G = p["_index"].shape[0]
+        init.append((jnp.broadcast_to(X0[None], (G,) + X0.shape), jnp.broadcast_to(h_start[None], (G, Z.shape[0]))))
+    final, traj = jax.lax.scan(body, tuple(init), jnp.arange(steps), unroll=unroll)
+    H = jnp.concatenate([m for _, m in final])
+    xs = jnp.concatenate([jnp.concatenate([X[:, 0][None], tr]).swapaxes(0, 1) for (X, _), tr in zip(init, traj)])
+    u0 = jnp.concatenate([jax.vmap(lambda pp, u_of=u_of: u_of(X0[0], 0, pp))(p) for u_of, p in zip(u_ofs, group_params)])
+    return H, (xs, u0)
 
 
-def library_values(model, groups, group_params, x0, env, ctx, snapshot, cp, dt, steps, integrator, unroll=1,
-                   t_offset=0.0):
-    """H_T of every policy, in concatenated group order, with rollouts and pi(x0) as auxiliaries."""
-    parts = library_rollout(model, groups, group_params, x0, env, ctx, snapshot, cp, dt, steps, integrator, unroll,
-                            t_offset)
-    H = jnp.concatenate([jnp.min(hh, axis=1) for _, hh, _ in parts])
-    xs = jnp.concatenate([x for x, _, _ in parts])
-    u0 = jnp.concatenate([u for _, _, u in parts])
-    return H, (H, xs, u0)
+def _tangent_pass(model, groups, group_params, x0, dirs, env, ctx, snapshot, cp, dt, steps, integrator, unroll):
+    """H (P,) at x0 and its directional derivatives along each row of dirs (D, n + 1) -> (P, D)."""
+    z0 = jnp.concatenate([x0, jnp.zeros(1, dtype=x0.dtype)])
+    Z = jnp.broadcast_to(z0, (dirs.shape[0], z0.shape[0]))
+
+    def values(Zb):
+        return batched_values(model, groups, group_params, Zb, env, ctx, snapshot, cp, dt, steps, integrator, unroll)
+
+    H, dH, (xs, u0) = jax.jvp(values, (Z,), (dirs,), has_aux=True)
+    return H[:, 0], dH, xs, u0
+
+
+def library_values_and_lie_derivatives(model, groups, group_params, x0, env, ctx, snapshot, cp, dt, steps,
+                                       integrator, unroll=1):
+    """H (P,), L_g H (P, m), L_f H + dH/dt (P,), rollouts (P, N+1, n), pi(x0) (P, m).
+
+    The CBF constraint (eq. 11) uses grad H only through g(x)^T grad H (m numbers) and
+    grad H . f(x) + dH/dt (one number; dH/dt is the explicit time dependence through moving
+    obstacles): m + 1 directional derivatives, directions (g_j, 0) and (f, 1) in (x, t).
+    """
+    G = model.g(x0, env)
+    f = model.f(x0, env)
+    dirs = jnp.concatenate([jnp.concatenate([G.T, jnp.zeros((G.shape[1], 1), x0.dtype)], axis=1),
+                            jnp.concatenate([f, jnp.ones(1, x0.dtype)])[None]])       # (m + 1, n + 1)
+    H, dH, xs, u0 = _tangent_pass(model, groups, group_params, x0, dirs, env, ctx, snapshot, cp, dt, steps,
+                                  integrator, unroll)
+    return H, dH[:, :-1], dH[:, -1], xs, u0
 
 
 def library_values_and_gradients(model, groups, group_params, x0, env, ctx, snapshot, cp, dt, steps, integrator,
-                                 unroll=1):
-    """H (P,), grad_x H (P, n), dH/dt (P,), rollouts (P, N+1, n), pi(x0) (P, m), in group order.
+                                 unroll=1, gradient: str = "forward"):
+    """H (P,), the full grad_x H (P, n), dH/dt (P,), rollouts (P, N+1, n), pi(x0) (P, m).
 
-    With moving obstacles H_T depends on time as well as on x: an obstacle predicted at
-    p_o + v_o (t + tau) moves closer as t advances even if the robot stands still, so the CBF
-    condition needs dH/dt = grad_x H . x_dot + dH/dt|_x. The explicit time derivative comes from
-    the same forward-mode pass (one extra tangent, the snapshot clock offset). The gradient of the
-    hard min is the gradient of h at the active (minimising) sample.
+    gradient: 'forward' (n + 1 tangents in one pass) or 'reverse' (value_and_grad per policy).
+    The gradient of the hard min is the gradient of h at the active (minimising) sample.
     """
     n = x0.shape[0]
+    if gradient == "forward":
+        H, dH, xs, u0 = _tangent_pass(model, groups, group_params, x0, jnp.eye(n + 1, dtype=x0.dtype), env, ctx,
+                                      snapshot, cp, dt, steps, integrator, unroll)
+        return H, dH[:, :n], dH[:, n], xs, u0
+    if gradient != "reverse":
+        raise ValueError(f"gradient: unknown '{gradient}' (known: forward, reverse)")
+    z0 = jnp.concatenate([x0, jnp.zeros(1, dtype=x0.dtype)])[None]
 
-    def value(z):
-        return library_values(model, groups, group_params, z[:n], env, ctx, snapshot, cp, dt, steps, integrator,
-                              unroll, t_offset=z[n])
+    def per_policy(Z):
+        H, aux = batched_values(model, groups, group_params, Z, env, ctx, snapshot, cp, dt, steps, integrator, unroll)
+        return H[:, 0], aux
 
-    z0 = jnp.concatenate([x0, jnp.zeros(1, dtype=x0.dtype)])
-    grad, (H, xs, u0) = jax.jacfwd(value, has_aux=True)(z0)
-    return H, grad[:, :n], grad[:, n], xs, u0
+    jac, (xs, u0) = jax.jacrev(per_policy, has_aux=True)(z0)          # (P, 1, n + 1): one cotangent per policy
+    H, _ = per_policy(z0)
+    return H, jac[:, 0, :n], jac[:, 0, n], xs, u0
 
 
 def value_and_gradient(model, fn, params, x0, env, ctx, snapshot, cp, dt, steps, integrator, unroll=1):

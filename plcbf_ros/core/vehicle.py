@@ -63,10 +63,14 @@ class VehicleParams:
 
 def fiala_lateral_force(alpha, Cc, Fy_max):
     """Fiala brush lateral force (eq. 24); odd in alpha, saturates at +-Fy_max beyond alpha_sl."""
-    t = jnp.tan(alpha)
-    alpha_sl = jnp.arctan(3.0 * Fy_max / Cc)
+    return fiala_from_tan(jnp.tan(alpha), Cc, Fy_max)
+
+
+def fiala_from_tan(t, Cc, Fy_max):
+    """Eq. 24 written in t = tan(alpha): |alpha| < alpha_sl <=> |t| < 3 Fy_max / Cc for |alpha| < 90 deg,
+    and sgn(alpha) = sgn(t). Avoids atan/tan in the rollout's inner loop (same values)."""
     inner = -Cc * t + Cc ** 2 / (3.0 * Fy_max) * jnp.abs(t) * t - Cc ** 3 / (27.0 * Fy_max ** 2) * t ** 3
-    return jnp.where(jnp.abs(alpha) < alpha_sl, inner, -Fy_max * jnp.sign(alpha))
+    return jnp.where(jnp.abs(t) < 3.0 * Fy_max / Cc, inner, -Fy_max * jnp.sign(t))
 
 
 def rear_longitudinal_force(tau, mu, p: VehicleParams):
@@ -75,18 +79,32 @@ def rear_longitudinal_force(tau, mu, p: VehicleParams):
     return cap * jnp.tanh(tau / (p.r_w * cap))
 
 
+def slip_angles(x, p: VehicleParams):
+    """(alpha_f, alpha_r) of eq. 24 at state x (with the low-speed V_s of the module docstring)."""
+    r, beta, V, delta = x[3], x[4], x[5], x[6]
+    Vs = 0.5 * (V + jnp.sqrt(V * V + 4.0 * p.v0 ** 2))
+    vx = Vs * jnp.cos(beta)
+    return jnp.arctan2(Vs * jnp.sin(beta) + p.a * r, vx) - delta, jnp.arctan2(Vs * jnp.sin(beta) - p.b * r, vx)
+
+
 def tire_forces(x, mu, p: VehicleParams):
-    """(alpha_f, alpha_r, Fyf, Fxr, Fyr) at state x for friction mu."""
+    """(Fyf, Fxr, Fyr) at state x for friction mu.
+
+    tan(alpha_f) = (q_f - tan d) / (1 + q_f tan d) with q_f = (V sin b + a r) / (V cos b), and
+    tan(alpha_r) = q_r: exact for slip angles below 90 deg (beyond that the car has long spun out).
+    """
     r, beta, V, delta, tau = x[3], x[4], x[5], x[6], x[7]
     Vs = 0.5 * (V + jnp.sqrt(V * V + 4.0 * p.v0 ** 2))
     vx = Vs * jnp.cos(beta)
-    alpha_f = jnp.arctan2(Vs * jnp.sin(beta) + p.a * r, vx) - delta
-    alpha_r = jnp.arctan2(Vs * jnp.sin(beta) - p.b * r, vx)
+    vy = Vs * jnp.sin(beta)
+    q_f = (vy + p.a * r) / vx
+    q_r = (vy - p.b * r) / vx
+    td = jnp.tan(delta)
+    t_f = (q_f - td) / (1.0 + q_f * td)
     Fxr = rear_longitudinal_force(tau, mu, p)
     Fymax_f = mu * p.Fz_f                                   # Fxf = 0
     Fymax_r = jnp.sqrt(jnp.maximum((mu * p.Fz_r) ** 2 - p.gamma * Fxr ** 2, 1e-9))   # >= 0.22 mu Fzr (gamma < 1)
-    return alpha_f, alpha_r, fiala_lateral_force(alpha_f, p.Cc_f, Fymax_f), Fxr, \
-        fiala_lateral_force(alpha_r, p.Cc_r, Fymax_r)
+    return fiala_from_tan(t_f, p.Cc_f, Fymax_f), Fxr, fiala_from_tan(q_r, p.Cc_r, Fymax_r)
 
 
 def vehicle(p: VehicleParams | None = None, **overrides) -> ControlAffineModel:
@@ -95,7 +113,7 @@ def vehicle(p: VehicleParams | None = None, **overrides) -> ControlAffineModel:
 
     def f(x, env):
         psi, r, beta, V, delta = x[2], x[3], x[4], x[5], x[6]
-        _, _, Fyf, Fxr, Fyr = tire_forces(x, env.mu, p)
+        Fyf, Fxr, Fyr = tire_forces(x, env.mu, p)
         Fxf = 0.0
         Vs = 0.5 * (V + jnp.sqrt(V * V + 4.0 * p.v0 ** 2))
         r_dot = (p.a * (Fxf * jnp.sin(delta) + Fyf * jnp.cos(delta)) - p.b * Fyr) / p.Iz

@@ -212,3 +212,29 @@ def test_params_and_obstacle_count_do_not_recompile(restore_params):
     for obs in obstacle_sets:
         filt.step(x, snap(obs), u_nom)
     assert filt._pure._cache_size() == size
+
+
+# ---------------------------------------------------------------- gradient modes
+def test_lie_mode_matches_full_gradient(di_filter, di_config_path):
+    """The default 'lie' mode (m + 1 tangents) gives g^T grad H and grad H . f + dH/dt of the full
+    forward gradient, and the same command, also with a moving obstacle (dH/dt != 0)."""
+    lie = load_filter(di_config_path)
+    assert lie.spec.gradient == "lie" and di_filter.spec.gradient == "forward"
+    moving = np.array([[0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0], [3.0, -4.0, 0.0, -0.2, 0.7, 0.0, 0.8]])
+    s = make_snapshot(moving, 1.0, lie.spec.max_obstacles)
+    g = np.array([[0.0, 0.0], [0.0, 0.0], [1.0, 0.0], [0.0, 1.0]])
+    checked_dt = 0
+    for x in near_states():
+        u_nom = PLANNER.command(x)
+        u_l, info_l = lie.step(x, s, u_nom)
+        u_f, info_f = di_filter.step(x, s, u_nom)
+        f = np.array([x[2], x[3], 0.0, 0.0])
+        np.testing.assert_allclose(info_l.H, info_f.H, atol=1e-12, rtol=0)
+        np.testing.assert_allclose(info_l.LgH, info_f.grad_H @ g, atol=1e-9, rtol=0)
+        np.testing.assert_allclose(info_l.LfH, info_f.LfH, atol=1e-9, rtol=0)
+        np.testing.assert_allclose(info_f.LgH, info_f.grad_H @ g, atol=1e-12, rtol=0)
+        dHdt = info_f.LfH - info_f.grad_H @ f
+        checked_dt += int(np.any(np.abs(dHdt) > 1e-6))
+        np.testing.assert_allclose(u_l, u_f, atol=1e-9, rtol=0)
+        assert np.all(np.isnan(info_l.grad_H))
+    assert checked_dt > 0                     # the moving obstacle made dH/dt matter somewhere

@@ -38,7 +38,7 @@ def config(integrator):
     return {"model": "double_integrator", "model_params": {"a_max": A_MAX}, "library": LIBRARY,
             "horizon": HORIZON, "dt": DT, "integrator": integrator, "robot_radius": ROBOT_R,
             "max_obstacles": 5, "max_plan": 4, "halfplanes": [v for hp in HALFPLANES for v in hp],
-            "state_upper": STATE_UPPER}
+            "state_upper": STATE_UPPER, "gradient": "forward"}
 
 
 @pytest.fixture(scope="module", params=["rk4", "euler"])
