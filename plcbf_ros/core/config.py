@@ -20,7 +20,7 @@ FILTER_KEYS = {
     "model": str, "model_params": dict, "library_file": str, "library": list, "horizon": float, "dt": float,
     "integrator": str, "alpha": float, "qp_backend": str, "qp_solver": str, "robot_radius": float,
     "max_obstacles": int, "max_plan": int, "halfplanes": list, "state_lower": list, "state_upper": list,
-    "fallback_command": list, "unroll": int, "gradient": str,
+    "fallback_command": list, "unroll": int, "gradient": str, "policy_hold": str,
 }
 
 
@@ -178,7 +178,8 @@ def build_filter(cfg: dict, base_dir=None, extra_keys=()) -> SafetyFilter:
                       integrator=integrator, max_obstacles=_typed(cfg, "max_obstacles", int, 8),
                       max_plan=_typed(cfg, "max_plan", int, 1), unroll=_typed(cfg, "unroll", int, 1),
                       qp_backend=backend, qp_solver=_typed(cfg, "qp_solver", str, "osqp"),
-                      gradient=_typed(cfg, "gradient", str, "lie"))
+                      gradient=_typed(cfg, "gradient", str, "lie"),
+                      policy_hold=_typed(cfg, "policy_hold", str, "zoh"))
     try:
         spec.check()
     except ValueError as exc:

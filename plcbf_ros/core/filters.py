@@ -40,6 +40,9 @@ QP_BACKENDS = ("closed_form", "osqp", "qpsolvers")
 # 'lie': only L_g H and L_f H + dH/dt (m + 1 forward tangents; the default, grad_H is NaN in FilterInfo);
 # 'forward' / 'reverse': the full gradient (n + 1 tangents, or a backward pass), reported in FilterInfo.grad_H.
 GRADIENT_MODES = ("lie", "forward", "reverse")
+# 'zoh': policies sampled once per rollout step and held over dt (the sampled closed loop, default);
+# 'continuous': evaluated at every integrator stage.
+POLICY_HOLDS = ("zoh", "continuous")
 
 
 class FilterParams(NamedTuple):
@@ -112,6 +115,7 @@ class FilterSpec:
     qp_backend: str = "closed_form"
     qp_solver: str = "osqp"
     gradient: str = "lie"
+    policy_hold: str = "zoh"
 
     def check(self) -> None:
         if self.integrator not in INTEGRATORS:
@@ -124,6 +128,8 @@ class FilterSpec:
             raise ValueError("max_obstacles: must be >= 1")
         if self.max_plan < 1:
             raise ValueError("max_plan: must be >= 1")
+        if self.policy_hold not in POLICY_HOLDS:
+            raise ValueError(f"policy_hold: unknown '{self.policy_hold}' (known: {list(POLICY_HOLDS)})")
         if self.gradient not in GRADIENT_MODES:
             raise ValueError(f"gradient: unknown '{self.gradient}' (known: {list(GRADIENT_MODES)})")
         if self.qp_backend not in QP_BACKENDS:
@@ -156,11 +162,12 @@ def analyze(spec: FilterSpec, params: FilterParams, x, snapshot: Snapshot, u_nom
             spec.horizon_steps, spec.integrator, spec.unroll)
     f = model.f(x, env)
     G = model.g(x, env)
+    zoh = spec.policy_hold == "zoh"
     if spec.gradient == "lie":
-        H, a, lfh, xs, u_pol = library_values_and_lie_derivatives(*args)
+        H, a, lfh, xs, u_pol = library_values_and_lie_derivatives(*args, zoh=zoh)
         grad_H = jnp.full((H.shape[0], x.shape[0]), jnp.nan, dtype=x.dtype)
     else:
-        H, grad_H, dH_dt, xs, u_pol = library_values_and_gradients(*args, spec.gradient)
+        H, grad_H, dH_dt, xs, u_pol = library_values_and_gradients(*args, spec.gradient, zoh=zoh)
         a = grad_H @ G                              # (P, m) = (g^T grad H)^T
         lfh = grad_H @ f + dH_dt                    # dH_dt != 0 only for moving obstacles
     order = jnp.asarray(lib.order)

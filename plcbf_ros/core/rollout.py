@@ -22,10 +22,17 @@ from .snapshot import Snapshot
 INTEGRATORS = ("euler", "rk4")
 
 
-def integrate_step(model: ControlAffineModel, u_of, x, k, env: Env, dt, integrator: str):
-    """One step of x_dot = f(x) + g(x) pi(x) with the policy evaluated at every stage."""
+def integrate_step(model: ControlAffineModel, u_of, x, k, env: Env, dt, integrator: str, zoh: bool = True):
+    """One step of x_dot = f(x) + g(x) pi(x).
+
+    zoh=True: the policy is sampled once at the step start and held over dt (what the sampled
+    closed loop does: the robot holds each command for one control period). zoh=False: the
+    policy is evaluated at every integrator stage (continuous-time feedback).
+    """
+    u_held = u_of(x, k) if zoh else None
+
     def xdot(z):
-        return model.xdot(z, u_of(z, k), env)
+        return model.xdot(z, u_held if zoh else u_of(z, k), env)
 
     if integrator == "euler":
         x_next = x + dt * xdot(x)
@@ -42,7 +49,7 @@ def integrate_step(model: ControlAffineModel, u_of, x, k, env: Env, dt, integrat
 
 def batched_values(model: ControlAffineModel, groups, group_params, Z, env: Env, ctx: PolicyContext,
                    snapshot: Snapshot, cp: constraints.ConstraintParams, dt, steps: int, integrator: str,
-                   unroll: int = 1):
+                   unroll: int = 1, zoh: bool = True):
     """H_T of every policy from each of B start points.
 
     Args:
@@ -67,7 +74,7 @@ def batched_values(model: ControlAffineModel, groups, group_params, Z, env: Env,
         return constraints.h(x, t0 + k * dt, snapshot, cp, model.position_indices)
 
     def advance(u_of, p, x, k):
-        return integrate_step(model, lambda z, kk: u_of(z, kk, p), x, k, env, dt, integrator)
+        return integrate_step(model, lambda z, kk: u_of(z, kk, p), x, k, env, dt, integrator, zoh)
 
     h_start = jax.vmap(lambda x, t0: h_at(x, 0, t0))(X0, T0)                 # (B,)
 
@@ -90,20 +97,22 @@ def batched_values(model: ControlAffineModel, groups, group_params, Z, env: Env,
     return H, (xs, u0)
 
 
-def _tangent_pass(model, groups, group_params, x0, dirs, env, ctx, snapshot, cp, dt, steps, integrator, unroll):
+def _tangent_pass(model, groups, group_params, x0, dirs, env, ctx, snapshot, cp, dt, steps, integrator, unroll,
+                  zoh=True):
     """H (P,) at x0 and its directional derivatives along each row of dirs (D, n + 1) -> (P, D)."""
     z0 = jnp.concatenate([x0, jnp.zeros(1, dtype=x0.dtype)])
     Z = jnp.broadcast_to(z0, (dirs.shape[0], z0.shape[0]))
 
     def values(Zb):
-        return batched_values(model, groups, group_params, Zb, env, ctx, snapshot, cp, dt, steps, integrator, unroll)
+        return batched_values(model, groups, group_params, Zb, env, ctx, snapshot, cp, dt, steps, integrator, unroll,
+                              zoh)
 
     H, dH, (xs, u0) = jax.jvp(values, (Z,), (dirs,), has_aux=True)
     return H[:, 0], dH, xs, u0
 
 
 def library_values_and_lie_derivatives(model, groups, group_params, x0, env, ctx, snapshot, cp, dt, steps,
-                                       integrator, unroll=1):
+                                       integrator, unroll=1, zoh=True):
     """H (P,), L_g H (P, m), L_f H + dH/dt (P,), rollouts (P, N+1, n), pi(x0) (P, m).
 
     The CBF constraint (eq. 11) uses grad H only through g(x)^T grad H (m numbers) and
@@ -115,12 +124,12 @@ def library_values_and_lie_derivatives(model, groups, group_params, x0, env, ctx
     dirs = jnp.concatenate([jnp.concatenate([G.T, jnp.zeros((G.shape[1], 1), x0.dtype)], axis=1),
                             jnp.concatenate([f, jnp.ones(1, x0.dtype)])[None]])       # (m + 1, n + 1)
     H, dH, xs, u0 = _tangent_pass(model, groups, group_params, x0, dirs, env, ctx, snapshot, cp, dt, steps,
-                                  integrator, unroll)
+                                  integrator, unroll, zoh)
     return H, dH[:, :-1], dH[:, -1], xs, u0
 
 
 def library_values_and_gradients(model, groups, group_params, x0, env, ctx, snapshot, cp, dt, steps, integrator,
-                                 unroll=1, gradient: str = "forward"):
+                                 unroll=1, gradient: str = "forward", zoh: bool = True):
     """H (P,), the full grad_x H (P, n), dH/dt (P,), rollouts (P, N+1, n), pi(x0) (P, m).
 
     gradient: 'forward' (n + 1 tangents in one pass) or 'reverse' (value_and_grad per policy).
@@ -129,14 +138,15 @@ def library_values_and_gradients(model, groups, group_params, x0, env, ctx, snap
     n = x0.shape[0]
     if gradient == "forward":
         H, dH, xs, u0 = _tangent_pass(model, groups, group_params, x0, jnp.eye(n + 1, dtype=x0.dtype), env, ctx,
-                                      snapshot, cp, dt, steps, integrator, unroll)
+                                      snapshot, cp, dt, steps, integrator, unroll, zoh)
         return H, dH[:, :n], dH[:, n], xs, u0
     if gradient != "reverse":
         raise ValueError(f"gradient: unknown '{gradient}' (known: forward, reverse)")
     z0 = jnp.concatenate([x0, jnp.zeros(1, dtype=x0.dtype)])[None]
 
     def per_policy(Z):
-        H, aux = batched_values(model, groups, group_params, Z, env, ctx, snapshot, cp, dt, steps, integrator, unroll)
+        H, aux = batched_values(model, groups, group_params, Z, env, ctx, snapshot, cp, dt, steps, integrator, unroll,
+                                zoh)
         return H[:, 0], aux
 
     jac, (xs, u0) = jax.jacrev(per_policy, has_aux=True)(z0)          # (P, 1, n + 1): one cotangent per policy
@@ -144,7 +154,7 @@ def library_values_and_gradients(model, groups, group_params, x0, env, ctx, snap
     return H, jac[:, 0, :n], jac[:, 0, n], xs, u0
 
 
-def value_and_gradient(model, fn, params, x0, env, ctx, snapshot, cp, dt, steps, integrator, unroll=1):
+def value_and_gradient(model, fn, params, x0, env, ctx, snapshot, cp, dt, steps, integrator, unroll=1, zoh=True):
     """Single-policy convenience: H_T^pi(x0), grad_x (n,), rollout (N+1, n), pi(x0) (m,).
 
     ``params`` is one policy's parameter dict (unstacked).
@@ -155,5 +165,5 @@ def value_and_gradient(model, fn, params, x0, env, ctx, snapshot, cp, dt, steps,
     stacked = {k: jnp.asarray(v)[None] for k, v in params.items()}
     stacked.setdefault("_index", jnp.zeros(1, dtype=jnp.int32))
     H, grad, _, xs, u0 = library_values_and_gradients(model, (group,), (stacked,), x0, env, ctx, snapshot, cp, dt,
-                                                      steps, integrator, unroll)
+                                                      steps, integrator, unroll, zoh=zoh)
     return H[0], grad[0], xs[0], u0[0]

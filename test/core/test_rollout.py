@@ -34,16 +34,17 @@ OBSTACLES = np.array([
 ])
 
 
-def config(integrator):
+def config(integrator, hold="zoh"):
     return {"model": "double_integrator", "model_params": {"a_max": A_MAX}, "library": LIBRARY,
-            "horizon": HORIZON, "dt": DT, "integrator": integrator, "robot_radius": ROBOT_R,
+            "horizon": HORIZON, "dt": DT, "integrator": integrator, "policy_hold": hold, "robot_radius": ROBOT_R,
             "max_obstacles": 5, "max_plan": 4, "halfplanes": [v for hp in HALFPLANES for v in hp],
             "state_upper": STATE_UPPER, "gradient": "forward"}
 
 
-@pytest.fixture(scope="module", params=["rk4", "euler"])
+@pytest.fixture(scope="module", params=[("rk4", "zoh"), ("rk4", "continuous"), ("euler", "zoh")],
+                ids=["rk4-zoh", "rk4-continuous", "euler"])
 def filt(request):
-    return build_filter(config(request.param))
+    return build_filter(config(*request.param))
 
 
 # ---------------------------------------------------------------- NumPy reference
@@ -83,12 +84,15 @@ def np_h_terms(x, t, obstacles):
     return np.array(terms)
 
 
-def np_rollout(entry, x0, integrator, u_nom, plan, obstacles):
+def np_rollout(entry, x0, integrator, u_nom, plan, obstacles, hold="zoh"):
+    """hold='zoh': policy sampled at the step start and held over dt; 'continuous': at every stage."""
     xs, terms = [np.asarray(x0, float)], [np_h_terms(x0, 0.0, obstacles)]
     x = xs[0]
     for k in range(STEPS):
+        u_step = np_policy(entry, x, k, u_nom, plan)
+
         def f(z):
-            return np_xdot(z, np_policy(entry, z, k, u_nom, plan))
+            return np_xdot(z, u_step if hold == "zoh" else np_policy(entry, z, k, u_nom, plan))
         if integrator == "rk4":
             k1 = f(x)
             k2 = f(x + 0.5 * DT * k1)
@@ -129,7 +133,7 @@ def test_H_and_rollouts_match_numpy(filt, plan_id):
     for x in STATES:
         _, info = filt.step(x, snap, u_nom, plan)
         for i, entry in enumerate(LIBRARY):
-            H, xs, _ = np_rollout(entry, x, filt.spec.integrator, u_nom, plan, OBSTACLES)
+            H, xs, _ = np_rollout(entry, x, filt.spec.integrator, u_nom, plan, OBSTACLES, filt.spec.policy_hold)
             assert abs(info.H[i] - H) <= 1e-9, (entry["name"], x, info.H[i], H)
             np.testing.assert_allclose(info.rollouts[i], xs, atol=1e-10, rtol=0)
             np.testing.assert_allclose(info.u_policy[i], np_policy(entry, x, 0, u_nom, plan), atol=1e-15)
@@ -144,14 +148,14 @@ def test_gradient_matches_central_differences(filt):
         _, info = filt.step(x, snap, u_nom)
         for i, entry in enumerate(LIBRARY):
             total += 1
-            _, _, active = np_rollout(entry, x, filt.spec.integrator, u_nom, None, OBSTACLES)
+            _, _, active = np_rollout(entry, x, filt.spec.integrator, u_nom, None, OBSTACLES, filt.spec.policy_hold)
             fd = np.zeros(4)
             smooth = True
             for j in range(4):
                 e = np.zeros(4)
                 e[j] = eps
-                Hp, _, ap = np_rollout(entry, x + e, filt.spec.integrator, u_nom, None, OBSTACLES)
-                Hm, _, am = np_rollout(entry, x - e, filt.spec.integrator, u_nom, None, OBSTACLES)
+                Hp, _, ap = np_rollout(entry, x + e, filt.spec.integrator, u_nom, None, OBSTACLES, filt.spec.policy_hold)
+                Hm, _, am = np_rollout(entry, x - e, filt.spec.integrator, u_nom, None, OBSTACLES, filt.spec.policy_hold)
                 smooth &= ap == active and am == active
                 fd[j] = (Hp - Hm) / (2 * eps)
             if not smooth:          # the active sample/constraint switches: H has a kink here
