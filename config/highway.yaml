@@ -11,8 +11,9 @@ safety_filter:
     robot_radius: 1.6         # m: 1.5 m vehicle + 0.1 m margin for the sampled-data gap
     max_obstacles: 4
     max_plan: 60              # rows of nominal_plan used (MPCC sends 30)
-    # road edges y = +-6 m as half-planes [nx, ny, nz, offset]: n . p >= offset + robot_radius
-    halfplanes: [0.0, 1.0, 0.0, -6.0, 0.0, -1.0, 0.0, -6.0]
+    # road edges as half-planes [nx, ny, nz, offset]: n . p >= offset + robot_radius, i.e. |py| <= 5.0 m
+    # (the body's side, 0.95 m from the centre, stays 5 cm inside the +-6 m edges)
+    halfplanes: [0.0, 1.0, 0.0, -6.6, 0.0, -1.0, 0.0, -6.6]
     # loss of control: |r| <= 2 rad/s, |beta| <= 45 deg; other states unbounded (+-1e9)
     state_lower: [-1.0e9, -1.0e9, -1.0e9, -2.0, -0.7853981633974483, -1.0e9, -1.0e9, -1.0e9]
     state_upper: [1.0e9, 1.0e9, 1.0e9, 2.0, 0.7853981633974483, 1.0e9, 1.0e9, 1.0e9]

@@ -28,12 +28,14 @@ class Episode:
     clearance: np.ndarray
     collided: bool
     policy_names: tuple
+    failure: str | None = None          # world.failure() reason that ended the episode, if any
 
     def summary(self) -> dict:
         ms = self.filter_ms[1:] if len(self.filter_ms) > 1 else self.filter_ms   # first call compiles
         return {
             "steps": int(len(self.u)),
             "collided": bool(self.collided),
+            "failure": self.failure,
             "min_clearance_m": float(np.min(self.clearance)),
             "interventions": int(np.sum(self.intervention > 1e-9)),
             "max_intervention": float(np.max(self.intervention, initial=0.0)),
@@ -45,9 +47,11 @@ class Episode:
 
 
 def run_episode(world, planner, safety_filter=None, steps: int = 400, stop_on_collision: bool = True) -> Episode:
-    """Simulate ``steps`` control steps of length world.dt.
+    """Simulate ``steps`` control steps of length world.dt (stops at the first failure when
+    stop_on_collision).
 
-    world: has ``x0``, ``dt``, ``step(x, u)``, ``visible_obstacles(x, t)``, ``friction(x)``, ``clearance(x, t)``.
+    world: has ``x0``, ``dt``, ``step(x, u)``, ``visible_obstacles(x, t)``, ``friction(x)``, ``clearance(x, t)``
+      and optionally ``failure(x, t) -> reason | None`` (collision, off road, loss of control).
     planner: ``command(x, t, mu) -> u_nom`` (mu: the world's friction estimate); if it has a
       ``plan`` attribute (K, m) after the call, that plan is passed to the filter (nominal policy).
     safety_filter: a SafetyFilter (or None for the unfiltered nominal).
@@ -55,6 +59,8 @@ def run_episode(world, planner, safety_filter=None, steps: int = 400, stop_on_co
     x = np.array(world.x0, dtype=float)
     xs, unom, us, sel, stat, Hs, interv, ms, clear = [x.copy()], [], [], [], [], [], [], [], [world.clearance(x, 0.0)]
     collided = clear[0] < 0
+    failure_of = getattr(world, "failure", None)
+    first_failure = "collision" if collided else None
     names = safety_filter.policy_names if safety_filter is not None else ("none",)
     for k in range(steps):
         t = k * world.dt
@@ -73,9 +79,12 @@ def run_episode(world, planner, safety_filter=None, steps: int = 400, stop_on_co
         c = world.clearance(x, t + world.dt)
         xs.append(x.copy()); unom.append(u_nom); us.append(np.asarray(u)); sel.append(i_sel); stat.append(s)
         Hs.append(H); interv.append(float(np.linalg.norm(np.asarray(u) - u_nom))); ms.append(dt_ms); clear.append(c)
+        reason = failure_of(x, t + world.dt) if failure_of is not None else ("collision" if c < 0 else None)
         if c < 0:
             collided = True
+        if reason is not None:
+            first_failure = first_failure or reason
             if stop_on_collision:
                 break
     return Episode(np.array(xs), np.array(unom), np.array(us), np.array(sel), np.array(stat), np.array(Hs),
-                   np.array(interv), np.array(ms), np.array(clear), bool(collided), tuple(names))
+                   np.array(interv), np.array(ms), np.array(clear), bool(collided), tuple(names), first_failure)

@@ -7,6 +7,9 @@ y = -4, 0, 4 (road edges at +-6 m); a black-ice circle (mu = 0.25) centred at x 
 probability 0.5, in another lane at x clipped to [75, 85]); vehicle radius 1.5 m; start x = 5 m,
 V = 10 m/s; 14 s episodes at dt = 0.05 s.
 
+Road edges: the body leaves the road when its side (half width 0.95 m) crosses an edge, i.e.
+|py| > 5.05 m; the filter keeps |py| <= 5.0 m (half-planes in config/highway.yaml).
+
 Sensing: obstacles are reported only when their surface is within ``sensing_range`` of the vehicle
 centre (default 30 m). Rear-wheel braking on ice is friction limited to mu Fz_r / m = 1.23 m/s^2,
 so stopping from 10 m/s takes 10^2 / (2 * 1.23) = 41 m, plus the 3.5 m clearance: an obstacle first
@@ -31,6 +34,7 @@ from ..core.vehicle import STATE_NAMES, INPUT_NAMES, VehicleParams, vehicle
 LANES = (-4.0, 0.0, 4.0)
 LANE_WIDTH = 4.0
 ROAD_HALF_WIDTH = 6.0
+VEHICLE_HALF_WIDTH = 0.95      # off the road = the body's side beyond the road edge
 BETA_MAX = math.radians(45.0)
 R_MAX = 2.0
 
@@ -97,7 +101,7 @@ class HighwayWorld:
         """'collision', 'off_road', 'loss_of_control' or None."""
         if self.clearance(x, t) < 0:
             return "collision"
-        if abs(x[1]) > ROAD_HALF_WIDTH - self.robot_radius:
+        if abs(x[1]) > ROAD_HALF_WIDTH - VEHICLE_HALF_WIDTH:
             return "off_road"
         if abs(x[4]) > BETA_MAX or abs(x[3]) > R_MAX:
             return "loss_of_control"
@@ -134,6 +138,18 @@ def _rk4_step(model, dt):
     return step
 
 
-def filter_halfplanes(robot_radius: float = 1.5):
-    """Road edges as half-planes n . p >= offset + r (for the filter config)."""
-    return [0.0, 1.0, 0.0, -ROAD_HALF_WIDTH, 0.0, -1.0, 0.0, -ROAD_HALF_WIDTH]
+class LaneKeepPlanner:
+    """A simple obstacle-unaware nominal: hold the nearest lane centre, track v_ref (no plan).
+
+    Used where the MPCC is not wanted (tests, a baseline); the scenario's nominal is the MPCC.
+    """
+
+    def __init__(self, v_ref: float = 10.0):
+        self.v_ref = v_ref
+        self.plan = None
+
+    def command(self, x, t: float = 0.0, mu: float = 1.0) -> np.ndarray:
+        lane = LANE_WIDTH * round(float(x[1]) / LANE_WIDTH)
+        delta_des = np.clip(-0.15 * (x[1] - lane) - 0.6 * x[2] - 0.1 * x[3], -0.3, 0.3)
+        tau_des = 0.5 * (self.v_ref - x[5]) * 2500.0 * 0.35
+        return np.array([8.0 * (delta_des - x[6]), 20.0 * (np.clip(tau_des, -4000, 4000) - x[7])])
