@@ -39,6 +39,12 @@ setup(
     python_requires=">=3.10",
     entry_points={
         "console_scripts": [
+            "safety_filter = plcbf_ros.nodes.safety_filter:main",
+            "simulator = plcbf_ros.nodes.simulator:main",
+            "nominal_planner = plcbf_ros.nodes.nominal_planner:main",
+            "command_relay = plcbf_ros.nodes.relay:main",
+            "plcbf-launch = plcbf_ros.eval.launch:main",
+            "plcbf-eval = plcbf_ros.eval.cli:main",
             "plcbf-demo = plcbf_ros.eval.demo:main",
         ],
     },

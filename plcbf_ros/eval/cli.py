@@ -1,0 +1,32 @@
+"""`plcbf-eval <scenario>`: closed-loop evaluations without ROS transport (paper Tables I-II)."""
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="plcbf-eval", description=__doc__.splitlines()[0])
+    sub = ap.add_subparsers(dest="scenario", required=True)
+    hw = sub.add_parser("highway", help="Table I: highway with black ice")
+    hw.add_argument("--trials", type=int, default=50)
+    hw.add_argument("--seed", type=int, default=0)
+    hw.add_argument("--out", default="out/highway_eval")
+    hw.add_argument("--workers", type=int, default=1)
+    hw.add_argument("--vref", type=float, default=10.0, help="MPCC target speed and initial speed [m/s]")
+    hw.add_argument("--methods", nargs="*", default=None,
+                    help="subset, e.g. PL-CBF PCBF:stop (default: PL-CBF and PCBF stop/left/right)")
+    hw.add_argument("--planner", choices=("mpcc", "lane_keep"), default="mpcc")
+    hw.add_argument("--sweep-vref", action="store_true", help="compute the v_ref^max column instead")
+    hw.add_argument("--plot", action="store_true", help="also draw the Fig. 2-like plot")
+    hw.add_argument("--plot-trial", type=int, default=0)
+    args = ap.parse_args(argv)
+    if args.scenario == "highway":
+        from .highway_eval import main_highway
+
+        return main_highway(args)
+    return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,247 @@
+"""Table I of the paper (highway with black ice): PL-CBF vs single-fallback PCBF, no ROS transport.
+
+Each trial samples one obstacle layout (scenarios.highway.sample_layout, seeded); every method
+runs the same layouts with the same simulator, MPCC nominal planner and filter functions that the
+ROS nodes use. A trial fails on collision, leaving the road or loss of control; it is counted
+``infeasible`` when the filter could not certify any step (NO_SAFE_POLICY or QP_INFEASIBLE),
+whether or not it then failed (the paper's column merges both: see ``fail_or_infeasible``).
+
+Methods (the ``method`` strings of results.json):
+  PL-CBF  with Pi = {stop, left, right, nominal}  (config/highway_library.yaml)
+  PCBF    with a single fallback (``fallback`` = stop | left | right): the same machinery, a
+          one-policy library (paper Sec. II-B).
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+
+METHODS = (("PL-CBF", "library"), ("PCBF", "stop"), ("PCBF", "left"), ("PCBF", "right"))
+EPISODE_STEPS = 280            # 14 s at dt = 0.05
+
+
+@dataclasses.dataclass
+class TrialResult:
+    method: str
+    fallback: str
+    trial: int
+    v_ref: float
+    failure: str | None
+    infeasible_steps: int
+    steps: int
+    ms: list
+    min_clearance: float
+    final_x: float
+
+
+def _filter_for(fallback: str, config_dir: Path):
+    from ..core.config import load_filter, load_library_entries, resolve_path
+
+    cfg = config_dir / "highway.yaml"
+    if fallback == "library":
+        return load_filter(cfg)
+    entries = load_library_entries(resolve_path("highway_library.yaml", config_dir))
+    chosen = [e for e in entries if e["name"] == fallback]
+    if not chosen:
+        raise ValueError(f"fallback: no policy named '{fallback}' in highway_library.yaml")
+    return load_filter(cfg, overrides={"library": chosen})
+
+
+def _planner(v_ref: float, kind: str):
+    if kind == "mpcc":
+        from ..scenarios.mpcc import MPCCPlanner
+
+        return MPCCPlanner(v_ref=v_ref)
+    from ..scenarios.highway import LaneKeepPlanner
+
+    return LaneKeepPlanner(v_ref=v_ref)
+
+
+_WORKER: dict = {}
+
+
+def _init_worker(config_dir: str, planner: str):
+    from ..precision import configure_cpu_runtime, enable_x64
+
+    configure_cpu_runtime()
+    enable_x64()
+    _WORKER.update(config_dir=config_dir, planner=planner, filters={})
+
+
+def run_trial(job) -> TrialResult:
+    """One (method, fallback, trial, seed, v_ref) job in this process (filters cached per process)."""
+    from ..core.status import Status
+    from ..scenarios.closed_loop import run_episode
+    from ..scenarios.highway import HighwayWorld, sample_layout
+
+    method, fallback, trial, seed, v_ref = job
+    filters = _WORKER["filters"]
+    if fallback not in filters:
+        filters[fallback] = _filter_for(fallback, Path(_WORKER["config_dir"]))
+    filt = filters[fallback]
+    layout = sample_layout(np.random.default_rng([seed, trial]))
+    world = HighwayWorld(obstacles=layout, v0=v_ref)
+    _set_v_ref(filt, v_ref)
+    ep = run_episode(world, _planner(v_ref, _WORKER["planner"]), filt, steps=EPISODE_STEPS, stop_on_collision=True)
+    bad = (int(Status.NO_SAFE_POLICY), int(Status.QP_INFEASIBLE))
+    return TrialResult(method, fallback, trial, v_ref, ep.failure, int(np.isin(ep.status, bad).sum()),
+                       int(len(ep.u)), [float(v) for v in ep.filter_ms[1:]], float(np.min(ep.clearance)),
+                       float(ep.states[-1][0]))
+
+
+def run_trials(jobs, config_dir: str, planner: str = "mpcc", progress=None) -> list:
+    """Run jobs sequentially in this process; returns TrialResults."""
+    _init_worker(config_dir, planner)
+    out = []
+    for job in jobs:
+        out.append(run_trial(job))
+        if progress is not None:
+            progress(out[-1])
+    return out
+
+
+def _set_v_ref(filt, v_ref: float):
+    """The lane-keeping fallback inside the nominal policy tracks the scenario's v_ref."""
+    params = filt.params
+    groups = []
+    for g in params.policy_params:
+        g = dict(g)
+        if "plan_or_lane_keep" in g:
+            sub = dict(g["plan_or_lane_keep"])
+            sub["v_ref"] = np.full_like(np.asarray(sub["v_ref"]), v_ref)
+            g["plan_or_lane_keep"] = sub
+        groups.append(g)
+    filt.params = params._replace(policy_params=tuple(groups))
+
+
+def _parallel(jobs, config_dir, planner, workers, progress):
+    if workers <= 1:
+        return run_trials(jobs, config_dir, planner, progress)
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")           # JAX is not fork-safe
+    results = []
+    # Jobs sorted by fallback so each worker reuses its compiled filters.
+    ordered = sorted(jobs, key=lambda j: (j[1], j[2]))
+    with ctx.Pool(workers, initializer=_init_worker, initargs=(config_dir, planner)) as pool:
+        for r in pool.imap_unordered(run_trial, ordered, chunksize=1):
+            progress(r)
+            results.append(r)
+    return results
+
+
+def summarize(results: list, methods=METHODS) -> list:
+    rows = []
+    for method, fallback in methods:
+        rs = [r for r in results if r.method == method and r.fallback == fallback]
+        if not rs:
+            continue
+        ms = np.concatenate([np.asarray(r.ms) for r in rs if r.ms]) if any(r.ms for r in rs) else np.zeros(1)
+        failures = [r for r in rs if r.failure is not None]
+        rows.append({
+            "method": method, "fallback": "library" if fallback == "library" else fallback,
+            "v_ref": rs[0].v_ref, "trials": len(rs), "failures": len(failures),
+            "infeasible": sum(r.infeasible_steps > 0 for r in rs),
+            "fail_or_infeasible": sum((r.failure is not None) or r.infeasible_steps > 0 for r in rs),
+            "collisions": sum(r.failure == "collision" for r in failures),
+            "off_road": sum(r.failure == "off_road" for r in failures),
+            "loss_of_control": sum(r.failure == "loss_of_control" for r in failures),
+            "ms_p50": float(np.percentile(ms, 50)), "ms_mean": float(np.mean(ms)), "ms_p99": float(np.percentile(ms, 99)),
+        })
+    return rows
+
+
+def table_markdown(rows, vmax=None) -> str:
+    lines = ["| Algorithm | Fallback | Fail (collision / off-road / loss of control) | Infeasible trials | "
+             "v_ref^max [m/s] | Time p50 / mean [ms] |", "|---|---|---|---|---|---|"]
+    for r in rows:
+        fb = "Pi" if r["fallback"] == "library" else f"pi_{r['fallback']}"
+        key = f"{r['method']}:{r['fallback']}"
+        v = "" if not vmax or key not in vmax else (f"{vmax[key]:.2f}" if vmax[key] is not None else "< 0.25")
+        pct = 100.0 * r["failures"] / r["trials"]
+        lines.append(f"| {r['method']} | {fb} | {r['failures']}/{r['trials']} ({pct:.1f}%) = {r['collisions']} / "
+                     f"{r['off_road']} / {r['loss_of_control']} | {r['infeasible']}/{r['trials']} | {v} | "
+                     f"{r['ms_p50']:.3f} / {r['ms_mean']:.3f} |")
+    return "\n".join(lines) + "\n"
+
+
+def sweep_vref(methods, layouts: int, seed: int, config_dir: str, planner: str, workers: int, progress) -> dict:
+    """Largest v_ref on the 0.25 m/s grid up to 10 m/s for which every layout passes (per method).
+
+    Bisection on the grid, assuming that passing is monotone in speed (checked at the end: the
+    reported speed passed and the next grid speed, if any, failed).
+    """
+    grid = [0.25 * k for k in range(1, 41)]
+    out = {}
+    for method, fallback in methods:
+        cache = {}
+
+        def passes(i):
+            if i not in cache:
+                jobs = [(method, fallback, t, seed, grid[i]) for t in range(layouts)]
+                res = _parallel(jobs, config_dir, planner, workers, progress)
+                cache[i] = all(r.failure is None and r.infeasible_steps == 0 for r in res)
+            return cache[i]
+
+        if passes(len(grid) - 1):
+            out[f"{method}:{fallback}"] = grid[-1]
+            continue
+        lo, hi = -1, len(grid) - 1         # grid[hi] fails; grid[lo] passes (lo = -1: none known)
+        while hi - lo > 1:
+            mid = (lo + hi) // 2
+            if passes(mid):
+                lo = mid
+            else:
+                hi = mid
+        out[f"{method}:{fallback}"] = grid[lo] if lo >= 0 else None
+    return out
+
+
+def main_highway(args) -> int:
+    from ..core.config import resolve_path
+
+    config_dir = str(resolve_path("highway.yaml", key="config").parent)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    methods = [m for m in METHODS if args.methods is None or f"{m[0]}:{m[1]}" in args.methods
+               or m[0] in args.methods]
+    done = {"n": 0}
+    t0 = time.time()
+
+    def progress(r):
+        done["n"] += 1
+        tag = "ok" if r.failure is None else r.failure
+        print(f"\r  [{done['n']:4d}/{done['total']}] {r.method}:{r.fallback} trial {r.trial:3d} v_ref {r.v_ref:5.2f} "
+              f"-> {tag:<16s} ({time.time() - t0:6.1f} s)", end="", flush=True)
+
+    if args.sweep_vref:
+        done["total"] = "?"
+        vmax = sweep_vref(methods, args.trials, args.seed, config_dir, args.planner, args.workers, progress)
+        print()
+        (out / "vref_max.json").write_text(json.dumps(vmax, indent=2))
+        print(json.dumps(vmax))
+        return 0
+    jobs = [(m, fb, t, args.seed, args.vref) for (m, fb) in methods for t in range(args.trials)]
+    done["total"] = len(jobs)
+    results = _parallel(jobs, config_dir, args.planner, args.workers, progress)
+    print()
+    rows = summarize(results, methods)
+    vmax_path = out / "vref_max.json"
+    vmax = json.loads(vmax_path.read_text()) if vmax_path.exists() else None
+    (out / "results.json").write_text(json.dumps(rows, indent=2))
+    (out / "trials.json").write_text(json.dumps([dataclasses.asdict(r) | {"ms": None} for r in results], indent=1))
+    md = (f"Highway with black ice, {args.trials} trials at v_ref = {args.vref} m/s (seed {args.seed}, "
+          f"planner {args.planner}, sensing range 30 m)\n\n" + table_markdown(rows, vmax))
+    (out / "results.md").write_text(md)
+    print(md)
+    if args.plot:
+        from .highway_plot import plot_trial
+
+        plot_trial(out / "highway.png", config_dir, args.seed, args.plot_trial, args.vref, args.planner)
+        print(f"plot: {out / 'highway.png'}")
+    return 0
