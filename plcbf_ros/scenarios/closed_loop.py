@@ -46,7 +46,8 @@ class Episode:
         }
 
 
-def run_episode(world, planner, safety_filter=None, steps: int = 400, stop_on_collision: bool = True) -> Episode:
+def run_episode(world, planner, safety_filter=None, steps: int = 400, stop_on_collision: bool = True,
+                on_step=None) -> Episode:
     """Simulate ``steps`` control steps of length world.dt (stops at the first failure when
     stop_on_collision).
 
@@ -55,6 +56,7 @@ def run_episode(world, planner, safety_filter=None, steps: int = 400, stop_on_co
     planner: ``command(x, t, mu) -> u_nom`` (mu: the world's friction estimate); if it has a
       ``plan`` attribute (K, m) after the call, that plan is passed to the filter (nominal policy).
     safety_filter: a SafetyFilter (or None for the unfiltered nominal).
+    on_step: optional callback (k, x, info) after each filter step (info = FilterInfo).
     """
     x = np.array(world.x0, dtype=float)
     xs, unom, us, sel, stat, Hs, interv, ms, clear = [x.copy()], [], [], [], [], [], [], [], [world.clearance(x, 0.0)]
@@ -75,6 +77,8 @@ def run_episode(world, planner, safety_filter=None, steps: int = 400, stop_on_co
             u, info = safety_filter.step(x, snap, u_nom, plan)
             dt_ms = (time.perf_counter() - t0) * 1e3
             s, H, i_sel = int(info.status), np.asarray(info.H), int(info.selected)
+            if on_step is not None:
+                on_step(k, x, info)
         x = world.step(x, u)
         c = world.clearance(x, t + world.dt)
         xs.append(x.copy()); unom.append(u_nom); us.append(np.asarray(u)); sel.append(i_sel); stat.append(s)
