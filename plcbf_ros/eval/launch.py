@@ -63,7 +63,7 @@ def _diag_values(msg) -> dict:
 
 
 def run(scenario: str, out: Path, duration: float, params_file=None, rate_factor: float = 1.0,
-        max_steps=None, domain_id=None, quiet=False) -> dict:
+        max_steps=None, domain_id=None, quiet=False, seed: int = -1) -> dict:
     """Run one episode over ROS; returns the summary dict (also written to out/summary.json)."""
     from ..core.config import resolve_path
     from ..scenarios import get_scenario
@@ -81,7 +81,7 @@ def run(scenario: str, out: Path, duration: float, params_file=None, rate_factor
 
     from ..ros.recorder import Recorder
 
-    world = sc.world()
+    world = sc.world(seed)
     steps_cap = int(max_steps if max_steps is not None else round(duration / world.dt))
     rclpy.init()
     traj, diags, selected = [], [], []
@@ -111,8 +111,10 @@ def run(scenario: str, out: Path, duration: float, params_file=None, rate_factor
             rclpy.spin_once(rec, timeout_sec=0.1)
             if procs["safety_filter"][0].poll() is not None or time.monotonic() > ready_by:
                 raise RuntimeError(f"safety_filter did not become ready; see {out / 'safety_filter.log'}")
-        procs["nominal_planner"] = _start("nominal_planner", ["-p", f"scenario:={scenario}"], env, out)
+        procs["nominal_planner"] = _start("nominal_planner", ["-p", f"scenario:={scenario}",
+                                                              "-p", f"layout_seed:={int(seed)}"], env, out)
         procs["simulator"] = _start("simulator", ["-p", f"scenario:={scenario}", "-p", f"max_steps:={steps_cap}",
+                                                  "-p", f"layout_seed:={int(seed)}",
                                                   "-p", f"rate_factor:={float(rate_factor)}",
                                                   "-p", f"summary_path:={out / 'sim_summary.json'}"], env, out)
         wall_limit = 60.0 + 2.0 * duration / rate_factor
@@ -200,10 +202,13 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, default=None, help="output directory (default out/<scenario>-<time>)")
     ap.add_argument("--params", default=None, help="safety_filter parameters file (default config/<scenario>.yaml)")
     ap.add_argument("--rate-factor", type=float, default=1.0, help="simulated seconds per wall second")
+    ap.add_argument("--seed", type=int, default=-1, help="random obstacle layout (highway); -1: the default layout")
+    ap.add_argument("--domain-id", type=int, default=None, help="ROS_DOMAIN_ID (default: derived from the pid)")
     args = ap.parse_args(argv)
     out = args.out or Path("out") / f"{args.scenario}-{time.strftime('%Y%m%d-%H%M%S')}"
     print(f"plcbf-launch {args.scenario}: simulator + nominal_planner + safety_filter, outputs in {out}")
-    s = run(args.scenario, out, args.duration, args.params, args.rate_factor)
+    s = run(args.scenario, out, args.duration, args.params, args.rate_factor, domain_id=args.domain_id,
+            seed=args.seed)
     if s["error"]:
         print(f"  FAILED: {s['error']}")
         return 1

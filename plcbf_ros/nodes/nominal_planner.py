@@ -1,7 +1,10 @@
 """`nominal_planner` node: the scenario's obstacle-unaware nominal planner (ROS-free logic).
 
 Publishes one nominal_cmd (Float64MultiArray) per received state, i.e. at the simulator's
-control rate. It knows nothing about obstacles: the safety filter sits between it and the robot.
+control rate, and, for planners that plan (the highway MPCC), the planned input sequence on
+nominal_plan (Float64MultiArray, dims ('steps', 'inputs'), one row per dt = 0.05 s, row 0 = now).
+It subscribes friction (std_msgs/Float64) for planners that use the friction estimate. It knows
+nothing about obstacles: the safety filter sits between it and the robot.
 """
 from __future__ import annotations
 
@@ -9,13 +12,13 @@ import sys
 
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64MultiArray
+from std_msgs.msg import Float64, Float64MultiArray
 
 from ..ros import conversions as conv
 from ..scenarios import get_scenario
 from .common import StartupError, declare_defaults, spin_main
 
-DEFAULTS = {"scenario": "double_integrator"}
+DEFAULTS = {"scenario": "double_integrator", "layout_seed": -1}
 
 
 class NominalPlannerNode(Node):
@@ -26,10 +29,17 @@ class NominalPlannerNode(Node):
             sc = get_scenario(self.get_parameter("scenario").value)
         except ValueError as exc:
             raise StartupError(self.get_name(), str(exc)) from None
-        self.world = sc.world()
-        self.planner = sc.planner()
+        self.world = sc.world(int(self.get_parameter("layout_seed").value))
+        self.planner = sc.planner(self.world)
+        self.mu = 1.0
         self.pub = self.create_publisher(Float64MultiArray, "nominal_cmd", 10)
+        self.pub_plan = self.create_publisher(Float64MultiArray, "nominal_plan", 10)
         self.create_subscription(JointState, "state", self._on_state, 10)
+        self.create_subscription(Float64, "friction", self._on_friction, 10)
+
+    def _on_friction(self, msg):
+        if msg.data > 0 and msg.data == msg.data:
+            self.mu = float(msg.data)
 
     def _on_state(self, msg):
         try:
@@ -37,7 +47,12 @@ class NominalPlannerNode(Node):
         except conv.MessageError as exc:
             self.get_logger().error(f"state ignored: {exc}", throttle_duration_sec=2.0)
             return
-        self.pub.publish(conv.command_to_msg(self.planner.command(x)))
+        t = self.get_clock().now().nanoseconds * 1e-9
+        u = self.planner.command(x, t, self.mu)
+        plan = getattr(self.planner, "plan", None)
+        if plan is not None:          # plan first: the filter uses the latest plan with this command
+            self.pub_plan.publish(conv.plan_to_msg(plan))
+        self.pub.publish(conv.command_to_msg(u))
 
 
 def main(args=None) -> int:

@@ -25,7 +25,7 @@ from ..ros import conversions as conv
 from ..scenarios import get_scenario
 from .common import StartupError, declare_defaults, qos_by_name
 
-DEFAULTS = {"scenario": "double_integrator", "rate_factor": 1.0, "cmd_timeout": 0.5, "max_steps": 800,
+DEFAULTS = {"scenario": "double_integrator", "layout_seed": -1, "rate_factor": 1.0, "cmd_timeout": 0.5, "max_steps": 800,
             "stop_on_collision": True, "stop_on_goal": True, "summary_path": "", "frame_id": "map",
             "publish_clock": True}
 
@@ -36,7 +36,7 @@ class SimulatorNode(Node):
         declare_defaults(self, DEFAULTS)
         p = {k: self.get_parameter(k).value for k in DEFAULTS}
         try:
-            self.world = get_scenario(p["scenario"]).world()
+            self.world = get_scenario(p["scenario"]).world(int(p["layout_seed"]))
             if not p["rate_factor"] > 0:
                 raise ValueError(f"rate_factor: must be > 0, got {p['rate_factor']}")
         except ValueError as exc:

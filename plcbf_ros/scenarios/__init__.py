@@ -10,17 +10,40 @@ import dataclasses
 
 @dataclasses.dataclass(frozen=True)
 class Scenario:
+    """world(seed) builds the world (seed picks a random layout where the scenario has one);
+    planner(world) builds the nominal planner for it."""
+
     name: str
-    world: type
-    planner: type
+    world: object
+    planner: object
     filter_config: str
+
+
+def _highway_world(seed=None):
+    import numpy as np
+
+    from .highway import HighwayWorld, sample_layout
+
+    if seed is None or seed < 0:
+        return HighwayWorld()
+    return HighwayWorld(obstacles=sample_layout(np.random.default_rng([int(seed), 0])))
+
+
+def _highway_planner(world):
+    from .mpcc import MPCCPlanner
+
+    return MPCCPlanner(v_ref=world.v0)
 
 
 def _registry():
     from .double_integrator import DoubleIntegratorWorld, GoToGoalPlanner
 
-    return {"double_integrator": Scenario("double_integrator", DoubleIntegratorWorld, GoToGoalPlanner,
-                                          "double_integrator.yaml")}
+    return {
+        "double_integrator": Scenario("double_integrator", lambda seed=None: DoubleIntegratorWorld(),
+                                      lambda world: GoToGoalPlanner(goal=world.goal, a_max=world.a_max),
+                                      "double_integrator.yaml"),
+        "highway": Scenario("highway", _highway_world, _highway_planner, "highway.yaml"),
+    }
 
 
 def get_scenario(name: str) -> Scenario:
