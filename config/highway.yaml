@@ -8,6 +8,7 @@ safety_filter:
     integrator: rk4
     alpha: 5.0
     qp_backend: closed_form
+    barrier_margin: 0.05      # QP keeps H >= 0.05 (sampled-data gap; certification still H > 0)
     robot_radius: 1.6         # m: 1.5 m vehicle + 0.1 m margin for the sampled-data gap
     max_obstacles: 4
     max_plan: 60              # rows of nominal_plan used (MPCC sends 30)

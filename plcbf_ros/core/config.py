@@ -21,6 +21,7 @@ FILTER_KEYS = {
     "integrator": str, "alpha": float, "qp_backend": str, "qp_solver": str, "robot_radius": float,
     "max_obstacles": int, "max_plan": int, "halfplanes": list, "state_lower": list, "state_upper": list,
     "fallback_command": list, "unroll": int, "gradient": str, "policy_hold": str,
+    "barrier_margin": float,
 }
 
 
@@ -171,7 +172,7 @@ def build_filter(cfg: dict, base_dir=None, extra_keys=()) -> SafetyFilter:
         params = make_params(model, library, robot_radius=_typed(cfg, "robot_radius", float, 0.0),
                              halfplanes=np.asarray(hp, float).reshape(-1, 4) if hp else None,
                              state_lower=bounds("state_lower"), state_upper=bounds("state_upper"),
-                             fallback_u=fallback)
+                             fallback_u=fallback, barrier_margin=_typed(cfg, "barrier_margin", float, 0.0))
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
     spec = FilterSpec(model=model, library=library, horizon_steps=int(round(horizon / dt)), dt=dt,

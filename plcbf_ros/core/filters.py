@@ -54,6 +54,7 @@ class FilterParams(NamedTuple):
     u_min: jnp.ndarray             # (m,)
     u_max: jnp.ndarray             # (m,)
     fallback_u: jnp.ndarray        # (m,) command for non-finite state/snapshot
+    barrier_margin: jnp.ndarray = 0.0   # () QP tightening eps: alpha (H - eps) (sampled-data robustness)
 
 
 class FilterInfo(NamedTuple):
@@ -172,7 +173,9 @@ def analyze(spec: FilterSpec, params: FilterParams, x, snapshot: Snapshot, u_nom
         lfh = grad_H @ f + dH_dt                    # dH_dt != 0 only for moving obstacles
     order = jnp.asarray(lib.order)
     H, grad_H, a, lfh, xs, u_pol = H[order], grad_H[order], a[order], lfh[order], xs[order], u_pol[order]
-    b = -params.alphas * H - lfh                    # (P,): K_cbf = {u : a . u >= b} (eq. 11)
+    # (P,): K_cbf = {u : a . u >= b} (eq. 11), tightened by barrier_margin: the sampled closed loop
+    # then settles at H ~ eps instead of creeping a few O(dt^2) below 0 and losing certification.
+    b = -params.alphas * (H - params.barrier_margin) - lfh
     safe = H > 0
     vol = jnp.where(safe, admissible_fraction(a, b, params.u_min, params.u_max), 0.0)
     any_safe = jnp.any(safe)
@@ -299,11 +302,13 @@ class SafetyFilter:
 
 
 def make_params(model: ControlAffineModel, library: Library, robot_radius: float = 0.0, halfplanes=None,
-                state_lower=None, state_upper=None, fallback_u=None) -> FilterParams:
+                state_lower=None, state_upper=None, fallback_u=None, barrier_margin: float = 0.0) -> FilterParams:
     """Assemble FilterParams from a model, a validated library and constraint settings."""
     fb = np.zeros(model.m) if fallback_u is None else np.asarray(fallback_u, float)
     if fb.shape != (model.m,) or not np.all(np.isfinite(fb)):
         raise ValueError(f"fallback_command: must be {model.m} finite numbers")
     cp = make_constraint_params(model.n, robot_radius, halfplanes, state_lower, state_upper)
+    if not barrier_margin >= 0:
+        raise ValueError("barrier_margin: must be >= 0")
     return FilterParams(jnp.asarray(library.alphas), library.params, cp, jnp.asarray(model.u_min, dtype=float),
-                        jnp.asarray(model.u_max, dtype=float), jnp.asarray(fb))
+                        jnp.asarray(model.u_max, dtype=float), jnp.asarray(fb), jnp.asarray(float(barrier_margin)))
