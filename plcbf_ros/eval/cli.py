@@ -21,6 +21,10 @@ def main(argv=None) -> int:
     hw.add_argument("--plot", action="store_true", help="also draw the Fig. 2-like plot")
     hw.add_argument("--plot-trial", type=int, default=0)
     args = ap.parse_args(argv)
+    from ..precision import configure_cpu_runtime, enable_x64
+
+    configure_cpu_runtime()
+    enable_x64()
     if args.scenario == "highway":
         from .highway_eval import main_highway
 

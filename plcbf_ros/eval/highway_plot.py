@@ -19,7 +19,7 @@ def plot_trial(path, config_dir, seed: int, trial: int, v_ref: float, planner: s
     from .highway_eval import METHODS, _filter_for, _planner, _set_v_ref
 
     layout = sample_layout(np.random.default_rng([seed, trial]))
-    fig, ax = plt.subplots(figsize=(14, 4.2))
+    fig, ax = plt.subplots(figsize=(14, 3.4))
     world = HighwayWorld(obstacles=layout, v0=v_ref)
     ax.add_patch(plt.Circle(world.ice_center, world.ice_radius, color="lightblue", alpha=0.6, label="black ice (mu 0.25)"))
     for y in (-ROAD_HALF_WIDTH, ROAD_HALF_WIDTH):
@@ -43,7 +43,8 @@ def plot_trial(path, config_dir, seed: int, trial: int, v_ref: float, planner: s
         ep = run_episode(world, _planner(v_ref, planner), filt, steps=280, on_step=on_step)
         key = f"{method}:{fallback}"
         label = f"{method} ({fallback})" + ("" if ep.failure is None else f": {ep.failure}")
-        ax.plot(ep.states[:, 0], ep.states[:, 1], color=COLORS[key], lw=2 if method == "PL-CBF" else 1.2, label=label)
+        ax.plot(ep.states[:, 0], ep.states[:, 1], color=COLORS[key], lw=2.5 if method == "PL-CBF" else 1.2, label=label,
+                zorder=6 if method == "PL-CBF" else 3)
         if ep.failure is not None:
             ax.plot(ep.states[-1, 0], ep.states[-1, 1], "x", color=COLORS[key], ms=10, mew=2)
         if "rollouts" in best:
