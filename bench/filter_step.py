@@ -22,7 +22,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from plcbf_ros.precision import enable_x64  # noqa: E402
+from plcbf_ros.precision import configure_cpu_runtime, enable_x64  # noqa: E402
 
 
 def machine() -> dict:
@@ -36,7 +36,8 @@ def machine() -> dict:
         pass
     import jax
 
-    return {"cpu": cpu, "cores": os.cpu_count(), "jax": jax.__version__, "device": str(jax.devices()[0])}
+    return {"cpu": cpu, "cores": os.cpu_count(), "jax": jax.__version__, "device": str(jax.devices()[0]),
+            "xla_flags": os.environ.get("XLA_FLAGS", "")}
 
 
 def scenario_inputs(name: str, overrides: dict):
@@ -58,7 +59,27 @@ def scenario_inputs(name: str, overrides: dict):
         inputs = [(x, make_snapshot(world.visible_obstacles(x, 0.0), 1.0, f.spec.max_obstacles), planner.command(x), None)
                   for x in ep.states[:-1]]
         return factory, inputs
-    raise SystemExit(f"unknown scenario '{name}' (known: double_integrator)")
+    if name == "highway":
+        from plcbf_ros.scenarios.closed_loop import run_episode
+        from plcbf_ros.scenarios.highway import HighwayWorld
+        from plcbf_ros.scenarios.mpcc import MPCCPlanner
+
+        def factory(**extra):
+            return load_filter(Path(__file__).resolve().parents[1] / "config" / "highway.yaml",
+                               overrides={**overrides, **extra})
+
+        world = HighwayWorld()
+        f = factory()
+        planner = MPCCPlanner(v_ref=10.0)
+        inputs = []
+
+        def record(k, x, info):
+            snap = make_snapshot(world.visible_obstacles(x), world.friction(x), f.spec.max_obstacles)
+            inputs.append((np.array(x), snap, np.asarray(info.u_nom), None if planner.plan is None else planner.plan.copy()))
+
+        run_episode(world, planner, f, steps=280, on_step=record)
+        return factory, inputs
+    raise SystemExit(f"unknown scenario '{name}' (known: double_integrator, highway)")
 
 
 def time_steps(filt, inputs, n_steps: int):
@@ -81,9 +102,13 @@ def main(argv=None) -> int:
     ap.add_argument("--scenario", default="double_integrator")
     ap.add_argument("--steps", type=int, default=2000)
     ap.add_argument("--unroll", type=int, default=None, help="override lax.scan unroll")
+    ap.add_argument("--integrator", default=None, help="override the config's integrator (euler, rk2, rk4)")
     args = ap.parse_args(argv)
+    configure_cpu_runtime()      # as the nodes do (single-threaded XLA CPU kernels unless XLA_FLAGS is set)
     enable_x64()
     overrides = {} if args.unroll is None else {"unroll": args.unroll}
+    if args.integrator is not None:
+        overrides["integrator"] = args.integrator
     factory, inputs = scenario_inputs(args.scenario, overrides)
     filt = factory()
     compile_s, ms = time_steps(filt, inputs, args.steps)

@@ -19,7 +19,7 @@ from .models import ControlAffineModel, Env
 from .policies import PolicyContext
 from .snapshot import Snapshot
 
-INTEGRATORS = ("euler", "rk4")
+INTEGRATORS = ("euler", "rk2", "rk4")
 
 
 def integrate_step(model: ControlAffineModel, u_of, x, k, env: Env, dt, integrator: str, zoh: bool = True):
@@ -36,6 +36,8 @@ def integrate_step(model: ControlAffineModel, u_of, x, k, env: Env, dt, integrat
 
     if integrator == "euler":
         x_next = x + dt * xdot(x)
+    elif integrator == "rk2":                     # explicit midpoint
+        x_next = x + dt * xdot(x + 0.5 * dt * xdot(x))
     elif integrator == "rk4":
         k1 = xdot(x)
         k2 = xdot(x + 0.5 * dt * k1)

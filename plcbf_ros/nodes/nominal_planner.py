@@ -56,6 +56,10 @@ class NominalPlannerNode(Node):
 
 
 def main(args=None) -> int:
+    from ..precision import configure_cpu_runtime, enable_x64
+
+    configure_cpu_runtime()
+    enable_x64()                 # the MPCC linearises the JAX vehicle model in float64
     return spin_main(NominalPlannerNode, args)
 
 

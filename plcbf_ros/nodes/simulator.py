@@ -126,6 +126,10 @@ class SimulatorNode(Node):
 def main(args=None) -> int:
     from rclpy.executors import ExternalShutdownException
 
+    from ..precision import configure_cpu_runtime, enable_x64
+
+    configure_cpu_runtime()
+    enable_x64()                 # the world's JAX dynamics integrate in float64
     rclpy.init(args=args)
     node = None
     try:
