@@ -135,18 +135,13 @@ class FilterRuntime:
             return Status.NO_STATE, "no state received yet"
         if self._stale("state", t):
             return Status.STALE_STATE, f"state is {t - st.stamp:.3f} s old (state_timeout {self.timeouts['state']} s)"
-        ob = self.inputs["obstacles"]
-        if ob.fault is not None:
-            return ob.fault, f"obstacles: {ob.detail}"
-        if self._stale("obstacles", t):
-            age = "never received" if ob.stamp is None else f"{t - ob.stamp:.3f} s old"
-            return Status.STALE_OBSTACLES, f"obstacles {age} (obstacles_timeout {self.timeouts['obstacles']} s)"
-        fr = self.inputs["friction"]
-        if fr.fault is not None:
-            return fr.fault, f"friction: {fr.detail}"
-        if self._stale("friction", t):
-            age = "never received" if fr.stamp is None else f"{t - fr.stamp:.3f} s old"
-            return Status.STALE_FRICTION, f"friction {age} (friction_timeout {self.timeouts['friction']} s)"
+        for key, stale in (("obstacles", Status.STALE_OBSTACLES), ("friction", Status.STALE_FRICTION)):
+            inp = self.inputs[key]
+            if inp.fault is not None:
+                return inp.fault, f"{key}: {inp.detail}"
+            if self._stale(key, t):
+                age = "never received" if inp.stamp is None else f"{t - inp.stamp:.3f} s old"
+                return stale, f"{key} {age} ({key}_timeout {self.timeouts[key]} s)"
         return None
 
     def _snapshot(self):

@@ -122,18 +122,12 @@ class HighwayWorld:
 
 
 def _rk4_step(model, dt):
+    """The true dynamics: RK4 over dt with the command held (the rollouts' integrator, constant u)."""
+    from ..core.rollout import integrate_step
+
     @jax.jit
     def step(x, u, mu):
-        env = Env(mu=jnp.asarray(mu))
-
-        def xdot(z):
-            return model.xdot(z, u, env)
-
-        k1 = xdot(x)
-        k2 = xdot(x + 0.5 * dt * k1)
-        k3 = xdot(x + 0.5 * dt * k2)
-        k4 = xdot(x + dt * k3)
-        return model.project(x + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4))
+        return integrate_step(model, lambda z, k: u, x, 0, Env(mu=jnp.asarray(mu)), dt, "rk4")
 
     return step
 
