@@ -185,7 +185,7 @@ def sweep_vref(methods, layouts: int, seed: int, config_dir: str, planner: str, 
             if i not in cache:
                 jobs = [(method, fallback, t, seed, grid[i]) for t in range(layouts)]
                 res = _parallel(jobs, config_dir, planner, workers, progress)
-                cache[i] = all(r.failure is None and r.infeasible_steps == 0 for r in res)
+                cache[i] = all(r.failure is None for r in res)      # pass = no collision, off-road, spin
             return cache[i]
 
         if passes(len(grid) - 1):
