@@ -15,9 +15,10 @@ the actuator states delta, tau integrate the inputs, everything else is drift):
 mu is the friction estimate from the perception snapshot (Env.mu).
 
 Near V = 0 the slip angles and beta' divide by V. We use V_s = (V + sqrt(V^2 + 4 v0^2)) / 2 in
-those two places only (V_s >= v0 = 0.5 m/s, V_s -> V for V >> v0): smooth, finite, and exact to
-0.3 % above 4 m/s. V itself is projected to [0, V_max] after each step (a braking car stops, it does
-not reverse), and delta, tau saturate at their limits (projection as well).
+those two places only (V_s >= v0 = 0.5 m/s, V_s / V - 1 ~ (v0 / V)^2: 1.5 % at 4 m/s, 0.25 % at
+10 m/s): smooth and finite. V itself is projected to [0, V_max] after each step and the kinematics
+use max(V, 0), so a braking car stops and does not creep backwards (RK stages can momentarily see
+V < 0 at standstill); delta and tau saturate at their limits (projection as well).
 """
 from __future__ import annotations
 
@@ -121,7 +122,8 @@ def vehicle(p: VehicleParams | None = None, **overrides) -> ControlAffineModel:
                     + Fyr * jnp.cos(beta)) / (p.m * Vs) - r
         V_dot = (Fxf * jnp.cos(delta - beta) - Fyf * jnp.sin(delta - beta) + Fxr * jnp.cos(beta)
                  + Fyr * jnp.sin(beta)) / p.m
-        return jnp.stack([V * jnp.cos(psi + beta), V * jnp.sin(psi + beta), r, r_dot, beta_dot, V_dot,
+        Vp = jnp.maximum(V, 0.0)       # a braking car stops; inner RK stages may see V < 0 for an instant
+        return jnp.stack([Vp * jnp.cos(psi + beta), Vp * jnp.sin(psi + beta), r, r_dot, beta_dot, V_dot,
                           jnp.zeros_like(V), jnp.zeros_like(V)])
 
     def g(x, env):

@@ -1,0 +1,59 @@
+"""`plcbf-eval highway` (plcbf_ros/eval/cli.py -> eval/highway_eval.py): one trial per method, output files."""
+import json
+import time
+
+import pytest
+
+from plcbf_ros.eval import cli
+
+EXPECTED = [("PL-CBF", "library"), ("PCBF", "stop"), ("PCBF", "left"), ("PCBF", "right")]
+KEYS = {"method", "fallback", "trials", "failures", "infeasible", "ms_p50", "ms_mean"}
+
+
+@pytest.fixture(scope="module")
+def eval_out(tmp_path_factory):
+    out = tmp_path_factory.mktemp("highway_eval")
+    t0 = time.perf_counter()
+    rc = cli.main(["highway", "--trials", "1", "--out", str(out), "--workers", "1"])
+    return out, rc, time.perf_counter() - t0
+
+
+def test_results_json_rows(eval_out):
+    out, rc, _ = eval_out
+    assert rc == 0
+    rows = json.loads((out / "results.json").read_text())
+    assert [(r["method"], r["fallback"]) for r in rows] == EXPECTED
+    for r in rows:
+        assert KEYS <= set(r), r
+        assert r["trials"] == 1
+        assert r["failures"] in (0, 1)
+        assert r["infeasible"] in (0, 1)
+        assert r["ms_p50"] > 0 and r["ms_mean"] > 0
+    # seed 0 trial 0 (obstacles in the centre and right lanes on the ice): the library passes
+    assert rows[0]["failures"] == 0
+
+
+def test_results_md_table(eval_out):
+    out, _, _ = eval_out
+    md = (out / "results.md").read_text()
+    table = [ln for ln in md.splitlines() if ln.startswith("| ") and not ln.startswith("| Algorithm")]
+    assert len(table) == 4, md
+    for line, (method, fb) in zip(table, EXPECTED):
+        cells = [c.strip() for c in line.strip("|").split("|")]
+        assert cells[0] == method
+        assert cells[1] == ("Pi" if fb == "library" else f"pi_{fb}")
+        assert cells[2].split(" ")[0] in ("0/1", "1/1")
+
+
+def test_trials_json_records(eval_out):
+    out, _, _ = eval_out
+    trials = json.loads((out / "trials.json").read_text())
+    assert len(trials) == 4
+    assert sorted((t["method"], t["fallback"]) for t in trials) == sorted(EXPECTED)
+    rows = {(r["method"], r["fallback"]): r for r in json.loads((out / "results.json").read_text())}
+    for t in trials:
+        assert t["trial"] == 0 and t["v_ref"] == 10.0
+        assert t["steps"] <= 280
+        assert (t["failure"] is not None) == (rows[(t["method"], t["fallback"])]["failures"] == 1)
+        if t["failure"] is None:
+            assert t["steps"] == 280 and t["final_x"] > 100.0
