@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test bench venv clean
+.PHONY: demo test bench table1 venv clean
 
 venv: $(STAMP)
 
@@ -15,14 +15,23 @@ $(STAMP): requirements.txt setup.py setup.cfg package.xml
 	$(PY) -m pip install --quiet --no-deps -e .
 	@touch $(STAMP)
 
+SCENARIO ?= highway
+
+# `make demo` runs the ROS closed loop of the highway scenario (simulator + MPCC + filter);
+# `make demo SCENARIO=double_integrator` the double integrator.
 demo: $(STAMP)
-	$(PY) -m plcbf_ros.eval.demo
+	$(PY) -m plcbf_ros.eval.launch $(SCENARIO) --duration $(if $(filter highway,$(SCENARIO)),14,40)
 
 test: $(STAMP)
 	$(PY) -m pytest -q test
 
 bench: $(STAMP)
 	$(PY) bench/filter_step.py --scenario double_integrator
+	$(PY) bench/filter_step.py --scenario highway
+	$(PY) bench/ros_latency.py
+
+table1: $(STAMP)
+	$(PY) -m plcbf_ros.eval.cli highway --trials 50 --workers 2 --out out/table1 --plot
 
 clean:
 	rm -rf $(VENV) build *.egg-info
