@@ -26,10 +26,13 @@ def warn_if_float32(logger: logging.Logger | None = None) -> None:
 
 
 def configure_cpu_runtime() -> None:
-    """Single-threaded XLA CPU kernels unless the user set XLA_FLAGS.
+    """Single-threaded XLA CPU kernels (unless the user set XLA_FLAGS) and synchronous dispatch.
 
     The filter step is a few hundred microseconds of small ops; intra-op threading only adds
     wake-ups and, beside other ROS processes on a small machine, tail latency. Must run before
     the first JAX computation (the backend reads the flags when it starts).
     """
     os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1")
+    # Run each step on the calling thread: the filter waits for its result anyway, and the hop to a
+    # dispatch thread cost ~8 % of the highway step here (and a context switch in the latency tail).
+    jax.config.update("jax_cpu_enable_async_dispatch", False)
