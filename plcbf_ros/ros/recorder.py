@@ -16,6 +16,9 @@ from rclpy.serialization import deserialize_message
 from .bag import BagWriter, ros_type_name
 
 
+STARTUP_SKIP = 20     # filtered commands excluded from e2e latency at start-up
+
+
 class Recorder(Node):
     """Record ``topics`` ({name: message class}) into ``path``.
 
@@ -67,7 +70,11 @@ class Recorder(Node):
                 while len(self._pending) > 1:
                     self._pending.popleft()
             if self._pending:
-                self.e2e_ms.append((recv_ns - self._pending.popleft()) * 1e-6)
+                latency = (recv_ns - self._pending.popleft()) * 1e-6
+                # The first answers can come from the filter's subscription queue (nominals sent while
+                # it was still matching the planner): keep them out of the latency statistics.
+                if self.received[topic] > STARTUP_SKIP:
+                    self.e2e_ms.append(latency)
         if self._on_message is not None:
             self._on_message(topic, lambda: deserialize_message(data, cls))
 
