@@ -9,8 +9,14 @@ import numpy as np  # noqa: E402
 
 
 def plot_run(path, world, traj: np.ndarray, diags: list, selected: list) -> None:
-    fig, axes = plt.subplots(1, 3, figsize=(15, 4.5))
+    fig = plt.figure(figsize=(14, 7.5))
+    grid = fig.add_gridspec(2, 2, height_ratios=[1.2, 1.0])
+    axes = [fig.add_subplot(grid[0, :]), fig.add_subplot(grid[1, 0]), fig.add_subplot(grid[1, 1])]
     ax = axes[0]
+    if hasattr(world, "ice_center"):
+        ax.add_patch(plt.Circle(world.ice_center, world.ice_radius, color="lightblue", alpha=0.5, label="ice"))
+        for y in (-6.0, 6.0):
+            ax.axhline(y, color="k", lw=1)
     for ob in world.obstacles_at(0.0):
         ax.add_patch(plt.Circle((ob[0], ob[1]), ob[6], color="0.4", alpha=0.6))
         ax.add_patch(plt.Circle((ob[0], ob[1]), ob[6] + world.robot_radius, color="0.4", fill=False, ls="--"))
@@ -36,7 +42,7 @@ def plot_run(path, world, traj: np.ndarray, diags: list, selected: list) -> None
     interv = [float(d["intervention_norm"]) for d in diags if d.get("intervention_norm", "n/a") != "n/a"]
     ax.plot(interv, "m-", lw=1)
     ax.set_xlabel("command #")
-    ax.set_ylabel("||u - u_nom||")
+    ax.set_ylabel("||u - u_nom|| (model input units)")
     ax.set_title("intervention")
     fig.tight_layout()
     fig.savefig(path, dpi=90)
