@@ -18,7 +18,7 @@ import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
 from nav_msgs.msg import Path
 from rclpy.node import Node
-from rclpy.serialization import serialize_message
+from rclpy.serialization import deserialize_message, serialize_message
 from sensor_msgs.msg import JointState, PointCloud2
 from std_msgs.msg import Float64, Float64MultiArray, String
 from visualization_msgs.msg import MarkerArray
@@ -74,14 +74,14 @@ class SafetyFilterNode(Node):
         self.pub_sel = self.create_publisher(String, "~/selected_policy", 10)
         self.pub_markers = self.create_publisher(MarkerArray, "~/rollouts", 1)
         self.pub_path = self.create_publisher(Path, "~/selected_rollout", 1)
-        # Load every output type's C type support now (rclpy does it lazily at the first publish:
+        # Load every input and output type's C type support now (rclpy does it lazily at the first publish:
         # a one-off ~0.3 s stall that delayed the first real commands).
         sample = self.filter.step(np.zeros(model.n), self.filter.empty_snapshot(), np.zeros(model.m))[1]
         pos = np.asarray(sample.rollouts)[:, :, list(model.position_indices)]
         for msg in (conv.command_to_msg(np.zeros(model.m)), String(data="warm-up"), DiagnosticArray(),
                     conv.rollout_markers(pos, 0, list(self.filter.policy_names), "map", None),
-                    conv.path_from_positions(pos[0], "map", None)):
-            serialize_message(msg)
+                    conv.path_from_positions(pos[0], "map", None), JointState(), PointCloud2(), Float64()):
+            deserialize_message(serialize_message(msg), type(msg))
         q = {k: qos_by_name(self.cfg[f"{k}_qos"], f"{k}_qos") for k in ("state", "obstacles", "friction", "nominal")}
         self.create_subscription(JointState, self.cfg["state_topic"], self._on_state, q["state"])
         self.create_subscription(PointCloud2, self.cfg["obstacles_topic"], self._on_obstacles, q["obstacles"])
