@@ -6,7 +6,9 @@ This process publishes `count` nominal commands at `rate` Hz (plus a fixed state
 obstacle and an empty obstacle cloud at 20 Hz) and receives `cmd` back, from (a) the
 `command_relay` node and (b) the `safety_filter` node (double-integrator config), each a separate
 process on an isolated DDS domain. The nominal is safe there, so the filter returns it unchanged
-(zero intervention) and every reply is matched to its command by value. Per command:
+(zero intervention) and every reply is matched to its command by value; the filter's solve times
+come from its /diagnostics, recorded by a separate collector process (the same collector runs for
+the relay run, so both runs carry the same extra process). Per command:
   e2e = reply received - nominal published (perf_counter in this process),
   overhead = e2e - the filter's own solve time (from its /diagnostics).
 Ends with one JSON line.
@@ -28,11 +30,45 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 
-def run_target(module: str, args: list, count: int, rate: float, domain: int, warmup: int = 50) -> dict:
+def collect_diagnostics(domain: int, outfile: str) -> int:
+    """Child process: record solve_time_ms per nominal from /diagnostics until SIGINT, then write JSON.
+
+    Kept out of the timing process so that parsing 100 diagnostics/s does not compete with the
+    reception of the filtered commands (which would bias the filter's e2e against the relay's).
+    """
     os.environ["ROS_DOMAIN_ID"] = str(domain)
     os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
+
+    from plcbf_ros.nodes.common import qos_by_name
+
+    rclpy.init()
+    node = rclpy.create_node("latency_bench_diagnostics")
+    solve = {}
+
+    def on_diag(msg):
+        for st in msg.status:
+            vals = {kv.key: kv.value for kv in st.values}
+            if "solve_time_ms" in vals and "nominal" in vals:
+                solve[vals["nominal"]] = float(vals["solve_time_ms"])
+
+    node.create_subscription(DiagnosticArray, "/diagnostics", on_diag, qos_by_name("reliable", "qos", depth=200))
+    try:
+        rclpy.spin(node)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        with open(outfile, "w") as fh:
+            json.dump(solve, fh)
+        rclpy.try_shutdown()
+    return 0
+
+
+def run_target(module: str, args: list, count: int, rate: float, domain: int, warmup: int = 50) -> dict:
+    os.environ["ROS_DOMAIN_ID"] = str(domain)
+    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    import rclpy
     from rclpy.executors import SingleThreadedExecutor
     from sensor_msgs.msg import JointState, PointCloud2
     from std_msgs.msg import Float64MultiArray
@@ -43,6 +79,12 @@ def run_target(module: str, args: list, count: int, rate: float, domain: int, wa
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     proc = subprocess.Popen([sys.executable, "-m", module, "--ros-args", *args], env=env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT, start_new_session=True)
+    import signal
+    import tempfile
+
+    diag_file = tempfile.NamedTemporaryFile(suffix=".json", delete=False).name
+    collector = subprocess.Popen([sys.executable, __file__, "--collect-diag", str(domain), diag_file], env=env,
+                                 stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
     rclpy.init()
     node = rclpy.create_node("latency_bench")
     q = qos_by_name("reliable", "qos", depth=100)
@@ -60,15 +102,7 @@ def run_target(module: str, args: list, count: int, rate: float, domain: int, wa
         with lock:
             got.setdefault(key(msg.data), t)
 
-    def on_diag(msg):
-        for st in msg.status:
-            vals = {kv.key: kv.value for kv in st.values}
-            if "solve_time_ms" in vals and "nominal" in vals:
-                with lock:
-                    solve[key(float(v) for v in vals["nominal"].split(","))] = float(vals["solve_time_ms"])
-
     node.create_subscription(Float64MultiArray, "cmd", on_cmd, q)
-    node.create_subscription(DiagnosticArray, "/diagnostics", on_diag, q)
     ex = SingleThreadedExecutor()
     ex.add_node(node)
     spinner = threading.Thread(target=ex.spin, daemon=True)
@@ -96,7 +130,6 @@ def run_target(module: str, args: list, count: int, rate: float, domain: int, wa
             raise SystemExit(f"{module} did not answer")
     with lock:
         got.clear()
-        solve.clear()
     period = 1.0 / rate
     t_next = time.perf_counter()
     last_world = 0.0
@@ -122,6 +155,15 @@ def run_target(module: str, args: list, count: int, rate: float, domain: int, wa
         proc.wait(10)
     except subprocess.TimeoutExpired:
         proc.kill()
+    collector.send_signal(signal.SIGINT)
+    try:
+        collector.wait(20)
+        with open(diag_file) as fh:
+            raw = json.load(fh)
+        solve = {key(float(v) for v in k.split(",")): ms for k, ms in raw.items()}
+    except (subprocess.TimeoutExpired, OSError, ValueError):
+        collector.kill()
+    os.unlink(diag_file)
     with lock:
         e2e = np.array([(got[k] - t) * 1e3 for k, t in sent.items() if k in got])
         over = np.array([(got[k] - t) * 1e3 - solve[k] for k, t in sent.items() if k in got and k in solve])
@@ -181,4 +223,6 @@ def child(argv) -> int:
 if __name__ == "__main__":
     if len(sys.argv) > 1 and sys.argv[1] == "--child":
         sys.exit(child(sys.argv[2:]))
+    if len(sys.argv) > 1 and sys.argv[1] == "--collect-diag":
+        sys.exit(collect_diagnostics(int(sys.argv[2]), sys.argv[3]))
     sys.exit(main())
