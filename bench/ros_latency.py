@@ -175,6 +175,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--count", type=int, default=2000)
     ap.add_argument("--rate", type=float, default=100.0)
+    ap.add_argument("--filter-args", default="", help="extra --ros-args for the filter, e.g. '-p input_thread:=true'")
     args = ap.parse_args(argv)
     base = 100 + os.getpid() % 100
     # Each target in its own interpreter: rclpy cannot be re-initialised on another domain cleanly.
@@ -182,7 +183,8 @@ def main(argv=None) -> int:
     for name, module, extra in (("relay", "plcbf_ros.nodes.relay", []),
                                 ("filter", "plcbf_ros.nodes.safety_filter",
                                  ["--params-file", str(ROOT / "config" / "double_integrator.yaml"),
-                                  "-p", "nominal_timeout:=0.0", "-p", "rollout_marker_period:=1000.0"])):
+                                  "-p", "nominal_timeout:=0.0", "-p", "rollout_marker_period:=1000.0",
+                                  *args.filter_args.split()])):
         out = subprocess.run([sys.executable, __file__, "--child", name, module, str(base + len(results)),
                               str(args.count), str(args.rate), json.dumps(extra)],
                              capture_output=True, text=True, timeout=900)
