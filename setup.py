@@ -45,6 +45,7 @@ setup(
             "command_relay = plcbf_ros.nodes.relay:main",
             "plcbf-launch = plcbf_ros.eval.launch:main",
             "plcbf-eval = plcbf_ros.eval.cli:main",
+            "plcbf-replay = plcbf_ros.eval.replay:main",
             "plcbf-demo = plcbf_ros.eval.demo:main",
         ],
     },

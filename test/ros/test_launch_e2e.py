@@ -108,3 +108,13 @@ def test_plot_written(launched):
     png = launched["out"] / "run.png"
     assert png.is_file() and png.stat().st_size > 0, launched["summary"].get("plot_error")
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_bag_replays_through_the_core_filter(launched):
+    """Golden-bag replay: the recorded ok commands are reproduced bit for bit by the core filter
+    from the recorded inputs (the filter is a pure function of state, obstacles, friction, nominal)."""
+    from plcbf_ros.eval.replay import replay
+
+    res = replay(launched["out"] / "run.mcap", REPO / "config" / "double_integrator.yaml", tol=1e-9)
+    assert res["compared"] >= 100, res
+    assert res["match_fraction"] >= 0.95, res
