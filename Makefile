@@ -28,6 +28,7 @@ test: $(STAMP)
 bench: $(STAMP)
 	$(PY) bench/filter_step.py --scenario double_integrator
 	$(PY) bench/filter_step.py --scenario highway
+	$(PY) bench/mpcc_step.py
 	$(PY) bench/ros_latency.py
 
 table1: $(STAMP)

@@ -66,10 +66,10 @@ def test_inputs_in_box_and_plan_consistent(off_centre, planner):
     assert np.min(us[:20, 0]) < -0.05
 
 
-def test_solve_time(off_centre):
-    ms = off_centre[4][1:]                       # first call compiles
-    print(f"MPCC solve_ms over 279 steps: median {np.median(ms):.2f}, p99 {np.percentile(ms, 99):.2f}")
-    assert np.median(ms) < 25.0                  # loose: shared CI machines; target is <= 5 ms
+def test_solve_time_is_reported(off_centre):
+    """Every call reports its solve time (the speed itself is measured by bench/mpcc_step.py)."""
+    ms = off_centre[4]
+    assert np.all(np.isfinite(ms)) and np.all(ms > 0.0)
 
 
 def test_accelerates_from_5_to_v_ref(planner):
