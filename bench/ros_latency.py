@@ -77,8 +77,9 @@ def run_target(module: str, args: list, count: int, rate: float, domain: int, wa
     from plcbf_ros.nodes.common import qos_by_name
 
     env = dict(os.environ, PYTHONUNBUFFERED="1")
+    log = open(os.path.join(os.environ.get("PLCBF_BENCH_LOG_DIR", "/tmp"), f"ros_latency_{domain}.log"), "w")
     proc = subprocess.Popen([sys.executable, "-m", module, "--ros-args", *args], env=env,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT, start_new_session=True)
+                            stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
     import signal
     import tempfile
 
@@ -171,39 +172,66 @@ def run_target(module: str, args: list, count: int, rate: float, domain: int, wa
     return {"e2e": e2e, "overhead": over, "solve": sv, "missed": len(sent) - len(e2e)}
 
 
+def _pct(a, q):
+    return round(float(np.percentile(a, q)), 4) if len(a) else None
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--count", type=int, default=2000)
+    ap.add_argument("--count", type=int, default=2000, help="nominal commands per target, over all rounds")
     ap.add_argument("--rate", type=float, default=100.0)
-    ap.add_argument("--filter-args", default="", help="extra --ros-args for the filter, e.g. '-p input_thread:=true'")
+    ap.add_argument("--rounds", type=int, default=4,
+                    help="alternate relay and filter runs this many times (count / rounds commands each) and pool "
+                         "the samples, so slow drifts of a shared VM hit both targets alike")
+    ap.add_argument("--filter-args", default="", help="extra --ros-args for the filter, e.g. '-p executor:=single'")
+    ap.add_argument("--relay-args", default="", help="extra --ros-args for the relay, e.g. '-p executor:=lean'")
+    ap.add_argument("--realtime-priority", type=int, default=0,
+                    help="SCHED_FIFO priority for BOTH nodes (their realtime_priority parameter; 0 = normal scheduling)")
     args = ap.parse_args(argv)
+    rt = ["-p", f"realtime_priority:={args.realtime_priority}"]
     base = 100 + os.getpid() % 100
+    per_round = max(1, args.count // max(1, args.rounds))
+    targets = (("relay", "plcbf_ros.nodes.relay", [*rt, *args.relay_args.split()]),
+               ("filter", "plcbf_ros.nodes.safety_filter",
+                ["--params-file", str(ROOT / "config" / "double_integrator.yaml"),
+                 "-p", "nominal_timeout:=0.0", "-p", "rollout_marker_period:=1000.0", *rt,
+                 *args.filter_args.split()]))
+    pooled = {name: {"e2e": [], "overhead": [], "solve": [], "missed": 0} for name, _, _ in targets}
+    rounds = []
+    run = 0
     # Each target in its own interpreter: rclpy cannot be re-initialised on another domain cleanly.
-    results = {}
-    for name, module, extra in (("relay", "plcbf_ros.nodes.relay", []),
-                                ("filter", "plcbf_ros.nodes.safety_filter",
-                                 ["--params-file", str(ROOT / "config" / "double_integrator.yaml"),
-                                  "-p", "nominal_timeout:=0.0", "-p", "rollout_marker_period:=1000.0",
-                                  *args.filter_args.split()])):
-        out = subprocess.run([sys.executable, __file__, "--child", name, module, str(base + len(results)),
-                              str(args.count), str(args.rate), json.dumps(extra)],
-                             capture_output=True, text=True, timeout=900)
-        if out.returncode != 0:
-            print(out.stdout, out.stderr, file=sys.stderr)
-            return 1
-        results[name] = json.loads(out.stdout.strip().splitlines()[-1])
-    r, f = results["relay"], results["filter"]
+    for _ in range(max(1, args.rounds)):
+        this = {}
+        for name, module, extra in targets:
+            out = subprocess.run([sys.executable, __file__, "--child", name, module, str(base + run),
+                                  str(per_round), str(args.rate), json.dumps(extra)],
+                                 capture_output=True, text=True, timeout=300)
+            run += 1
+            if out.returncode != 0:
+                print(out.stdout, out.stderr, file=sys.stderr)
+                return 1
+            r = json.loads(out.stdout.strip().splitlines()[-1])
+            for k in ("e2e", "overhead", "solve"):
+                pooled[name][k].extend(r[k])
+            pooled[name]["missed"] += r["missed"]
+            this[name] = r
+        rp99 = _pct(this["relay"]["e2e"], 99)
+        rounds.append(round(_pct(this["filter"]["overhead"], 99) / rp99, 3) if rp99 else None)
+    r, f = pooled["relay"], pooled["filter"]
+    relay_p99 = _pct(r["e2e"], 99)
     res = {
-        "count": args.count, "rate_hz": args.rate,
-        "p50_ms": f["e2e_p50"], "p99_ms": f["e2e_p99"], "filter_p50_ms": f["solve_p50"],
-        "filter_p99_ms": f["solve_p99"], "overhead_p50_ms": f["overhead_p50"], "overhead_p99_ms": f["overhead_p99"],
-        "relay_p50_ms": r["e2e_p50"], "relay_p99_ms": r["e2e_p99"],
-        "overhead_ratio": round(f["overhead_p99"] / r["e2e_p99"], 3) if r["e2e_p99"] else None,
+        "count": per_round * max(1, args.rounds), "rate_hz": args.rate, "rounds": max(1, args.rounds),
+        "p50_ms": _pct(f["e2e"], 50), "p99_ms": _pct(f["e2e"], 99), "filter_p50_ms": _pct(f["solve"], 50),
+        "filter_p99_ms": _pct(f["solve"], 99), "overhead_p50_ms": _pct(f["overhead"], 50),
+        "overhead_p99_ms": _pct(f["overhead"], 99), "relay_p50_ms": _pct(r["e2e"], 50), "relay_p99_ms": relay_p99,
+        "overhead_ratio": round(_pct(f["overhead"], 99) / relay_p99, 3) if relay_p99 else None,
+        "overhead_ratio_per_round": rounds,
         "missed": f["missed"], "relay_missed": r["missed"],
+        "filter_args": args.filter_args, "relay_args": args.relay_args, "realtime_priority": args.realtime_priority,
     }
-    print(f"relay: p50 {r['e2e_p50']} ms p99 {r['e2e_p99']} ms | filter node: e2e p50 {f['e2e_p50']} ms "
-          f"p99 {f['e2e_p99']} ms, compute p50 {f['solve_p50']} ms, overhead p99 {f['overhead_p99']} ms "
-          f"(ratio {res['overhead_ratio']}), missed {f['missed']}")
+    print(f"relay: p50 {res['relay_p50_ms']} ms p99 {relay_p99} ms | filter node: e2e p50 {res['p50_ms']} ms "
+          f"p99 {res['p99_ms']} ms, compute p50 {res['filter_p50_ms']} ms, overhead p50 {res['overhead_p50_ms']} "
+          f"p99 {res['overhead_p99_ms']} ms (ratio {res['overhead_ratio']}; per round {rounds}), missed {f['missed']}")
     print(json.dumps(res))
     return 0
 
@@ -211,14 +239,9 @@ def main(argv=None) -> int:
 def child(argv) -> int:
     name, module, domain, count, rate, extra = argv
     r = run_target(module, json.loads(extra), int(count), float(rate), int(domain))
-
-    def pct(a, q):
-        return round(float(np.percentile(a, q)), 4) if len(a) else None
-
-    print(json.dumps({"name": name, "e2e_p50": pct(r["e2e"], 50), "e2e_p99": pct(r["e2e"], 99),
-                      "overhead_p50": pct(r["overhead"], 50) if len(r["overhead"]) else pct(r["e2e"], 50),
-                      "overhead_p99": pct(r["overhead"], 99) if len(r["overhead"]) else pct(r["e2e"], 99),
-                      "solve_p50": pct(r["solve"], 50), "solve_p99": pct(r["solve"], 99), "missed": r["missed"]}))
+    print(json.dumps({"name": name, "e2e": [round(float(v), 5) for v in r["e2e"]],
+                      "overhead": [round(float(v), 5) for v in (r["overhead"] if len(r["overhead"]) else r["e2e"])],
+                      "solve": [round(float(v), 5) for v in r["solve"]], "missed": r["missed"]}))
     return 0
 
 

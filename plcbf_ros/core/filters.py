@@ -225,7 +225,8 @@ class SafetyFilter:
         self.spec = spec
         self.params = params   # normalised by the setter below
         self.policy_names = spec.library.names
-        self._pure = jax.jit(lambda p, x, s, u, pl, n: pure_step(spec, p, x, s, u, pl, n))
+        self._pure = jax.jit(lambda p, x, s, u, pl, n: _pack(pure_step(spec, p, x, s, u, pl, n)))
+        self._layout = None      # (shape, dtype) of each output leaf, from the first call
         self._analyze = jax.jit(lambda p, x, s, u, pl, n: analyze(spec, p, x, s, u, pl, n))
         self._finalize = jax.jit(finalize)
         self._osqp = None
@@ -275,7 +276,13 @@ class SafetyFilter:
         plan_arr, plan_len = self._plan_arrays(u_nom, plan)
         snapshot = self._normalise_snapshot(snapshot)
         if self.spec.qp_backend == "closed_form":
-            u, info = self._pure(self.params, x, snapshot, u_nom, plan_arr, plan_len)
+            args = (self.params, x, snapshot, u_nom, plan_arr, plan_len)
+            if self._layout is None:
+                shapes = jax.eval_shape(lambda *a: pure_step(self.spec, *a), *args)
+                self._layout = [(tuple(l.shape), np.dtype(l.dtype)) for l in jax.tree_util.tree_leaves(shapes)]
+            # One device-to-host copy of one flat buffer (13 separate leaves cost ~0.2 ms here).
+            u, info = _unpack(np.asarray(self._pure(*args)), self._layout)
+            return u, info
         else:
             an = self._analyze(self.params, x, snapshot, u_nom, plan_arr, plan_len)
             an_np = jax.device_get(an)
@@ -299,6 +306,24 @@ class SafetyFilter:
         t0 = time.perf_counter()
         u, info = self.step(x, snapshot, u_nom, plan)
         return u, info, (time.perf_counter() - t0) * 1e3
+
+
+def _pack(out):
+    """(u, FilterInfo) -> one flat float buffer (bools and small ints are exact in it)."""
+    leaves = jax.tree_util.tree_leaves(out)
+    dtype = jnp.result_type(float)
+    return jnp.concatenate([jnp.ravel(leaf).astype(dtype) for leaf in leaves])
+
+
+def _unpack(flat: np.ndarray, layout):
+    """Inverse of _pack on the host: (u, FilterInfo) of NumPy arrays with their original dtypes."""
+    leaves, o = [], 0
+    for shape, dtype in layout:
+        size = int(np.prod(shape, dtype=int))
+        a = flat[o:o + size].reshape(shape)
+        leaves.append(a if a.dtype == dtype else a.astype(dtype))
+        o += size
+    return leaves[0], FilterInfo(*leaves[1:])
 
 
 def make_params(model: ControlAffineModel, library: Library, robot_radius: float = 0.0, halfplanes=None,

@@ -1,6 +1,7 @@
 """Helpers shared by the nodes: parameters as a nested dict, QoS by name, the jazzy main loop."""
 from __future__ import annotations
 
+import os
 import sys
 
 import rclpy
@@ -63,6 +64,27 @@ def overrides_from_file(path, node_name: str) -> list:
     return [Parameter(k, value=v) for k, v in flat.items()]
 
 
+def set_realtime_priority(priority, logger=None) -> bool:
+    """SCHED_FIFO at ``priority`` (1..99) for every thread of this process: the spin loop and the
+    middleware's receive threads (ros2_control's controller manager does the same for its loop).
+
+    Needs CAP_SYS_NICE or an rtprio limit (``ulimit -r``, /etc/security/limits.conf); without it the
+    node keeps normal scheduling and logs a warning. 0 leaves scheduling alone. Returns whether applied.
+    """
+    if isinstance(priority, bool) or not isinstance(priority, int) or not 0 <= priority <= 99:
+        raise ValueError(f"realtime_priority: must be an integer 0..99 (0 = off), got {priority!r}")
+    if priority == 0:
+        return False
+    try:
+        for tid in os.listdir("/proc/self/task"):
+            os.sched_setscheduler(int(tid), os.SCHED_FIFO, os.sched_param(priority))
+        return True
+    except (OSError, AttributeError) as exc:
+        if logger is not None:
+            logger.warn(f"realtime_priority {priority} not applied ({exc}); normal scheduling")
+        return False
+
+
 def now_s(node) -> float:
     return node.get_clock().now().nanoseconds * 1e-9
 
@@ -83,16 +105,27 @@ def make_executor(kind: str = "single"):
     return SingleThreadedExecutor()
 
 
-def spin_main(make_node, args=None, executor: str = "single") -> int:
-    """jazzy-style main: init, spin, catch Ctrl-C / external shutdown, destroy, try_shutdown."""
+def spin_main(make_node, args=None, executor="single") -> int:
+    """jazzy-style main: init, spin, catch Ctrl-C / external shutdown, destroy, try_shutdown.
+
+    executor: 'single', 'events', 'lean' (nodes/lean_spin.py, spins the node in this thread with
+    its ``lean_policy``) or a function node -> one of those (a node parameter).
+    """
     rclpy.init(args=args)
     node = None
     code = 0
     try:
         node = make_node()
-        ex = make_executor(executor)
-        ex.add_node(node)
-        ex.spin()
+        if callable(executor):
+            executor = executor(node)
+        if executor == "lean":
+            from .lean_spin import LeanSpinner
+
+            LeanSpinner(node, getattr(node, "lean_policy", None)).spin()
+        else:
+            ex = make_executor(executor)
+            ex.add_node(node)
+            ex.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except StartupError as exc:

@@ -28,7 +28,8 @@ from ..core.status import Status
 from ..precision import configure_cpu_runtime, enable_x64
 from ..ros import conversions as conv
 from ..runtime import FALLBACK_MODES, Decision, FilterRuntime
-from .common import StartupError, declare_defaults, now_s, parameters_as_dict, qos_by_name, spin_main
+from .common import (StartupError, declare_defaults, now_s, parameters_as_dict, qos_by_name,
+                     set_realtime_priority, spin_main)
 
 NODE_DEFAULTS = {
     "state_topic": "state", "obstacles_topic": "obstacles", "friction_topic": "friction",
@@ -36,8 +37,10 @@ NODE_DEFAULTS = {
     "state_qos": "reliable", "obstacles_qos": "reliable", "friction_qos": "reliable", "nominal_qos": "reliable",
     "state_timeout": 0.5, "obstacles_timeout": 0.0, "friction_timeout": 0.0, "nominal_timeout": 0.5,
     "fallback_mode": "safest_policy", "rollout_marker_period": 0.2, "status_period": 0.5,
-    "frame_id": "map", "warn_throttle": 2.0,
+    "frame_id": "map", "warn_throttle": 2.0, "executor": "lean", "realtime_priority": 0,
 }
+
+EXECUTORS = ("lean", "single")     # lean: nodes/lean_spin.py; single: rclpy's SingleThreadedExecutor
 
 _REASON_STATUS = {"bad_names": Status.BAD_NAMES, "bad_size": Status.BAD_SIZE, "bad_layout": Status.BAD_SIZE,
                   "bad_cloud": Status.BAD_CLOUD, "non_finite": None}
@@ -83,16 +86,25 @@ class SafetyFilterNode(Node):
                     conv.path_from_positions(pos[0], "map", None), JointState(), PointCloud2(), Float64()):
             deserialize_message(serialize_message(msg), type(msg))
         q = {k: qos_by_name(self.cfg[f"{k}_qos"], f"{k}_qos") for k in ("state", "obstacles", "friction", "nominal")}
-        self.create_subscription(JointState, self.cfg["state_topic"], self._on_state, q["state"])
-        self.create_subscription(PointCloud2, self.cfg["obstacles_topic"], self._on_obstacles, q["obstacles"])
-        self.create_subscription(Float64, self.cfg["friction_topic"], self._on_friction, q["friction"])
-        self.create_subscription(Float64MultiArray, self.cfg["nominal_topic"], self._on_nominal, q["nominal"])
-        self.create_subscription(Float64MultiArray, self.cfg["plan_topic"], self._on_plan, q["nominal"])
+        perception = [
+            self.create_subscription(JointState, self.cfg["state_topic"], self._on_state, q["state"]),
+            self.create_subscription(PointCloud2, self.cfg["obstacles_topic"], self._on_obstacles, q["obstacles"]),
+            self.create_subscription(Float64, self.cfg["friction_topic"], self._on_friction, q["friction"]),
+            self.create_subscription(Float64MultiArray, self.cfg["plan_topic"], self._on_plan, q["nominal"])]
+        nominal = self.create_subscription(Float64MultiArray, self.cfg["nominal_topic"], self._on_nominal, q["nominal"])
+        # For the lean spin loop (nodes/lean_spin.py): inputs first and only their newest message,
+        # then every nominal command in order.
+        self.lean_policy = {**{s: (1, True) for s in perception}, nominal: (2, False)}
         self.create_timer(float(self.cfg["status_period"]), self._on_timer)
         self._last_markers = -np.inf
+        # Last: every thread (ours and the middleware's) exists now.
+        self.realtime = set_realtime_priority(self.cfg["realtime_priority"], self.get_logger())
+        self._extras = []
+        self.defer_extras = False      # set by main() when the lean loop spins the node
         self.get_logger().info(
             f"ready: model '{model.name}', {len(self.filter.policy_names)} policies {list(self.filter.policy_names)}, "
-            f"horizon {self.filter.spec.horizon_steps} x {self.filter.spec.dt} s, QP '{self.filter.spec.qp_backend}'")
+            f"horizon {self.filter.spec.horizon_steps} x {self.filter.spec.dt} s, QP '{self.filter.spec.qp_backend}', "
+            f"{self.cfg['executor']} loop{', SCHED_FIFO %d' % self.cfg['realtime_priority'] if self.realtime else ''}")
 
     def _validate_node_params(self):
         for k in ("state", "obstacles", "friction", "nominal"):
@@ -100,6 +112,11 @@ class SafetyFilterNode(Node):
             if isinstance(v, bool) or not isinstance(v, (int, float)) or v < 0:
                 raise ConfigError(f"{k}_timeout: must be a number >= 0 (0 disables), got {v!r}")
             qos_by_name(self.cfg[f"{k}_qos"], f"{k}_qos")
+        if self.cfg["executor"] not in EXECUTORS:
+            raise ConfigError(f"executor: unknown '{self.cfg['executor']}' (known: {list(EXECUTORS)})")
+        rt = self.cfg["realtime_priority"]
+        if isinstance(rt, bool) or not isinstance(rt, int) or not 0 <= rt <= 99:
+            raise ConfigError(f"realtime_priority: must be an integer 0..99 (0 = off), got {rt!r}")
         if self.cfg["fallback_mode"] not in FALLBACK_MODES:
             raise ConfigError(f"fallback_mode: unknown '{self.cfg['fallback_mode']}' (known: {list(FALLBACK_MODES)})")
         for k in ("rollout_marker_period", "status_period", "warn_throttle"):
@@ -181,6 +198,20 @@ class SafetyFilterNode(Node):
         if u.shape != (self.filter.m,) or not np.all(np.isfinite(u)):
             u = self.runtime.fallback_command.copy()
         self.pub_cmd.publish(conv.command_to_msg(u))
+        if self.defer_extras:
+            self._extras.append((d, u))
+        else:
+            self._run_extras(d, u)
+
+    # Deferred diagnostics (lean spin loop): run when no input is waiting, in arrival order.
+    def lean_pending(self) -> bool:
+        return bool(self._extras)
+
+    def lean_idle(self) -> None:
+        while self._extras:
+            self._run_extras(*self._extras.pop(0))
+
+    def _run_extras(self, d: Decision, u):
         try:
             self._publish_extras(d, u)
         except Exception as exc:   # diagnostics/markers must never take the node down
@@ -237,7 +268,11 @@ class SafetyFilterNode(Node):
 def main(args=None) -> int:
     configure_cpu_runtime()
     enable_x64()
-    return spin_main(SafetyFilterNode, args)
+    def choose(node):
+        node.defer_extras = node.cfg["executor"] == "lean"
+        return node.cfg["executor"]
+
+    return spin_main(SafetyFilterNode, args, executor=choose)
 
 
 if __name__ == "__main__":

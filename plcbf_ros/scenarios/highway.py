@@ -3,8 +3,7 @@
 Geometry and sampling follow ../shared/reference/parameters.md: lanes 4 m wide centred at
 y = -4, 0, 4 (road edges at +-6 m); a black-ice circle (mu = 0.25) centred at x = 70 m, radius
 15 m, mu = 1.0 elsewhere; one or two radius-2 m obstacles in distinct lanes inside the patch
-(first at x ~ U(79, 83), centre/left/right lane with probability 0.7/0.15/0.15; a second, with
-probability 0.5, in another lane at x clipped to [75, 85]); vehicle radius 1.5 m; start x = 5 m,
+(sampled as in the research code's benchmark, see sample_layout); vehicle radius 1.5 m; start x = 5 m,
 V = 10 m/s; 14 s episodes at dt = 0.05 s.
 
 Road edges: the body leaves the road when its side (half width 0.95 m) crosses an edge, i.e.
@@ -40,16 +39,24 @@ R_MAX = 2.0
 
 
 def sample_layout(rng: np.random.Generator) -> np.ndarray:
-    """One or two obstacles (K, 7) in distinct lanes inside the ice patch (reference sampling)."""
+    """One or two radius-2 m obstacles (K, 7) in distinct lanes inside the ice patch.
+
+    The distribution of the research code's benchmark (tkkim-robot/plcbf, black-ice benchmark):
+    one or two obstacles with probability 1/2 each; the first at x ~ U(79, 83); alone, it is in
+    the centre/left/right lane with probability 0.7/0.15/0.15; with a second one, the first is in
+    the centre lane and the second in the left (0.7) or right (0.3) lane at
+    x = clip(x1 + U(-3.5, 2.0), 75, 85), moved to x1 + 1 m when closer than 0.8 m to x1.
+    """
+    two = rng.integers(1, 3) == 2
     x1 = rng.uniform(79.0, 83.0)
-    lane1 = rng.choice(3, p=[0.15, 0.7, 0.15])           # right, centre, left
-    obs = [[x1, LANES[lane1], 0, 0, 0, 0, 2.0]]
-    if rng.uniform() < 0.5:
-        others = [i for i in range(3) if i != lane1]
-        lane2 = others[rng.integers(2)]
-        x2 = float(np.clip(x1 + rng.uniform(-5.0, 5.0), 75.0, 85.0))
-        obs.append([x2, LANES[lane2], 0, 0, 0, 0, 2.0])
-    return np.array(obs, dtype=float)
+    if not two:
+        lane = rng.choice(3, p=[0.15, 0.7, 0.15])        # right, centre, left
+        return np.array([[x1, LANES[lane], 0, 0, 0, 0, 2.0]], dtype=float)
+    lane2 = 2 if rng.uniform() < 0.7 else 0
+    x2 = float(np.clip(x1 + rng.uniform(-3.5, 2.0), 75.0, 85.0))
+    if abs(x2 - x1) < 0.8:
+        x2 = float(np.clip(x1 + 1.0, 75.0, 85.0))
+    return np.array([[x1, LANES[1], 0, 0, 0, 0, 2.0], [x2, LANES[lane2], 0, 0, 0, 0, 2.0]], dtype=float)
 
 
 @dataclasses.dataclass

@@ -294,6 +294,8 @@ def test_nan_nominal_gives_finite_cmd(harness, di_filter):
     ("library_file", "no_such_library.yaml"),
     ("state_timeout", -1.0),
     ("fallback_mode", "bogus"),
+    ("executor", "multi"),
+    ("realtime_priority", 120),
 ])
 def test_invalid_parameter_raises_startup_error(harness, name, value):
     with pytest.raises(StartupError, match=name) as exc_info:
