@@ -2,9 +2,13 @@
 
 Each trial samples one obstacle layout (scenarios.highway.sample_layout, seeded); every method
 runs the same layouts with the same simulator, MPCC nominal planner and filter functions that the
-ROS nodes use. A trial fails on collision, leaving the road or loss of control; it is counted
-``infeasible`` when the filter could not certify any step (NO_SAFE_POLICY or QP_INFEASIBLE),
-whether or not it then failed (the paper's column merges both: see ``fail_or_infeasible``).
+ROS nodes use. A trial fails on collision, leaving the road or loss of control. It is counted
+``infeasible`` when at some step the filter had no certified policy (every H_T <= 0: the
+certificate was lost), whether or not it then failed; the paper's "Fail" column merges both
+(``fail_or_infeasible``). Steps where a certified policy existed but the CBF-QP had no solution
+in the input box are counted separately (``qp_fallback``): the certified policy's own control is
+applied there (Alg. 1 fallback; the research code does the same and does not count it), so the
+certificate is kept. ``any_fallback`` counts trials with either kind of step.
 
 Methods (the ``method`` strings of results.json):
   PL-CBF  with Pi = {stop, left, right, nominal}  (config/highway_library.yaml)
@@ -32,7 +36,8 @@ class TrialResult:
     trial: int
     v_ref: float
     failure: str | None
-    infeasible_steps: int
+    infeasible_steps: int          # steps without any certified policy (all H_T <= 0)
+    qp_fallback_steps: int         # certified policy, QP infeasible: the policy's own control applied
     steps: int
     ms: list
     min_clearance: float
@@ -88,10 +93,21 @@ def run_trial(job) -> TrialResult:
     world = HighwayWorld(obstacles=layout, v0=v_ref)
     _set_v_ref(filt, v_ref)
     ep = run_episode(world, _planner(v_ref, _WORKER["planner"]), filt, steps=EPISODE_STEPS, stop_on_collision=True)
-    bad = (int(Status.NO_SAFE_POLICY), int(Status.QP_INFEASIBLE))
-    return TrialResult(method, fallback, trial, v_ref, ep.failure, int(np.isin(ep.status, bad).sum()),
+    lost, qp_fb = count_fallbacks(ep.H, ep.status)
+    return TrialResult(method, fallback, trial, v_ref, ep.failure, lost, qp_fb,
                        int(len(ep.u)), [float(v) for v in ep.filter_ms[1:]], float(np.min(ep.clearance)),
                        float(ep.states[-1][0]))
+
+
+def count_fallbacks(H, status) -> tuple:
+    """(steps with no certified policy, steps where a certified policy existed but the QP was
+    infeasible) from per-step H_T (T, P) and status codes (T,)."""
+    from ..core.status import Status
+
+    H = np.asarray(H, float).reshape(len(status), -1) if len(status) else np.zeros((0, 1))
+    lost = ~np.any(H > 0.0, axis=1)
+    qp_fb = (np.asarray(status) == int(Status.QP_INFEASIBLE)) & ~lost
+    return int(lost.sum()), int(qp_fb.sum())
 
 
 def run_trials(jobs, config_dir: str, planner: str = "mpcc", progress=None) -> list:
@@ -148,6 +164,11 @@ def summarize(results: list, methods=METHODS) -> list:
             "v_ref": rs[0].v_ref, "trials": len(rs), "failures": len(failures),
             "infeasible": sum(r.infeasible_steps > 0 for r in rs),
             "fail_or_infeasible": sum((r.failure is not None) or r.infeasible_steps > 0 for r in rs),
+            "qp_fallback": sum(r.qp_fallback_steps > 0 for r in rs),
+            "any_fallback": sum(r.infeasible_steps > 0 or r.qp_fallback_steps > 0 for r in rs),
+            "infeasible_steps": int(sum(r.infeasible_steps for r in rs)),
+            "qp_fallback_steps": int(sum(r.qp_fallback_steps for r in rs)),
+            "steps": int(sum(r.steps for r in rs)),
             "collisions": sum(r.failure == "collision" for r in failures),
             "off_road": sum(r.failure == "off_road" for r in failures),
             "loss_of_control": sum(r.failure == "loss_of_control" for r in failures),
@@ -157,15 +178,17 @@ def summarize(results: list, methods=METHODS) -> list:
 
 
 def table_markdown(rows, vmax=None) -> str:
-    lines = ["| Algorithm | Fallback | Fail (collision / off-road / loss of control) | Infeasible trials | "
-             "v_ref^max [m/s] | Time p50 / mean [ms] |", "|---|---|---|---|---|---|"]
+    lines = ["| Algorithm | Fallback | Fail (collision / off-road / loss of control) | Infeasible trials "
+             "(certificate lost) | QP-fallback trials (steps) | v_ref^max [m/s] | Time p50 / mean [ms] |",
+             "|---|---|---|---|---|---|---|"]
     for r in rows:
         fb = "Pi" if r["fallback"] == "library" else f"pi_{r['fallback']}"
         key = f"{r['method']}:{r['fallback']}"
         v = "" if not vmax or key not in vmax else (f"{vmax[key]:.2f}" if vmax[key] is not None else "< 0.25")
         pct = 100.0 * r["failures"] / r["trials"]
         lines.append(f"| {r['method']} | {fb} | {r['failures']}/{r['trials']} ({pct:.1f}%) = {r['collisions']} / "
-                     f"{r['off_road']} / {r['loss_of_control']} | {r['infeasible']}/{r['trials']} | {v} | "
+                     f"{r['off_road']} / {r['loss_of_control']} | {r['infeasible']}/{r['trials']} | "
+                     f"{r['qp_fallback']}/{r['trials']} ({r['qp_fallback_steps']}/{r['steps']}) | {v} | "
                      f"{r['ms_p50']:.3f} / {r['ms_mean']:.3f} |")
     return "\n".join(lines) + "\n"
 

@@ -27,7 +27,8 @@ def _obs(x, y, r=2.0):
 
 # -- (1) layouts ------------------------------------------------------------------------------
 def test_layout_sampling_follows_reference():
-    n, centre, two = 2000, 0, 0
+    """The research code's distribution (scenarios.highway.sample_layout docstring)."""
+    n, single_centre, singles, two, second_left = 4000, 0, 0, 0, 0
     for s in range(n):
         L = sample_layout(np.random.default_rng([0, s]))
         assert L.shape in ((1, 7), (2, 7)), L.shape
@@ -38,11 +39,17 @@ def test_layout_sampling_follows_reference():
         assert 79.0 <= L[0, 0] <= 83.0
         if len(L) == 2:
             two += 1
-            assert 75.0 <= L[1, 0] <= 85.0
-            assert abs(L[1, 0] - L[0, 0]) <= 5.0 + 1e-12
-        centre += L[0, 1] == 0.0
-    assert abs(centre / n - 0.7) < 0.04, centre / n
-    assert abs(two / n - 0.5) < 0.04, two / n
+            assert L[0, 1] == 0.0                              # with two, the first is in the centre lane
+            assert L[1, 1] in (-4.0, 4.0)
+            second_left += L[1, 1] == 4.0
+            dx = L[1, 0] - L[0, 0]
+            assert -3.5 <= dx <= 2.0 and abs(dx) >= 0.8, dx
+        else:
+            singles += 1
+            single_centre += L[0, 1] == 0.0
+    assert abs(two / n - 0.5) < 0.03, two / n
+    assert abs(single_centre / singles - 0.7) < 0.03, single_centre / singles
+    assert abs(second_left / two - 0.7) < 0.03, second_left / two
 
 
 def test_layout_is_seeded():

@@ -28,6 +28,8 @@ def test_results_json_rows(eval_out):
         assert r["trials"] == 1
         assert r["failures"] in (0, 1)
         assert r["infeasible"] in (0, 1)
+        assert r["qp_fallback"] in (0, 1)
+        assert 0 <= r["infeasible_steps"] + r["qp_fallback_steps"] <= r["steps"]
         assert r["ms_p50"] > 0 and r["ms_mean"] > 0
     # seed 0 trial 0 (obstacles in the centre and right lanes on the ice): the library passes
     assert rows[0]["failures"] == 0
@@ -57,3 +59,13 @@ def test_trials_json_records(eval_out):
         assert (t["failure"] is not None) == (rows[(t["method"], t["fallback"])]["failures"] == 1)
         if t["failure"] is None:
             assert t["steps"] == 280 and t["final_x"] > 100.0
+
+
+def test_fallback_counting_separates_lost_certificates_from_qp_fallbacks():
+    from plcbf_ros.core.status import Status
+    from plcbf_ros.eval.highway_eval import count_fallbacks
+
+    H = [[0.2, -1.0], [-0.1, -0.3], [0.05, -2.0], [-0.2, 0.0], [0.3, 0.1]]
+    status = [Status.OK, Status.NO_SAFE_POLICY, Status.QP_INFEASIBLE, Status.QP_INFEASIBLE, Status.OK]
+    # step 1: no policy certified; step 2: certified, QP infeasible; step 3: H = 0 is not certified
+    assert count_fallbacks(H, [int(s) for s in status]) == (2, 1)
