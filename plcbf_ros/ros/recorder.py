@@ -24,7 +24,8 @@ class Recorder(Node):
 
     Attributes:
       received / written: per-topic counts (equal unless the writer failed).
-      e2e_ms: nominal -> cmd latencies (ms) measured at this node.
+      e2e_ms: nominal -> cmd latencies (ms) from the middleware's source/receive timestamps, for
+        the commands that passed the nominal unchanged (paired by value, see _pair).
       startup_unanswered: nominals received before the first cmd that got no answer.
     """
 
@@ -61,22 +62,42 @@ class Recorder(Node):
             self.errors.append(f"{topic}: {exc!r}")
         name = topic.rsplit("/", 1)[-1]
         if name == self._nominal:
-            self._pending.append(sent_ns)
+            self._pending.append((sent_ns, self._values(data, cls)))
         elif name == self._cmd:
             if self.received[topic] == 1:
-                # Nominals sent before the filter matched the planner are never answered: count them
-                # apart and pair from the nominal this first cmd answers.
+                # Nominals sent before the filter matched the planner are never answered.
                 self.startup_unanswered = max(0, len(self._pending) - 1)
-                while len(self._pending) > 1:
-                    self._pending.popleft()
-            if self._pending:
-                latency = (recv_ns - self._pending.popleft()) * 1e-6
-                # The first answers can come from the filter's subscription queue (nominals sent while
-                # it was still matching the planner): keep them out of the latency statistics.
-                if self.received[topic] > STARTUP_SKIP:
-                    self.e2e_ms.append(latency)
+            self._pair(self._values(data, cls), sent_ns, recv_ns, self.received[topic])
         if self._on_message is not None:
             self._on_message(topic, lambda: deserialize_message(data, cls))
+
+    @staticmethod
+    def _values(data: bytes, cls):
+        try:
+            return tuple(deserialize_message(data, cls).data)
+        except Exception:  # not a Float64MultiArray: no value pairing
+            return None
+
+    def _pair(self, cmd_values, sent_ns: int, recv_ns: int, n_cmd: int):
+        """Latency of this cmd from the nominal it answers.
+
+        An unmodified command (no intervention) is paired by value with the newest pending nominal
+        equal to it; a modified one has no sure partner and gives no sample. Either way, pending
+        nominals sent before this command are then settled (the filter answers in order), so one
+        unanswered nominal never shifts the pairing of all later ones.
+        """
+        match = None
+        if cmd_values is not None:
+            for sent, values in reversed(self._pending):
+                if sent <= sent_ns and values == cmd_values:
+                    match = sent
+                    break
+        while self._pending and self._pending[0][0] <= sent_ns:
+            self._pending.popleft()
+        # The first answers can come from the filter's subscription queue (nominals sent while
+        # it was still matching the planner): keep them out of the latency statistics.
+        if match is not None and n_cmd > STARTUP_SKIP:
+            self.e2e_ms.append((recv_ns - match) * 1e-6)
 
     @property
     def missed(self) -> int:
