@@ -14,3 +14,5 @@ safety_filter:
     robot_radius: 0.55      # m: 0.5 m robot + 0.05 m margin for the O(dt^2) discretisation gap
     max_obstacles: 8
     fallback_command: [0.0, 0.0]
+    executor: lean            # lean: our spin loop (inputs first, diagnostics when idle); single: rclpy executor
+    realtime_priority: 0      # 1..99: SCHED_FIFO for the node threads (needs CAP_SYS_NICE / rtprio limit)

@@ -23,3 +23,5 @@ safety_filter:
     obstacles_timeout: 0.5
     friction_timeout: 0.5
     nominal_timeout: 0.3
+    executor: lean            # lean: our spin loop (inputs first, diagnostics when idle); single: rclpy executor
+    realtime_priority: 0      # 1..99: SCHED_FIFO for the node threads (needs CAP_SYS_NICE / rtprio limit)

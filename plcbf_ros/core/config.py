@@ -201,5 +201,5 @@ NODE_ONLY_KEYS = {
     "state_topic", "obstacles_topic", "friction_topic", "nominal_topic", "plan_topic", "cmd_topic",
     "state_qos", "obstacles_qos", "friction_qos", "nominal_qos", "state_timeout", "obstacles_timeout",
     "friction_timeout", "nominal_timeout", "fallback_mode", "rollout_marker_period", "status_period",
-    "frame_id", "use_sim_time", "warn_throttle", "filter",
+    "frame_id", "use_sim_time", "warn_throttle", "filter", "executor", "realtime_priority",
 }

@@ -301,3 +301,11 @@ def test_invalid_parameter_raises_startup_error(harness, name, value):
     with pytest.raises(StartupError, match=name) as exc_info:
         SafetyFilterNode(parameter_overrides=_overrides(**{name: value}), namespace="startup_error_test")
     assert exc_info.value.node_name == "safety_filter"
+
+
+def test_every_node_parameter_is_known_to_the_core_config():
+    """load_filter() on a node parameters file must accept every node-only key."""
+    from plcbf_ros.core.config import NODE_ONLY_KEYS
+    from plcbf_ros.nodes.safety_filter import NODE_DEFAULTS
+
+    assert set(NODE_DEFAULTS) <= NODE_ONLY_KEYS, sorted(set(NODE_DEFAULTS) - NODE_ONLY_KEYS)
