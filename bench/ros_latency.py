@@ -135,6 +135,8 @@ def run_target(module: str, args: list, count: int, rate: float, domain: int, wa
     t_next = time.perf_counter()
     last_world = 0.0
     for k in range(count + warmup):
+        if k % 100 == 0 and proc.poll() is not None:
+            raise SystemExit(f"{module} exited with code {proc.returncode} during the run (see its log)")
         if time.perf_counter() - last_world > 0.05:
             publish_world()
             last_world = time.perf_counter()
@@ -148,7 +150,7 @@ def run_target(module: str, args: list, count: int, rate: float, domain: int, wa
             sent[key(u)] = t_pub
         t_next += period
     time.sleep(0.5)
-    ex.shutdown()
+    ex.shutdown(timeout_sec=5.0)
     node.destroy_node()
     rclpy.try_shutdown()
     proc.terminate()
