@@ -64,6 +64,12 @@ def overrides_from_file(path, node_name: str) -> list:
     return [Parameter(k, value=v) for k, v in flat.items()]
 
 
+def check_realtime_priority(priority) -> None:
+    """ValueError naming the parameter unless ``priority`` is an integer 0..99."""
+    if isinstance(priority, bool) or not isinstance(priority, int) or not 0 <= priority <= 99:
+        raise ValueError(f"realtime_priority: must be an integer 0..99 (0 = off), got {priority!r}")
+
+
 def set_realtime_priority(priority, logger=None) -> bool:
     """SCHED_FIFO at ``priority`` (1..99) for every thread of this process: the spin loop and the
     middleware's receive threads (ros2_control's controller manager does the same for its loop).
@@ -71,8 +77,7 @@ def set_realtime_priority(priority, logger=None) -> bool:
     Needs CAP_SYS_NICE or an rtprio limit (``ulimit -r``, /etc/security/limits.conf); without it the
     node keeps normal scheduling and logs a warning. 0 leaves scheduling alone. Returns whether applied.
     """
-    if isinstance(priority, bool) or not isinstance(priority, int) or not 0 <= priority <= 99:
-        raise ValueError(f"realtime_priority: must be an integer 0..99 (0 = off), got {priority!r}")
+    check_realtime_priority(priority)
     if priority == 0:
         return False
     try:

@@ -28,8 +28,8 @@ from ..core.status import Status
 from ..precision import configure_cpu_runtime, enable_x64
 from ..ros import conversions as conv
 from ..runtime import FALLBACK_MODES, Decision, FilterRuntime
-from .common import (StartupError, declare_defaults, now_s, parameters_as_dict, qos_by_name,
-                     set_realtime_priority, spin_main)
+from .common import (StartupError, check_realtime_priority, declare_defaults, now_s, parameters_as_dict,
+                     qos_by_name, set_realtime_priority, spin_main)
 
 NODE_DEFAULTS = {
     "state_topic": "state", "obstacles_topic": "obstacles", "friction_topic": "friction",
@@ -114,9 +114,7 @@ class SafetyFilterNode(Node):
             qos_by_name(self.cfg[f"{k}_qos"], f"{k}_qos")
         if self.cfg["executor"] not in EXECUTORS:
             raise ConfigError(f"executor: unknown '{self.cfg['executor']}' (known: {list(EXECUTORS)})")
-        rt = self.cfg["realtime_priority"]
-        if isinstance(rt, bool) or not isinstance(rt, int) or not 0 <= rt <= 99:
-            raise ConfigError(f"realtime_priority: must be an integer 0..99 (0 = off), got {rt!r}")
+        check_realtime_priority(self.cfg["realtime_priority"])
         if self.cfg["fallback_mode"] not in FALLBACK_MODES:
             raise ConfigError(f"fallback_mode: unknown '{self.cfg['fallback_mode']}' (known: {list(FALLBACK_MODES)})")
         for k in ("rollout_marker_period", "status_period", "warn_throttle"):
