@@ -7,6 +7,7 @@ safety_filter:
     dt: 0.05
     integrator: rk2           # explicit midpoint: <= 1 cm from RK4 over the 3 s horizon on ice, 0.8 vs 1.2 ms per step
     alpha: 5.0
+    cbf_condition: sampled    # eq. 11 over one held 0.05 s step (discrete-time CBF); needs alpha * dt <= 1
     qp_backend: closed_form
     barrier_margin: 0.05      # QP keeps H >= 0.05 (sampled-data gap; certification still H > 0)
     robot_radius: 1.6         # m: 1.5 m vehicle + 0.1 m margin for the sampled-data gap

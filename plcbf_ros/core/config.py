@@ -21,7 +21,7 @@ FILTER_KEYS = {
     "integrator": str, "alpha": float, "qp_backend": str, "qp_solver": str, "robot_radius": float,
     "max_obstacles": int, "max_plan": int, "halfplanes": list, "state_lower": list, "state_upper": list,
     "fallback_command": list, "unroll": int, "gradient": str, "policy_hold": str,
-    "barrier_margin": float,
+    "barrier_margin": float, "cbf_condition": str,
 }
 
 
@@ -180,12 +180,12 @@ def build_filter(cfg: dict, base_dir=None, extra_keys=()) -> SafetyFilter:
                       max_plan=_typed(cfg, "max_plan", int, 1), unroll=_typed(cfg, "unroll", int, 1),
                       qp_backend=backend, qp_solver=_typed(cfg, "qp_solver", str, "osqp"),
                       gradient=_typed(cfg, "gradient", str, "lie"),
-                      policy_hold=_typed(cfg, "policy_hold", str, "zoh"))
+                      policy_hold=_typed(cfg, "policy_hold", str, "zoh"),
+                      cbf_condition=_typed(cfg, "cbf_condition", str, "continuous"))
     try:
-        spec.check()
+        return SafetyFilter(spec, params)
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
-    return SafetyFilter(spec, params)
 
 
 def load_filter(path, node_name: str = "safety_filter", overrides=None) -> SafetyFilter:

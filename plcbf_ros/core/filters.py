@@ -31,7 +31,8 @@ from . import qp as qp_mod
 from .constraints import ConstraintParams, make_constraint_params
 from .models import ControlAffineModel, Env
 from .policies import Library, PolicyContext
-from .rollout import INTEGRATORS, library_values_and_gradients, library_values_and_lie_derivatives
+from .rollout import (INTEGRATORS, library_values_and_gradients, library_values_and_lie_derivatives,
+                      library_values_and_step_derivatives)
 from .snapshot import Snapshot, make_snapshot
 from .status import Status
 from .volume import admissible_fraction
@@ -43,6 +44,12 @@ GRADIENT_MODES = ("lie", "forward", "reverse")
 # 'zoh': policies sampled once per rollout step and held over dt (the sampled closed loop, default);
 # 'continuous': evaluated at every integrator stage.
 POLICY_HOLDS = ("zoh", "continuous")
+# 'continuous': eq. 11 with the Lie derivatives at x (first order in the control period dt);
+# 'sampled': eq. 11 over one held control period, L_f H ~ (H_next(pi(x)) - H - dH_next pi(x)) / dt and
+# L_g H ~ dH_next / dt from a rollout whose first input is held over dt (rollout.py,
+# library_values_and_step_derivatives): a . u >= b then reads H_next(u) - eps >= (1 - alpha dt)(H - eps),
+# the discrete-time CBF condition, exact up to the linearisation in the held input. Needs alpha dt <= 1.
+CBF_CONDITIONS = ("continuous", "sampled")
 
 
 class FilterParams(NamedTuple):
@@ -117,6 +124,7 @@ class FilterSpec:
     qp_solver: str = "osqp"
     gradient: str = "lie"
     policy_hold: str = "zoh"
+    cbf_condition: str = "continuous"
 
     def check(self) -> None:
         if self.integrator not in INTEGRATORS:
@@ -133,6 +141,11 @@ class FilterSpec:
             raise ValueError(f"policy_hold: unknown '{self.policy_hold}' (known: {list(POLICY_HOLDS)})")
         if self.gradient not in GRADIENT_MODES:
             raise ValueError(f"gradient: unknown '{self.gradient}' (known: {list(GRADIENT_MODES)})")
+        if self.cbf_condition not in CBF_CONDITIONS:
+            raise ValueError(f"cbf_condition: unknown '{self.cbf_condition}' (known: {list(CBF_CONDITIONS)})")
+        if self.cbf_condition == "sampled" and self.gradient != "lie":
+            raise ValueError("gradient: cbf_condition 'sampled' differentiates with respect to the held input only; "
+                             "use gradient 'lie'")
         if self.qp_backend not in QP_BACKENDS:
             raise ValueError(f"qp_backend: unknown '{self.qp_backend}' (known: {list(QP_BACKENDS)})")
 
@@ -164,7 +177,12 @@ def analyze(spec: FilterSpec, params: FilterParams, x, snapshot: Snapshot, u_nom
     f = model.f(x, env)
     G = model.g(x, env)
     zoh = spec.policy_hold == "zoh"
-    if spec.gradient == "lie":
+    if spec.cbf_condition == "sampled":
+        H, H_next, dH_next, xs, u_pol = library_values_and_step_derivatives(*args, zoh=zoh)
+        a = dH_next / spec.dt                                              # (P, m)
+        lfh = (H_next - H - jnp.sum(dH_next * u_pol, axis=1)) / spec.dt    # (P,)
+        grad_H = jnp.full((H.shape[0], x.shape[0]), jnp.nan, dtype=x.dtype)
+    elif spec.gradient == "lie":
         H, a, lfh, xs, u_pol = library_values_and_lie_derivatives(*args, zoh=zoh)
         grad_H = jnp.full((H.shape[0], x.shape[0]), jnp.nan, dtype=x.dtype)
     else:
@@ -210,6 +228,14 @@ def pure_step(spec: FilterSpec, params: FilterParams, x, snapshot, u_nom, plan, 
     return finalize(params, an, u_qp, feasible)
 
 
+def check_sampled_alphas(names, alphas, dt: float) -> None:
+    """The sampled condition H_next >= (1 - alpha dt) H only keeps H > 0 for alpha dt <= 1."""
+    for name, a in zip(names, alphas):
+        if not a * dt <= 1.0:
+            raise ValueError(f"alpha: policy '{name}' has alpha {a:g} > 1/dt = {1.0 / dt:g}, which cbf_condition "
+                             "'sampled' cannot use (H_next >= (1 - alpha dt) H would allow H < 0)")
+
+
 class SafetyFilter:
     """A PL-CBF (or single-policy PCBF) filter with the ``step(x, snapshot, u_nom)`` interface.
 
@@ -219,6 +245,8 @@ class SafetyFilter:
 
     def __init__(self, spec: FilterSpec, params: FilterParams):
         spec.check()
+        if spec.cbf_condition == "sampled":
+            check_sampled_alphas(spec.library.names, np.asarray(params.alphas), spec.dt)
         from ..precision import warn_if_float32
 
         warn_if_float32()

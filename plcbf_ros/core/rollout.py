@@ -51,19 +51,24 @@ def integrate_step(model: ControlAffineModel, u_of, x, k, env: Env, dt, integrat
 
 def batched_values(model: ControlAffineModel, groups, group_params, Z, env: Env, ctx: PolicyContext,
                    snapshot: Snapshot, cp: constraints.ConstraintParams, dt, steps: int, integrator: str,
-                   unroll: int = 1, zoh: bool = True):
+                   unroll: int = 1, zoh: bool = True, V=None):
     """H_T of every policy from each of B start points.
 
     Args:
       Z: (B, n + 1) start states with a snapshot-clock offset in the last column (sample k sees the
         obstacles at time offset + k dt; differentiating with respect to it gives dH/dt).
       groups / group_params: static PolicyGroups and their stacked parameter dicts.
+      V: optional (B, m) offsets added to the input held over the FIRST step (u_0 = pi(x_0) + v).
+        With V the rollout runs steps + 1 steps and also returns the value one control period later,
+        H_next = min over samples 1 .. steps + 1 (the sampled-data condition, eq. 11 over one held step).
     Returns:
-      H (P, B) in concatenated group order, and as auxiliaries the rollouts from Z[0],
-      xs (P, steps + 1, n), and pi(Z[0]) (P, m).
+      H (P, B) in concatenated group order (with V: the pair (H, H_next)), and as auxiliaries the
+      rollouts from Z[0], xs (P, steps + 1, n), and pi(Z[0]) (P, m).
     """
     n = Z.shape[1] - 1
     X0, T0 = Z[:, :n], Z[:, n]
+    shifted = V is not None
+    n_iter = steps + 1 if shifted else steps
 
     def u_fn(fn):
         def u_of(x, k, p):
@@ -75,27 +80,38 @@ def batched_values(model: ControlAffineModel, groups, group_params, Z, env: Env,
     def h_at(x, k, t0):
         return constraints.h(x, t0 + k * dt, snapshot, cp, model.position_indices)
 
-    def advance(u_of, p, x, k):
-        return integrate_step(model, lambda z, kk: u_of(z, kk, p), x, k, env, dt, integrator, zoh)
+    def advance(u_of, p, x, k, v):
+        if v is None:
+            return integrate_step(model, lambda z, kk: u_of(z, kk, p), x, k, env, dt, integrator, zoh)
+        off = jnp.where(k == 0, v, jnp.zeros_like(v))
+        return integrate_step(model, lambda z, kk: u_of(z, kk, p) + off, x, k, env, dt, integrator, zoh)
 
     h_start = jax.vmap(lambda x, t0: h_at(x, 0, t0))(X0, T0)                 # (B,)
+    Vb = V if shifted else jnp.zeros((Z.shape[0], 0), Z.dtype)
 
     def body(carry, k):
         new = []
-        for u_of, p, (X, m) in zip(u_ofs, group_params, carry):
-            Xn = jax.vmap(lambda pp, xb, u_of=u_of: jax.vmap(lambda x: advance(u_of, pp, x, k))(xb))(p, X)
+        for u_of, p, (X, m, mn) in zip(u_ofs, group_params, carry):
+            def adv_b(pp, xb, u_of=u_of):
+                return jax.vmap(lambda x, v: advance(u_of, pp, x, k, v if shifted else None))(xb, Vb)
+            Xn = jax.vmap(adv_b)(p, X)
             hn = jax.vmap(lambda xb: jax.vmap(lambda x, t0: h_at(x, k + 1, t0))(xb, T0))(Xn)
-            new.append((Xn, jnp.minimum(m, hn)))
-        return tuple(new), tuple(X[:, 0] for X, _ in new)
+            m_new = jnp.where(k + 1 <= steps, jnp.minimum(m, hn), m) if shifted else jnp.minimum(m, hn)
+            new.append((Xn, m_new, jnp.minimum(mn, hn) if shifted else None))
+        return tuple(new), tuple(X[:, 0] for X, _, _ in new)
 
     init = []
     for p in group_params:
         G = p["_index"].shape[0]
-        init.append((jnp.broadcast_to(X0[None], (G,) + X0.shape), jnp.broadcast_to(h_start[None], (G, Z.shape[0]))))
-    final, traj = jax.lax.scan(body, tuple(init), jnp.arange(steps), unroll=unroll)
-    H = jnp.concatenate([m for _, m in final])
-    xs = jnp.concatenate([jnp.concatenate([X[:, 0][None], tr]).swapaxes(0, 1) for (X, _), tr in zip(init, traj)])
+        h0 = jnp.broadcast_to(h_start[None], (G, Z.shape[0]))
+        init.append((jnp.broadcast_to(X0[None], (G,) + X0.shape), h0, jnp.full_like(h0, jnp.inf) if shifted else None))
+    final, traj = jax.lax.scan(body, tuple(init), jnp.arange(n_iter), unroll=unroll)
+    H = jnp.concatenate([m for _, m, _ in final])
+    xs = jnp.concatenate([jnp.concatenate([X[:, 0][None], tr]).swapaxes(0, 1) for (X, _, _), tr in zip(init, traj)])
+    xs = xs[:, :steps + 1]
     u0 = jnp.concatenate([jax.vmap(lambda pp, u_of=u_of: u_of(X0[0], 0, pp))(p) for u_of, p in zip(u_ofs, group_params)])
+    if shifted:
+        return (H, jnp.concatenate([mn for _, _, mn in final])), (xs, u0)
     return H, (xs, u0)
 
 
@@ -128,6 +144,31 @@ def library_values_and_lie_derivatives(model, groups, group_params, x0, env, ctx
     H, dH, xs, u0 = _tangent_pass(model, groups, group_params, x0, dirs, env, ctx, snapshot, cp, dt, steps,
                                   integrator, unroll, zoh)
     return H, dH[:, :-1], dH[:, -1], xs, u0
+
+
+def library_values_and_step_derivatives(model, groups, group_params, x0, env, ctx, snapshot, cp, dt, steps,
+                                        integrator, unroll=1, zoh=True):
+    """The sampled-data form of eq. 11: values now and one held control period later.
+
+    With x_1(u) = x_0 advanced over dt with u held and the policy from x_1 on,
+      H (P,)       = min_{k=0..N} h(x_k^pi, k dt)            (H_T at x_0),
+      H_next (P,)  = min_{k=1..N+1} h(x_k(u_pi), k dt)       (H_T at x_1 when u_0 = pi(x_0)),
+      dH_next (P, m) = d H_next / d u_0 at u_0 = pi(x_0)     (m forward tangents on the held input),
+    plus rollouts (P, N+1, n) and pi(x_0) (P, m). H_next(u) ~ H_next + dH_next (u - pi(x_0)) is
+    exact in the held step, including the moving-obstacle time shift, where the continuous-time
+    Lie derivatives are first-order in dt.
+    """
+    m = model.m
+    z0 = jnp.concatenate([x0, jnp.zeros(1, dtype=x0.dtype)])
+    Z = jnp.broadcast_to(z0, (m, z0.shape[0]))
+    V = jnp.zeros((m, m), dtype=x0.dtype)
+
+    def values(Vb):
+        return batched_values(model, groups, group_params, Z, env, ctx, snapshot, cp, dt, steps, integrator, unroll,
+                              zoh, V=Vb)
+
+    (H, Hn), (dH, dHn), (xs, u0) = jax.jvp(values, (V,), (jnp.eye(m, dtype=x0.dtype),), has_aux=True)
+    return H[:, 0], Hn[:, 0], dHn, xs, u0
 
 
 def library_values_and_gradients(model, groups, group_params, x0, env, ctx, snapshot, cp, dt, steps, integrator,

@@ -200,3 +200,70 @@ def test_unknown_integrator_in_integrate_step_raises():
     model = double_integrator(A_MAX)
     with pytest.raises(ValueError, match="integrator"):
         rollout_mod.integrate_step(model, lambda z, k: jnp.zeros(2), jnp.zeros(4), 0, default_env(), DT, "midpoint")
+
+
+# ---------------------------------------------------------------- sampled-data condition (cbf_condition: sampled)
+def np_held_first(entry, x0, u_first, u_nom, plan, obstacles):
+    """NumPy: u_first held over the first step (RK4, unclipped), the policy (ZOH) after it, STEPS + 1
+    steps; returns H_next = min over samples 1..STEPS+1 and whether the minimiser is unique."""
+    x = np.asarray(x0, float)
+    terms = []
+    for k in range(STEPS + 1):
+        u_step = np.asarray(u_first, float) if k == 0 else np_policy(entry, x, k, u_nom, plan)
+        f = lambda z: np_xdot(z, u_step)                   # noqa: E731
+        k1 = f(x)
+        k2 = f(x + 0.5 * DT * k1)
+        k3 = f(x + 0.5 * DT * k2)
+        k4 = f(x + DT * k3)
+        x = x + DT / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+        terms.append(np_h_terms(x, (k + 1) * DT, obstacles))
+    terms = np.array(terms)
+    return float(terms.min()), int(np.argmin(terms))
+
+
+@pytest.fixture(scope="module")
+def sampled_filt():
+    return build_filter(dict(config("rk4"), gradient="lie", cbf_condition="sampled"))
+
+
+@pytest.mark.parametrize("plan_id", [0, 1])
+def test_sampled_condition_matches_numpy_held_step(sampled_filt, plan_id):
+    """H, and H_next(u) = H + dt (L_f H + L_g H u) exactly at u = pi(x) and to first order around
+    it (central differences in the held input), with moving obstacles advancing over the step."""
+    plan = PLANS[plan_id]
+    snap = make_snapshot(OBSTACLES, max_obstacles=5)
+    u_nom = np.array([0.35, -0.2])
+    checked = total = 0
+    for x in STATES:
+        _, info = sampled_filt.step(x, snap, u_nom, plan)
+        for i, entry in enumerate(LIBRARY):
+            H, _, _ = np_rollout(entry, x, "rk4", u_nom, plan, OBSTACLES)
+            assert abs(info.H[i] - H) <= 1e-9
+            u_pi = np_policy(entry, x, 0, u_nom, plan)
+            H_next, active = np_held_first(entry, x, u_pi, u_nom, plan, OBSTACLES)
+            predicted = info.H[i] + DT * (info.LfH[i] + info.LgH[i] @ u_pi)
+            assert abs(predicted - H_next) <= 1e-9, (entry["name"], x, predicted, H_next)
+            total += 1
+            fd, smooth = np.zeros(2), True
+            for j in range(2):
+                e = np.zeros(2)
+                e[j] = 1e-6
+                Hp, ap = np_held_first(entry, x, u_pi + e, u_nom, plan, OBSTACLES)
+                Hm, am = np_held_first(entry, x, u_pi - e, u_nom, plan, OBSTACLES)
+                smooth &= ap == active and am == active
+                fd[j] = (Hp - Hm) / 2e-6
+            if smooth:
+                checked += 1
+                np.testing.assert_allclose(DT * info.LgH[i], fd, atol=1e-7 * (1 + np.abs(fd).max()), rtol=0)
+    assert checked >= 0.8 * total, (checked, total)
+
+
+def test_sampled_condition_config_errors():
+    from plcbf_ros.core.config import ConfigError
+
+    with pytest.raises(ConfigError, match="alpha"):
+        build_filter(dict(config("rk4"), gradient="lie", cbf_condition="sampled", alpha=25.0))   # alpha dt > 1
+    with pytest.raises(ConfigError, match="gradient"):
+        build_filter(dict(config("rk4"), cbf_condition="sampled"))                                # gradient forward
+    with pytest.raises(ConfigError, match="cbf_condition"):
+        build_filter(dict(config("rk4"), gradient="lie", cbf_condition="discrete-ish"))

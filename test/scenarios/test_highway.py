@@ -11,6 +11,7 @@ import pytest
 from plcbf_ros.core.config import load_filter, load_library_entries
 from plcbf_ros.core.policies import POLICY_TYPES, PolicyContext
 from plcbf_ros.core.vehicle import VehicleParams
+from plcbf_ros.eval.highway_eval import count_fallbacks
 from plcbf_ros.scenarios.closed_loop import run_episode
 from plcbf_ros.scenarios.highway import HighwayWorld, sample_layout
 from plcbf_ros.scenarios.mpcc import MPCCPlanner
@@ -126,6 +127,9 @@ LAYOUTS = {
     "default": None,
     "seed0_0": lambda: sample_layout(np.random.default_rng([0, 0])),
     "seed0_3": lambda: sample_layout(np.random.default_rng([0, 3])),
+    # lost its certificate on the ice for 9 steps with cbf_condition 'continuous' (lane change certified,
+    # the continuous-time condition let H fall below 0 over the held steps); 'sampled' keeps it
+    "seed0_6": lambda: sample_layout(np.random.default_rng([0, 6])),
 }
 
 
@@ -149,6 +153,8 @@ def test_plcbf_with_mpcc_is_safe(plcbf, name):
     assert ep.states[-1, 0] > 100.0                        # got past the obstacles
     assert all(w.failure(x) is None for x in ep.states)
     assert np.all(np.abs(ep.states[:, 1]) <= 5.05)
+    lost, _ = count_fallbacks(ep.H, ep.status)
+    assert lost == 0, f"{lost} steps without a certified policy"
 
 
 @pytest.mark.parametrize("name", list(LAYOUTS))
