@@ -9,6 +9,7 @@ safety_filter:
     dt: 0.05                # s
     integrator: rk4         # euler | rk4
     alpha: 1.0              # alpha(H) = alpha * H (per-policy 'alpha' in the library overrides)
+    cbf_condition: sampled  # eq. 11 over one held dt (discrete-time CBF; needs alpha * dt <= 1) | continuous
     qp_backend: closed_form # closed_form | osqp | qpsolvers (with qp_solver)
     qp_solver: osqp
     robot_radius: 0.55      # m: 0.5 m robot + 0.05 m margin for the O(dt^2) discretisation gap

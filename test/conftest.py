@@ -24,15 +24,25 @@ def di_config_path():
 
 @pytest.fixture(scope="session")
 def di_filter():
-    """The shipped double-integrator filter (closed-form QP), compiled once per session, with the
-    full gradient (gradient='forward') so tests can check grad_H; the default 'lie' mode is checked
-    against it in test_filter.py.
+    """The shipped double-integrator filter (closed-form QP) in the continuous-time formulation of
+    eq. 11 (cbf_condition 'continuous') with the full gradient (gradient 'forward'), so tests can
+    check grad_H and eq. 11-12 against it; compiled once per session. The 'lie' mode is checked
+    against it in test_filter.py, the shipped 'sampled' condition in test_rollout.py.
 
     Tests that change ``params`` must restore them (use the ``restore_params`` fixture).
     """
     from plcbf_ros.core.config import load_filter
 
-    return load_filter(DI_CONFIG, overrides={"gradient": "forward"})
+    return load_filter(DI_CONFIG, overrides={"gradient": "forward", "cbf_condition": "continuous"})
+
+
+@pytest.fixture(scope="session")
+def di_shipped():
+    """The double-integrator filter exactly as config/double_integrator.yaml ships it (what the
+    node runs: cbf_condition 'sampled', gradient 'lie')."""
+    from plcbf_ros.core.config import load_filter
+
+    return load_filter(DI_CONFIG)
 
 
 @pytest.fixture

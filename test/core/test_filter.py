@@ -51,11 +51,16 @@ def clipped_fraction(a, b, lo, hi):
 
 
 def reference_selection(x, info, alphas, lo, hi):
-    """eq. 11-12 from info.H, info.grad_H and the model's f, g: returns (volumes, selected)."""
-    f = np.array([x[2], x[3], 0.0, 0.0])
-    g = np.array([[0.0, 0.0], [0.0, 0.0], [1.0, 0.0], [0.0, 1.0]])
-    a = info.grad_H @ g
-    b = -alphas * info.H - info.grad_H @ f
+    """eq. 11-12 from info.H, info.grad_H and the model's f, g (continuous condition) or from
+    info.LgH, info.LfH (the sampled condition, whose L_g H, L_f H test_rollout.py checks against a
+    NumPy held step): returns (volumes, selected, a, b)."""
+    if np.all(np.isfinite(info.grad_H)):
+        f = np.array([x[2], x[3], 0.0, 0.0])
+        g = np.array([[0.0, 0.0], [0.0, 0.0], [1.0, 0.0], [0.0, 1.0]])
+        a = info.grad_H @ g
+        b = -alphas * info.H - info.grad_H @ f
+    else:
+        a, b = info.LgH, -alphas * info.H - info.LfH
     safe = info.H > 0
     vol = np.array([clipped_fraction(a[i], b[i], lo, hi) if safe[i] else 0.0 for i in range(len(b))])
     if not np.any(safe):
@@ -78,7 +83,14 @@ def test_zero_intervention_far_from_obstacles(di_filter):
         assert bool(info.qp_feasible)
 
 
-def test_selected_is_argmax_volume_among_safe(di_filter):
+@pytest.fixture(params=["continuous", "sampled"])
+def either_filter(request, di_filter, di_shipped):
+    assert di_shipped.spec.cbf_condition == "sampled"
+    return di_filter if request.param == "continuous" else di_shipped
+
+
+def test_selected_is_argmax_volume_among_safe(either_filter):
+    di_filter = either_filter
     lo, hi = np.asarray(di_filter.params.u_min), np.asarray(di_filter.params.u_max)
     alphas = np.asarray(di_filter.params.alphas)
     s = snap()
@@ -166,6 +178,7 @@ def test_nonfinite_nominal(di_filter):
             sel = int(info.selected)
             np.testing.assert_array_equal(info.u_nom, info.u_policy[sel])   # policy control used as nominal
             assert np.all(np.isfinite(info.H)) and np.all(np.isfinite(info.grad_H))
+            assert np.all(np.isfinite(info.LgH)) and np.all(np.isfinite(info.LfH))
 
 
 # ---------------------------------------------------------------- QP backends
@@ -178,7 +191,8 @@ def backend_filters(di_config_path):
 
 
 @pytest.mark.parametrize("backend", ["osqp", "daqp"])
-def test_backends_agree_with_closed_form(di_filter, backend_filters, backend):
+def test_backends_agree_with_closed_form(di_shipped, backend_filters, backend):
+    di_filter = di_shipped
     other = backend_filters[backend]
     s = snap()
     n_active = 0
@@ -218,7 +232,7 @@ def test_params_and_obstacle_count_do_not_recompile(restore_params):
 def test_lie_mode_matches_full_gradient(di_filter, di_config_path):
     """The default 'lie' mode (m + 1 tangents) gives g^T grad H and grad H . f + dH/dt of the full
     forward gradient, and the same command, also with a moving obstacle (dH/dt != 0)."""
-    lie = load_filter(di_config_path)
+    lie = load_filter(di_config_path, overrides={"cbf_condition": "continuous"})
     assert lie.spec.gradient == "lie" and di_filter.spec.gradient == "forward"
     moving = np.array([[0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0], [3.0, -4.0, 0.0, -0.2, 0.7, 0.0, 0.8]])
     s = make_snapshot(moving, 1.0, lie.spec.max_obstacles)

@@ -150,7 +150,8 @@ def test_yaml_files(tmp_path, di_config_path):
         load_filter(cfg_file, overrides={"library_file": str(di_config_path.parent / "double_integrator_library.yaml")})
 
 
-def test_valid_config_builds_expected_spec(di_filter):
+def test_valid_config_builds_expected_spec(di_filter, di_shipped):
+    assert di_shipped.spec.cbf_condition == "sampled" and di_shipped.spec.gradient == "lie"
     spec = di_filter.spec
     assert di_filter.policy_names == ("nominal", "stop", "up", "down")
     assert spec.horizon_steps == 100 and spec.dt == 0.05 and spec.integrator == "rk4"

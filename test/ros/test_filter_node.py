@@ -161,43 +161,43 @@ def harness(ros_isolation):
         rclpy.try_shutdown()
 
 
-def _reference(di_filter, x, u_nom, obstacles=OBSTACLE):
-    return di_filter.step(x, make_snapshot(obstacles, 1.0, di_filter.spec.max_obstacles), u_nom)
+def _reference(di_shipped, x, u_nom, obstacles=OBSTACLE):
+    return di_shipped.step(x, make_snapshot(obstacles, 1.0, di_shipped.spec.max_obstacles), u_nom)
 
 
-def _safest(di_filter, x):
-    _, info = _reference(di_filter, x, np.zeros(2))
+def _safest(di_shipped, x):
+    _, info = _reference(di_shipped, x, np.zeros(2))
     return np.asarray(info.u_policy)[int(np.argmax(info.H))]
 
 
 # ---------------------------------------------------------------------------- tests
 
-def test_cmd_equals_core_filter(harness, di_filter):
+def test_cmd_equals_core_filter(harness, di_shipped):
     harness.good_inputs()
     cmd, diag = harness.nominal(U_NOM)
-    u_ref, info = _reference(di_filter, X_NEAR, U_NOM)
+    u_ref, info = _reference(di_shipped, X_NEAR, U_NOM)
     assert int(info.status) == 0 and np.linalg.norm(u_ref - U_NOM) > 0.1   # a real intervention
     np.testing.assert_allclose(cmd, u_ref, rtol=0, atol=1e-12)
     v = _values(diag)
     assert _level(diag) == 0
     assert v["status_code"] == "0"
-    assert v["selected_policy"] == di_filter.policy_names[int(info.selected)]
-    for name, h in zip(di_filter.policy_names, np.asarray(info.H)):
+    assert v["selected_policy"] == di_shipped.policy_names[int(info.selected)]
+    for name, h in zip(di_shipped.policy_names, np.asarray(info.H)):
         assert float(v[f"H.{name}"]) == pytest.approx(float(h), abs=1e-12)
     assert float(v["solve_time_ms"]) > 0
     assert float(v["intervention_norm"]) == pytest.approx(float(np.linalg.norm(u_ref - U_NOM)), abs=1e-12)
 
 
-def test_selected_policy_topic(harness, di_filter):
+def test_selected_policy_topic(harness, di_shipped):
     harness.good_inputs()
     n = len(harness.selected)
     harness.nominal(U_NOM)
     harness.spin_until(lambda: len(harness.selected) > n, what="~/selected_policy")
-    _, info = _reference(di_filter, X_NEAR, U_NOM)
-    assert harness.selected[-1] == di_filter.policy_names[int(info.selected)]
+    _, info = _reference(di_shipped, X_NEAR, U_NOM)
+    assert harness.selected[-1] == di_shipped.policy_names[int(info.selected)]
 
 
-def test_rollout_markers_one_per_policy(harness, di_filter):
+def test_rollout_markers_one_per_policy(harness, di_shipped):
     harness.good_inputs()
     n = len(harness.markers)
     # markers are rate limited (rollout_marker_period 0.2 s): wait past it, then filter once more
@@ -207,16 +207,16 @@ def test_rollout_markers_one_per_policy(harness, di_filter):
     harness.nominal(U_NOM)
     harness.spin_until(lambda: len(harness.markers) > n, what="~/rollouts")
     markers = harness.markers[-1].markers
-    names = list(di_filter.policy_names)
+    names = list(di_shipped.policy_names)
     assert len(markers) == len(names)
     assert sorted(m.id for m in markers) == list(range(len(names)))
     assert [m.text for m in sorted(markers, key=lambda m: m.id)] == names
-    steps = di_filter.spec.horizon_steps
+    steps = di_shipped.spec.horizon_steps
     assert all(len(m.points) == steps + 1 for m in markers)
     assert markers[0].points[0].x == pytest.approx(X_NEAR[0])
 
 
-def test_stale_state_gives_fallback_and_error(harness, di_filter):
+def test_stale_state_gives_fallback_and_error(harness, di_shipped):
     harness.good_inputs()
     stamp = harness.runtime.inputs["state"].stamp
     node = harness.filter_node
@@ -226,15 +226,15 @@ def test_stale_state_gives_fallback_and_error(harness, di_filter):
     assert _level(diag) == 2
     assert "state" in diag.message and "old" in diag.message
     assert _values(diag)["status_code"] == "10"
-    np.testing.assert_allclose(cmd, _safest(di_filter, X_NEAR), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(cmd, _safest(di_shipped, X_NEAR), rtol=0, atol=1e-12)
     # recovery
     harness.send_state()
     cmd, diag = harness.nominal(U_NOM)
     assert _values(diag)["status_code"] == "0" and _level(diag) == 0
-    np.testing.assert_allclose(cmd, _reference(di_filter, X_NEAR, U_NOM)[0], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(cmd, _reference(di_shipped, X_NEAR, U_NOM)[0], rtol=0, atol=1e-12)
 
 
-def test_nan_state_is_rejected(harness, di_filter):
+def test_nan_state_is_rejected(harness, di_shipped):
     harness.good_inputs()
     bad = JointState(name=STATE_NAMES, position=[float("nan"), 0.2, 1.5, 0.0])
     harness.send_state_msg(bad, expect_fault=True)
@@ -242,7 +242,7 @@ def test_nan_state_is_rejected(harness, di_filter):
     assert np.all(np.isfinite(cmd))
     assert _level(diag) == 2
     assert "non-finite" in diag.message and "px" in diag.message
-    np.testing.assert_allclose(cmd, _safest(di_filter, X_NEAR), rtol=0, atol=1e-12)  # last good state
+    np.testing.assert_allclose(cmd, _safest(di_shipped, X_NEAR), rtol=0, atol=1e-12)  # last good state
     harness.send_state()
     assert _values(harness.nominal(U_NOM)[1])["status_code"] == "0"
 
@@ -277,12 +277,12 @@ def test_cloud_without_radius(harness):
     assert _values(harness.nominal(U_NOM)[1])["status_code"] == "0"
 
 
-def test_nan_nominal_gives_finite_cmd(harness, di_filter):
+def test_nan_nominal_gives_finite_cmd(harness, di_shipped):
     harness.good_inputs()
     cmd, diag = harness.nominal([float("nan"), 0.0])
     assert np.all(np.isfinite(cmd))
     assert _values(diag)["status_code"] == "3"
-    np.testing.assert_allclose(cmd, _reference(di_filter, X_NEAR, np.full(2, np.nan))[0], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(cmd, _reference(di_shipped, X_NEAR, np.full(2, np.nan))[0], rtol=0, atol=1e-12)
     harness.send_state()
     cmd, diag = harness.nominal(U_NOM)
     assert _values(diag)["status_code"] == "0"

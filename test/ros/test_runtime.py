@@ -19,8 +19,8 @@ TIMEOUTS = {"state": 0.5, "obstacles": 0.0, "friction": 0.0, "nominal": 0.5}
 
 
 @pytest.fixture
-def filt(di_filter):
-    return di_filter
+def filt(di_shipped):
+    return di_shipped
 
 
 def _runtime(filt, **kw):
