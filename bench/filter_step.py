@@ -103,12 +103,15 @@ def main(argv=None) -> int:
     ap.add_argument("--steps", type=int, default=2000)
     ap.add_argument("--unroll", type=int, default=None, help="override lax.scan unroll")
     ap.add_argument("--integrator", default=None, help="override the config's integrator (euler, rk2, rk4)")
+    ap.add_argument("--cbf-condition", default=None, help="override the config's cbf_condition (continuous, sampled)")
     args = ap.parse_args(argv)
     configure_cpu_runtime()      # as the nodes do (single-threaded XLA CPU kernels unless XLA_FLAGS is set)
     enable_x64()
     overrides = {} if args.unroll is None else {"unroll": args.unroll}
     if args.integrator is not None:
         overrides["integrator"] = args.integrator
+    if args.cbf_condition is not None:
+        overrides["cbf_condition"] = args.cbf_condition
     factory, inputs = scenario_inputs(args.scenario, overrides)
     filt = factory()
     compile_s, ms = time_steps(filt, inputs, args.steps)
@@ -119,6 +122,7 @@ def main(argv=None) -> int:
         "policies": len(filt.policy_names),
         "horizon_steps": filt.spec.horizon_steps,
         "integrator": filt.spec.integrator,
+        "cbf_condition": filt.spec.cbf_condition,
         "unroll": filt.spec.unroll,
         "steps_timed": int(len(ms)),
         "compile_s": round(compile_s, 3),
