@@ -6,6 +6,9 @@ For every policy pi_i of the library (vmapped per policy type, lax.scan over the
   H_i = min_t h(phi_t^{pi_i}(x), t)                    (eq. 4, 9), gradient by forward-mode AD,
   a_i = g(x)^T grad H_i, b_i = -alpha_i H_i - grad H_i . f(x) - dH_i/dt   (K_cbf = {u in U: a_i . u >= b_i}, eq. 11;
        dH_i/dt is the explicit time derivative from moving obstacles, zero for a static snapshot)
+  (cbf_condition 'sampled': a_i, b_i from the rollout one held period dt later instead,
+       a_i . u >= b_i  <=>  H_i,next(pi_i) + dH_i,next/du (u - pi_i) >= (1 - alpha_i dt) H_i, the
+       discrete-time form of eq. 11 over the held step; see rollout.library_values_and_step_derivatives)
   V_i = Vol(K_cbf(x; pi_i)) exactly (volume.py)
   i*  = argmax_{i: H_i > 0} V_i (eq. 12; ties broken by the larger H_i)
   u*  = argmin_{u in U, a_i* . u >= b_i*} ||u - u_nom||^2  (eq. 13, closed form in the same jit)
@@ -69,7 +72,8 @@ class FilterInfo(NamedTuple):
 
     Attributes:
       H: (P,) H_T per policy. grad_H: (P, n) (NaN with gradient='lie'). LgH: (P, m) g^T grad H.
-      LfH: (P,) grad H . f + dH/dt. safe: (P,) H > 0. volume: (P,) admissible fraction
+      LfH: (P,) grad H . f + dH/dt (cbf_condition 'sampled': their held-step equivalents, so that
+      H + dt (LfH + LgH . u) is the linearised H_T one period later). safe: (P,) H > 0. volume: (P,) admissible fraction
       of the input box (0 for policies outside the safe set). selected: () index i*.
       u_policy: (P, m) pi_i(x). u_nom: (m,) nominal used. intervention: () ||u - u_nom||.
       qp_feasible: (). status: () Status code. rollouts: (P, N + 1, n) predicted states.
@@ -174,8 +178,6 @@ def analyze(spec: FilterSpec, params: FilterParams, x, snapshot: Snapshot, u_nom
                         snapshot.friction)
     args = (model, lib.groups, params.policy_params, x, env, ctx, snapshot, params.constraints, spec.dt,
             spec.horizon_steps, spec.integrator, spec.unroll)
-    f = model.f(x, env)
-    G = model.g(x, env)
     zoh = spec.policy_hold == "zoh"
     if spec.cbf_condition == "sampled":
         H, H_next, dH_next, xs, u_pol = library_values_and_step_derivatives(*args, zoh=zoh)
@@ -187,6 +189,7 @@ def analyze(spec: FilterSpec, params: FilterParams, x, snapshot: Snapshot, u_nom
         grad_H = jnp.full((H.shape[0], x.shape[0]), jnp.nan, dtype=x.dtype)
     else:
         H, grad_H, dH_dt, xs, u_pol = library_values_and_gradients(*args, spec.gradient, zoh=zoh)
+        f, G = model.f(x, env), model.g(x, env)
         a = grad_H @ G                              # (P, m) = (g^T grad H)^T
         lfh = grad_H @ f + dH_dt                    # dH_dt != 0 only for moving obstacles
     order = jnp.asarray(lib.order)
