@@ -8,7 +8,9 @@ For every policy pi_i of the library (vmapped per policy type, lax.scan over the
        dH_i/dt is the explicit time derivative from moving obstacles, zero for a static snapshot)
   (cbf_condition 'sampled': a_i, b_i from the rollout one held period dt later instead,
        a_i . u >= b_i  <=>  H_i,next(pi_i) + dH_i,next/du (u - pi_i) >= (1 - alpha_i dt) H_i, the
-       discrete-time form of eq. 11 over the held step; see rollout.library_values_and_step_derivatives)
+       discrete-time form of eq. 11 over the held step, with dH_next/du tilted along u_nom - pi_i where
+       the linear model over-predicts the exactly rolled-out H_next(u_nom);
+       see rollout.library_values_and_step_derivatives)
   V_i = Vol(K_cbf(x; pi_i)) exactly (volume.py)
   i*  = argmax_{i: H_i > 0} V_i (eq. 12; ties broken by the larger H_i)
   u*  = argmin_{u in U, a_i* . u >= b_i*} ||u - u_nom||^2  (eq. 13, closed form in the same jit)
@@ -180,7 +182,15 @@ def analyze(spec: FilterSpec, params: FilterParams, x, snapshot: Snapshot, u_nom
             spec.horizon_steps, spec.integrator, spec.unroll)
     zoh = spec.policy_hold == "zoh"
     if spec.cbf_condition == "sampled":
-        H, H_next, dH_next, xs, u_pol = library_values_and_step_derivatives(*args, zoh=zoh)
+        u_chk = jnp.clip(u_nom_clean, params.u_min, params.u_max)
+        H, H_next, dH_next, xs, u_pol, H_chk = library_values_and_step_derivatives(*args, zoh=zoh, u_check=u_chk)
+        # Secant check at the nominal: where the linear model over-predicts H_next(u_nom), tilt it
+        # along d = u_nom - pi(x) so it is exact at both ends (never made more optimistic).
+        d = u_chk[None, :] - u_pol                                         # (P, m)
+        lin = H_next + jnp.sum(dH_next * d, axis=1)
+        gap = jnp.minimum(H_chk - lin, 0.0)
+        dd = jnp.sum(d * d, axis=1)
+        dH_next = dH_next + jnp.where(dd > 1e-12, gap / jnp.where(dd > 1e-12, dd, 1.0), 0.0)[:, None] * d
         a = dH_next / spec.dt                                              # (P, m)
         lfh = (H_next - H - jnp.sum(dH_next * u_pol, axis=1)) / spec.dt    # (P,)
         grad_H = jnp.full((H.shape[0], x.shape[0]), jnp.nan, dtype=x.dtype)

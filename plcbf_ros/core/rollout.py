@@ -51,7 +51,7 @@ def integrate_step(model: ControlAffineModel, u_of, x, k, env: Env, dt, integrat
 
 def batched_values(model: ControlAffineModel, groups, group_params, Z, env: Env, ctx: PolicyContext,
                    snapshot: Snapshot, cp: constraints.ConstraintParams, dt, steps: int, integrator: str,
-                   unroll: int = 1, zoh: bool = True, V=None):
+                   unroll: int = 1, zoh: bool = True, V=None, fixed_rows=None):
     """H_T of every policy from each of B start points.
 
     Args:
@@ -61,6 +61,8 @@ def batched_values(model: ControlAffineModel, groups, group_params, Z, env: Env,
       V: optional (B, m) offsets added to the input held over the FIRST step (u_0 = pi(x_0) + v).
         With V the rollout runs steps + 1 steps and also returns the value one control period later,
         H_next = min over samples 1 .. steps + 1 (the sampled-data condition, eq. 11 over one held step).
+      fixed_rows: optional (B,) bools: those start points hold V itself (not pi(x_0) + V) over the
+        first step, the same input for every policy.
     Returns:
       H (P, B) in concatenated group order (with V: the pair (H, H_next)), and as auxiliaries the
       rollouts from Z[0], xs (P, steps + 1, n), and pi(Z[0]) (P, m).
@@ -80,20 +82,26 @@ def batched_values(model: ControlAffineModel, groups, group_params, Z, env: Env,
     def h_at(x, k, t0):
         return constraints.h(x, t0 + k * dt, snapshot, cp, model.position_indices)
 
-    def advance(u_of, p, x, k, v):
+    def advance(u_of, p, x, k, v, fixed):
         if v is None:
             return integrate_step(model, lambda z, kk: u_of(z, kk, p), x, k, env, dt, integrator, zoh)
         off = jnp.where(k == 0, v, jnp.zeros_like(v))
-        return integrate_step(model, lambda z, kk: u_of(z, kk, p) + off, x, k, env, dt, integrator, zoh)
+
+        def u_first(z, kk):
+            u = u_of(z, kk, p)
+            # fixed rows hold v itself over the first step (the same input for every policy)
+            return jnp.where((k == 0) & fixed, v, u + off)
+        return integrate_step(model, u_first, x, k, env, dt, integrator, zoh)
 
     h_start = jax.vmap(lambda x, t0: h_at(x, 0, t0))(X0, T0)                 # (B,)
     Vb = V if shifted else jnp.zeros((Z.shape[0], 0), Z.dtype)
+    Fb = jnp.zeros(Z.shape[0], bool) if fixed_rows is None else fixed_rows
 
     def body(carry, k):
         new = []
         for u_of, p, (X, m, mn) in zip(u_ofs, group_params, carry):
             def adv_b(pp, xb, u_of=u_of):
-                return jax.vmap(lambda x, v: advance(u_of, pp, x, k, v if shifted else None))(xb, Vb)
+                return jax.vmap(lambda x, v, fx: advance(u_of, pp, x, k, v if shifted else None, fx))(xb, Vb, Fb)
             Xn = jax.vmap(adv_b)(p, X)
             hn = jax.vmap(lambda xb: jax.vmap(lambda x, t0: h_at(x, k + 1, t0))(xb, T0))(Xn)
             m_new = jnp.where(k + 1 <= steps, jnp.minimum(m, hn), m) if shifted else jnp.minimum(m, hn)
@@ -147,7 +155,7 @@ def library_values_and_lie_derivatives(model, groups, group_params, x0, env, ctx
 
 
 def library_values_and_step_derivatives(model, groups, group_params, x0, env, ctx, snapshot, cp, dt, steps,
-                                        integrator, unroll=1, zoh=True):
+                                        integrator, unroll=1, zoh=True, u_check=None):
     """The sampled-data form of eq. 11: values now and one held control period later.
 
     With x_1(u) = x_0 advanced over dt with u held and the policy from x_1 on,
@@ -157,17 +165,29 @@ def library_values_and_step_derivatives(model, groups, group_params, x0, env, ct
     plus rollouts (P, N+1, n) and pi(x_0) (P, m). H_next(u) ~ H_next + dH_next (u - pi(x_0)) is
     exact in the held step, including the moving-obstacle time shift, where the continuous-time
     Lie derivatives are first-order in dt.
+
+    u_check: optional (m,) input (the nominal command): one more start point holds it over the first
+    step for every policy and H_next(u_check) (P,) is returned as a sixth value (no tangent).
     """
     m = model.m
+    check = u_check is not None
+    B = m + 1 if check else m
     z0 = jnp.concatenate([x0, jnp.zeros(1, dtype=x0.dtype)])
-    Z = jnp.broadcast_to(z0, (m, z0.shape[0]))
-    V = jnp.zeros((m, m), dtype=x0.dtype)
+    Z = jnp.broadcast_to(z0, (B, z0.shape[0]))
+    V = jnp.zeros((B, m), dtype=x0.dtype)
+    tangents = jnp.eye(B, m, dtype=x0.dtype)
+    fixed = None
+    if check:
+        V = V.at[m].set(u_check)
+        fixed = jnp.arange(B) == m
 
     def values(Vb):
         return batched_values(model, groups, group_params, Z, env, ctx, snapshot, cp, dt, steps, integrator, unroll,
-                              zoh, V=Vb)
+                              zoh, V=Vb, fixed_rows=fixed)
 
-    (H, Hn), (dH, dHn), (xs, u0) = jax.jvp(values, (V,), (jnp.eye(m, dtype=x0.dtype),), has_aux=True)
+    (H, Hn), (dH, dHn), (xs, u0) = jax.jvp(values, (V,), (tangents,), has_aux=True)
+    if check:
+        return H[:, 0], Hn[:, 0], dHn[:, :m], xs, u0, Hn[:, m]
     return H[:, 0], Hn[:, 0], dHn, xs, u0
 
 

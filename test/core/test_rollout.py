@@ -228,12 +228,13 @@ def sampled_filt():
 
 @pytest.mark.parametrize("plan_id", [0, 1])
 def test_sampled_condition_matches_numpy_held_step(sampled_filt, plan_id):
-    """H, and H_next(u) = H + dt (L_f H + L_g H u) exactly at u = pi(x) and to first order around
-    it (central differences in the held input), with moving obstacles advancing over the step."""
+    """H, and H_next(u) = H + dt (L_f H + L_g H u) exactly at u = pi(x), never above the true
+    H_next(u_nom), and (where the secant did not tilt it) to first order around pi(x) (central
+    differences in the held input), with moving obstacles advancing over the step."""
     plan = PLANS[plan_id]
     snap = make_snapshot(OBSTACLES, max_obstacles=5)
     u_nom = np.array([0.35, -0.2])
-    checked = total = 0
+    checked = total = tilted = 0
     for x in STATES:
         _, info = sampled_filt.step(x, snap, u_nom, plan)
         for i, entry in enumerate(LIBRARY):
@@ -243,6 +244,13 @@ def test_sampled_condition_matches_numpy_held_step(sampled_filt, plan_id):
             H_next, active = np_held_first(entry, x, u_pi, u_nom, plan, OBSTACLES)
             predicted = info.H[i] + DT * (info.LfH[i] + info.LgH[i] @ u_pi)
             assert abs(predicted - H_next) <= 1e-9, (entry["name"], x, predicted, H_next)
+            # secant check at the nominal: the linear model never over-predicts H_next(u_nom)
+            H_nom, _ = np_held_first(entry, x, u_nom, u_nom, plan, OBSTACLES)
+            pred_nom = info.H[i] + DT * (info.LfH[i] + info.LgH[i] @ u_nom)
+            assert pred_nom <= H_nom + 1e-9, (entry["name"], x, pred_nom, H_nom)
+            if pred_nom >= H_nom - 1e-9:
+                tilted += 1       # exact at both ends: the gradient was tilted (or already exact)
+                continue
             total += 1
             fd, smooth = np.zeros(2), True
             for j in range(2):
@@ -255,7 +263,7 @@ def test_sampled_condition_matches_numpy_held_step(sampled_filt, plan_id):
             if smooth:
                 checked += 1
                 np.testing.assert_allclose(DT * info.LgH[i], fd, atol=1e-7 * (1 + np.abs(fd).max()), rtol=0)
-    assert checked >= 0.8 * total, (checked, total)
+    assert checked >= 0.8 * total and checked >= 10, (checked, total, tilted)
 
 
 def test_sampled_condition_config_errors():
