@@ -1,6 +1,6 @@
 # Double-integrator safety filter (paper Sec. VI-A, eq. 21). ROS 2 parameters file:
 #   safety_filter --ros-args --params-file config/double_integrator.yaml
-safety_filter:
+/**/safety_filter:    # this node in any namespace (ros2 run ... -r __ns:=/robot1)
   ros__parameters:
     model: double_integrator
     model_params: {a_max: 0.5}

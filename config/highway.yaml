@@ -1,5 +1,5 @@
 # Highway safety filter (paper Sec. VI-B, eqs. 22-25). ROS 2 parameters file.
-safety_filter:
+/**/safety_filter:    # this node in any namespace (ros2 run ... -r __ns:=/robot1)
   ros__parameters:
     model: vehicle
     library_file: highway_library.yaml

@@ -73,10 +73,14 @@ def load_yaml(path, key: str = "file"):
 
 
 def node_parameters(data, node_name: str, path="config"):
-    """The ``node_name: ros__parameters:`` block of a ROS 2 parameters file (also '/**')."""
+    """The ``node_name: ros__parameters:`` block of a ROS 2 parameters file.
+
+    Keys tried, in order: ``node_name``, ``/node_name``, ``/**/node_name`` (the node in any
+    namespace: what the shipped configs use) and ``/**`` (every node).
+    """
     if not isinstance(data, dict):
         raise ConfigError(f"{path}: top level must be a mapping '{node_name}: ros__parameters: ...'")
-    for key in (node_name, "/" + node_name, "/**"):
+    for key in (node_name, "/" + node_name, "/**/" + node_name, "/**"):
         block = data.get(key)
         if isinstance(block, dict) and isinstance(block.get("ros__parameters"), dict):
             return block["ros__parameters"]

@@ -320,7 +320,7 @@ class SafetyFilter:
             args = (self.params, x, snapshot, u_nom, plan_arr, plan_len)
             if self._layout is None:
                 shapes = jax.eval_shape(lambda *a: pure_step(self.spec, *a), *args)
-                self._layout = [(tuple(l.shape), np.dtype(l.dtype)) for l in jax.tree_util.tree_leaves(shapes)]
+                self._layout = _layout_of(jax.tree_util.tree_leaves(shapes))
             # One device-to-host copy of one flat buffer (13 separate leaves cost ~0.2 ms here).
             u, info = _unpack(np.asarray(self._pure(*args)), self._layout)
             return u, info
@@ -356,14 +356,26 @@ def _pack(out):
     return jnp.concatenate([jnp.ravel(leaf).astype(dtype) for leaf in leaves])
 
 
-def _unpack(flat: np.ndarray, layout):
-    """Inverse of _pack on the host: (u, FilterInfo) of NumPy arrays with their original dtypes."""
-    leaves, o = [], 0
-    for shape, dtype in layout:
+def _layout_of(leaves):
+    """Per output leaf of _pack: (start, stop, shape, dtype or None when no cast is needed)."""
+    layout, o = [], 0
+    flat_dtype = np.dtype(jnp.result_type(float))
+    for leaf in leaves:
+        shape, dtype = tuple(leaf.shape), np.dtype(leaf.dtype)
         size = int(np.prod(shape, dtype=int))
-        a = flat[o:o + size].reshape(shape)
-        leaves.append(a if a.dtype == dtype else a.astype(dtype))
+        layout.append((o, o + size, shape, None if dtype == flat_dtype else dtype))
         o += size
+    return layout
+
+
+def _unpack(flat: np.ndarray, layout):
+    """Inverse of _pack on the host: (u, FilterInfo) of NumPy arrays with their original dtypes.
+
+    The slices are precomputed (_layout_of): this runs on every step, and per-leaf shape
+    arithmetic cost ~0.15 ms of Python here.
+    """
+    leaves = [flat[a:b].reshape(shape) if dtype is None else flat[a:b].reshape(shape).astype(dtype)
+              for a, b, shape, dtype in layout]
     return leaves[0], FilterInfo(*leaves[1:])
 
 

@@ -157,6 +157,7 @@ def run(scenario: str, out: Path, duration: float, params_file=None, rate_factor
     sim = json.loads(sim_path.read_text()) if sim_path.exists() else {}
     solve = [float(d["solve_time_ms"]) for d in diags if "solve_time_ms" in d]
     interv = [float(d["intervention_norm"]) for d in diags if d.get("intervention_norm", "n/a") != "n/a"]
+    node_lat = [float(d["node_latency_ms"]) for d in diags if d.get("node_latency_ms", "n/a") != "n/a"]
     codes_seen = sorted({int(d["status_code"]) for d in diags if "status_code" in d})
     summary = {
         "scenario": scenario,
@@ -167,6 +168,8 @@ def run(scenario: str, out: Path, duration: float, params_file=None, rate_factor
         "interventions": int(sum(v > 1e-9 for v in interv)),
         "filter_ms_p50": float(np.percentile(solve[1:], 50)) if len(solve) > 1 else None,
         "filter_ms_p99": float(np.percentile(solve[1:], 99)) if len(solve) > 1 else None,
+        "node_latency_ms_p50": float(np.percentile(node_lat[1:], 50)) if len(node_lat) > 1 else None,
+        "node_latency_ms_p99": float(np.percentile(node_lat[1:], 99)) if len(node_lat) > 1 else None,
         "e2e_ms_p50": float(np.percentile(e2e, 50)) if e2e else None,
         "e2e_ms_p99": float(np.percentile(e2e, 99)) if e2e else None,
         "missed_commands": int(missed),

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import gc
 import sys
+import time
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
@@ -60,8 +61,13 @@ class SafetyFilterNode(Node):
             fb = params.get("fallback_command")
             self.runtime = FilterRuntime(self.filter, timeouts, self.cfg["fallback_mode"], fb)
         except (ConfigError, ValueError) as exc:
-            self.get_logger().fatal(f"invalid parameter: {exc}")
-            raise StartupError(self.get_name(), str(exc)) from None
+            msg = str(exc)
+            if all(k in NODE_DEFAULTS for k in params):     # nothing from a params file at all
+                name = self.get_name()
+                msg += (f" (no filter parameters reached node '{self.get_fully_qualified_name()}': a --params-file "
+                        f"block must be keyed '/**/{name}' (any namespace) or by this fully qualified name)")
+            self.get_logger().fatal(f"invalid parameter: {msg}")
+            raise StartupError(self.get_name(), msg) from None
         model = self.filter.spec.model
         self.state_names = list(model.state_names)
         # JIT warm-up before anything is subscribed: the first real command is not late.
@@ -73,6 +79,7 @@ class SafetyFilterNode(Node):
         gc.freeze()
 
         self.pub_cmd = self.create_publisher(Float64MultiArray, self.cfg["cmd_topic"], 10)
+        self._cmd_msg = conv.command_to_msg(np.zeros(model.m))     # refilled for every command
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self.pub_sel = self.create_publisher(String, "~/selected_policy", 10)
         self.pub_markers = self.create_publisher(MarkerArray, "~/rollouts", 1)
@@ -165,6 +172,7 @@ class SafetyFilterNode(Node):
             self.get_logger().error(f"nominal_plan ignored: {exc}", throttle_duration_sec=float(self.cfg["warn_throttle"]))
 
     def _on_nominal(self, msg):
+        t_in = time.perf_counter()
         t = self._time()
         if t is None:
             return
@@ -177,7 +185,7 @@ class SafetyFilterNode(Node):
             d = self.runtime.on_nominal(u_nom, t)
         except Exception as exc:  # last line of defence: never die, never publish NaN
             d = Decision(self.runtime.fallback_command.copy(), Status.INTERNAL_ERROR, f"runtime raised {exc!r}")
-        self._publish(d)
+        self._publish(d, t_in)
 
     def _on_timer(self):
         t = self._time()
@@ -190,16 +198,21 @@ class SafetyFilterNode(Node):
             self.pub_diag.publish(self._diagnostics(status, detail, None))
 
     # ----------------------------------------------------------------------------- outputs
-    def _publish(self, d: Decision):
-        """Publish cmd first (it is what matters), then diagnostics and visualisation."""
+    def _publish(self, d: Decision, t_in: float | None = None):
+        """Publish cmd first (it is what matters), then diagnostics and visualisation.
+
+        ``t_in``: perf_counter at the nominal callback's entry; the diagnostics then carry
+        ``node_latency_ms``, receipt to cmd published (conversion, checks, filter step, publish).
+        """
         u = np.asarray(d.u, float)
         if u.shape != (self.filter.m,) or not np.all(np.isfinite(u)):
             u = self.runtime.fallback_command.copy()
-        self.pub_cmd.publish(conv.command_to_msg(u))
+        self.pub_cmd.publish(conv.command_to_msg(u, self._cmd_msg))
+        latency = None if t_in is None else (time.perf_counter() - t_in) * 1e3
         if self.defer_extras:
-            self._extras.append((d, u))
+            self._extras.append((d, u, latency))
         else:
-            self._run_extras(d, u)
+            self._run_extras(d, u, latency)
 
     # Deferred diagnostics (lean spin loop): run when no input is waiting, in arrival order.
     def lean_pending(self) -> bool:
@@ -209,14 +222,14 @@ class SafetyFilterNode(Node):
         while self._extras:
             self._run_extras(*self._extras.pop(0))
 
-    def _run_extras(self, d: Decision, u):
+    def _run_extras(self, d: Decision, u, latency=None):
         try:
-            self._publish_extras(d, u)
+            self._publish_extras(d, u, latency)
         except Exception as exc:   # diagnostics/markers must never take the node down
             self.get_logger().error(f"diagnostics/visualisation failed: {exc!r}", throttle_duration_sec=2.0)
 
-    def _publish_extras(self, d: Decision, u):
-        self.pub_diag.publish(self._diagnostics(d.status, d.detail, d, u))
+    def _publish_extras(self, d: Decision, u, latency=None):
+        self.pub_diag.publish(self._diagnostics(d.status, d.detail, d, u, latency))
         throttle = float(self.cfg["warn_throttle"])
         if d.level == 1:      # one call site per severity (rclpy requires it)
             self.get_logger().warn(f"{d.status.reason}: {d.detail}", throttle_duration_sec=throttle)
@@ -235,7 +248,7 @@ class SafetyFilterNode(Node):
                                                                   self.cfg["frame_id"], stamp))
                     self.pub_path.publish(conv.path_from_positions(pos[sel], self.cfg["frame_id"], stamp))
 
-    def _diagnostics(self, status: Status, detail: str, d, u=None) -> DiagnosticArray:
+    def _diagnostics(self, status: Status, detail: str, d, u=None, latency=None) -> DiagnosticArray:
         from .. import runtime as rt
 
         values = {"status_code": int(status), "reason": status.reason}
@@ -246,6 +259,7 @@ class SafetyFilterNode(Node):
                 "selected_policy": self.filter.policy_names[sel],
                 "intervention_norm": float(np.linalg.norm(u - d.u_nom)) if d.u_nom is not None else "n/a",
                 "solve_time_ms": float(d.solve_ms),
+                "node_latency_ms": "n/a" if latency is None else float(latency),
                 "qp_feasible": bool(info.qp_feasible),
                 "no_safe_policy": not bool(np.any(info.safe)),
             })

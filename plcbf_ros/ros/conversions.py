@@ -65,11 +65,20 @@ def _listing(items) -> str:
     return "[" + shown + "]"
 
 
-def _check_finite(values: np.ndarray, labels: Sequence[str], what: str) -> None:
-    """Raise ``non_finite`` naming the labels of the columns holding NaN/inf."""
+def _input_labels(m: int) -> list:
+    return [f"u[{j}]" for j in range(m)]
+
+
+def _check_finite(values: np.ndarray, labels, what: str) -> None:
+    """Raise ``non_finite`` naming the labels of the columns holding NaN/inf.
+
+    ``labels``: a sequence, or a function returning one (built only when something is wrong).
+    """
     finite = np.isfinite(values)
     if finite.all():
         return
+    if callable(labels):
+        labels = labels()
     if values.ndim == 1:
         bad = [labels[i] for i in np.flatnonzero(~finite)]
     else:
@@ -171,15 +180,22 @@ def command_from_msg(msg: Float64MultiArray, m: int) -> np.ndarray:
         raise MessageError("bad_layout", f"command layout dim size {dims[0].size}, expected {m}")
     if msg.layout.data_offset != 0:
         raise MessageError("bad_layout", f"command data_offset {msg.layout.data_offset} != 0")
-    _check_finite(data, [f"u[{j}]" for j in range(m)], "command")
+    _check_finite(data, lambda: _input_labels(m), "command")
     return data
 
 
-def command_to_msg(u) -> Float64MultiArray:
-    """Float64MultiArray with one dim labelled 'inputs' (size m, stride m)."""
+def command_to_msg(u, out: Optional[Float64MultiArray] = None) -> Float64MultiArray:
+    """Float64MultiArray with one dim labelled 'inputs' (size m, stride m).
+
+    ``out``: a message made by this function for the same m, refilled in place (a publisher that
+    sends one command per control period need not build a message each time; publish() copies).
+    """
     u = _as_float64(u)
     m = len(u)
-    _check_finite(u, [f"u[{j}]" for j in range(m)], "command")
+    _check_finite(u, lambda: _input_labels(m), "command")
+    if out is not None and len(out.layout.dim) == 1 and out.layout.dim[0].size == m:
+        out.data = _float_array(u)
+        return out
     msg = Float64MultiArray()
     msg.layout.dim = [MultiArrayDimension(label="inputs", size=m, stride=m)]
     msg.data = _float_array(u)

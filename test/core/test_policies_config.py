@@ -122,7 +122,7 @@ def test_yaml_files(tmp_path, di_config_path):
     # malformed library file referenced from a valid config
     (tmp_path / "lib.yaml").write_text("policies:\n  - {name: stop, type: stop\n")
     good = yaml.safe_load(di_config_path.read_text())
-    good["safety_filter"]["ros__parameters"]["library_file"] = "lib.yaml"
+    good["/**/safety_filter"]["ros__parameters"]["library_file"] = "lib.yaml"
     cfg_file = tmp_path / "cfg.yaml"
     cfg_file.write_text(yaml.safe_dump(good))
     with pytest.raises(ConfigError, match="library_file"):
@@ -132,7 +132,7 @@ def test_yaml_files(tmp_path, di_config_path):
     with pytest.raises(ConfigError, match="library_file"):
         load_filter(cfg_file)
     # missing library file
-    good["safety_filter"]["ros__parameters"]["library_file"] = "missing_lib_42.yaml"
+    good["/**/safety_filter"]["ros__parameters"]["library_file"] = "missing_lib_42.yaml"
     cfg_file.write_text(yaml.safe_dump(good))
     with pytest.raises(ConfigError, match="library_file.*missing_lib_42.yaml"):
         load_filter(cfg_file)
@@ -143,8 +143,8 @@ def test_yaml_files(tmp_path, di_config_path):
     with pytest.raises(ConfigError, match="safety_filter"):
         load_filter(tmp_path / "other.yaml")
     # unknown key inside the node block
-    good["safety_filter"]["ros__parameters"]["library_file"] = "double_integrator_library.yaml"
-    good["safety_filter"]["ros__parameters"]["horizn"] = 3.0
+    good["/**/safety_filter"]["ros__parameters"]["library_file"] = "double_integrator_library.yaml"
+    good["/**/safety_filter"]["ros__parameters"]["horizn"] = 3.0
     cfg_file.write_text(yaml.safe_dump(good))
     with pytest.raises(ConfigError, match="horizn"):
         load_filter(cfg_file, overrides={"library_file": str(di_config_path.parent / "double_integrator_library.yaml")})

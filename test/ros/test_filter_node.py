@@ -309,3 +309,35 @@ def test_every_node_parameter_is_known_to_the_core_config():
     from plcbf_ros.nodes.safety_filter import NODE_DEFAULTS
 
     assert set(NODE_DEFAULTS) <= NODE_ONLY_KEYS, sorted(set(NODE_DEFAULTS) - NODE_ONLY_KEYS)
+
+
+def _context_with_params_file(path):
+    ctx = rclpy.Context()
+    ctx.init(args=["--ros-args", "--params-file", str(path)])
+    return ctx
+
+
+@pytest.mark.parametrize("namespace", ["", "robot1", "fleet/robot2"])
+def test_shipped_params_file_reaches_the_node_in_any_namespace(harness, namespace):
+    """The configs are keyed '/**/safety_filter', so rcl hands them to the node under a namespace."""
+    ctx = _context_with_params_file(DI_CONFIG)
+    try:
+        node = rclpy.create_node("safety_filter", namespace=namespace, context=ctx,
+                                 automatically_declare_parameters_from_overrides=True)
+        assert node.get_parameter("model").value == "double_integrator"
+        assert node.get_parameter("horizon").value > 0
+        node.destroy_node()
+    finally:
+        ctx.try_shutdown()
+
+
+def test_params_file_for_another_namespace_names_the_key_to_use(harness, tmp_path):
+    """A block keyed 'safety_filter' only matches the root namespace: the error says what to write."""
+    cfg = tmp_path / "root_only.yaml"
+    cfg.write_text(DI_CONFIG.read_text().replace("/**/safety_filter:", "safety_filter:"))
+    ctx = _context_with_params_file(cfg)
+    try:
+        with pytest.raises(StartupError, match=r"/robot1/safety_filter.*'/\*\*/safety_filter'"):
+            SafetyFilterNode(namespace="robot1", context=ctx)
+    finally:
+        ctx.try_shutdown()

@@ -58,6 +58,8 @@ def test_exit_code_and_summary(launched):
     assert s["missed_commands"] == 0
     assert s["recorder_errors"] == []
     assert s["bag"] == str(launched["out"] / "run.mcap")
+    # The node's own latency (callback to cmd published) contains its filter step.
+    assert s["filter_ms_p50"] > 0 and s["node_latency_ms_p50"] >= s["filter_ms_p50"]
 
 
 def test_recorder_wrote_everything_it_received(launched):
