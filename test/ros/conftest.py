@@ -31,3 +31,14 @@ def ros_isolation():
 def launch_domain_id():
     assert LAUNCH_DOMAIN_ID != IN_PROCESS_DOMAIN_ID
     return LAUNCH_DOMAIN_ID
+
+
+@pytest.fixture
+def ctx(ros_isolation):
+    """A fresh rclpy Context for one test: shutting it down never touches other test modules."""
+    import rclpy
+
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    yield context
+    rclpy.try_shutdown(context=context)

@@ -14,14 +14,6 @@ from std_msgs.msg import Float64  # noqa: E402
 from plcbf_ros.nodes.lean_spin import LeanSpinner  # noqa: E402
 
 
-@pytest.fixture
-def ctx(ros_isolation):
-    context = rclpy.Context()
-    rclpy.init(context=context)
-    yield context
-    rclpy.try_shutdown(context=context)
-
-
 def _wait_matched(*pubs, timeout=10.0):
     deadline = time.monotonic() + timeout
     while not all(p.get_subscription_count() >= 1 for p in pubs):

@@ -12,14 +12,6 @@ from std_msgs.msg import Float64MultiArray  # noqa: E402
 from plcbf_ros.nodes.relay import RelayNode  # noqa: E402
 
 
-@pytest.fixture
-def ctx(ros_isolation):
-    context = rclpy.Context()
-    rclpy.init(context=context)
-    yield context
-    rclpy.try_shutdown(context=context)
-
-
 @pytest.mark.parametrize("busy_ms", [0.0, 30.0])
 def test_relay_republishes_unchanged_after_the_emulated_compute(ctx, busy_ms):
     relay = RelayNode(context=ctx, parameter_overrides=[Parameter("emulate_compute_ms", value=busy_ms)])
