@@ -96,6 +96,19 @@ def test_command_round_trip_and_layout():
     np.testing.assert_array_equal(out, [0.5, -1.25])
 
 
+def test_command_message_refilled_in_place():
+    reused = cv.command_to_msg(np.zeros(2))
+    msg = cv.command_to_msg(np.array([0.5, -1.25]), out=reused)
+    assert msg is reused
+    fresh = cv.command_to_msg(np.array([0.5, -1.25]))
+    assert msg == fresh
+    other = cv.command_to_msg(np.array([1.0, 2.0, 3.0]), out=reused)     # another size: a new message
+    assert other is not reused and list(other.data) == [1.0, 2.0, 3.0] and other.layout.dim[0].size == 3
+    with pytest.raises(cv.MessageError, match=r"u\[1\]"):
+        cv.command_to_msg(np.array([0.0, np.nan]), out=reused)
+    assert list(reused.data) == [0.5, -1.25]       # a refused command leaves the message as it was
+
+
 def test_command_accepts_empty_layout():
     np.testing.assert_array_equal(cv.command_from_msg(Float64MultiArray(data=[1.0, 2.0]), 2),
                                   [1.0, 2.0])

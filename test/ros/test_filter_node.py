@@ -185,6 +185,8 @@ def test_cmd_equals_core_filter(harness, di_shipped):
     for name, h in zip(di_shipped.policy_names, np.asarray(info.H)):
         assert float(v[f"H.{name}"]) == pytest.approx(float(h), abs=1e-12)
     assert float(v["solve_time_ms"]) > 0
+    # Callback entry to cmd published: contains the step, and the diagnostics are about this command.
+    assert float(v["node_latency_ms"]) >= float(v["solve_time_ms"])
     assert float(v["intervention_norm"]) == pytest.approx(float(np.linalg.norm(u_ref - U_NOM)), abs=1e-12)
 
 
