@@ -20,7 +20,7 @@ FILTER_KEYS = {
     "model": str, "model_params": dict, "library_file": str, "library": list, "horizon": float, "dt": float,
     "integrator": str, "alpha": float, "qp_backend": str, "qp_solver": str, "robot_radius": float,
     "max_obstacles": int, "max_plan": int, "halfplanes": list, "state_lower": list, "state_upper": list,
-    "fallback_command": list, "unroll": int, "gradient": str, "policy_hold": str,
+    "fallback_command": list, "unroll": int, "max_path": int, "library_count": int, "gradient": str, "policy_hold": str,
     "barrier_margin": float, "cbf_condition": str,
 }
 
@@ -109,6 +109,18 @@ def _typed(cfg, key, typ, default):
     return val
 
 
+def override_count(entries, count: int, key: str = "library") -> list:
+    """A copy of the library entries with ``count`` set on every entry that has one (library_count)."""
+    if isinstance(count, bool) or not isinstance(count, int) or count < 1:
+        raise ConfigError(f"library_count: must be an integer >= 1 (0: as in the library), got {count!r}")
+    if not isinstance(entries, list):
+        raise ConfigError(f"{key}: must be a non-empty list of policies")
+    out = [dict(e, count=count) if isinstance(e, dict) and "count" in e else e for e in entries]
+    if not any(isinstance(e, dict) and "count" in e for e in entries):
+        raise ConfigError(f"library_count: the library ({key}) has no entry with a 'count' to override")
+    return out
+
+
 def build_filter(cfg: dict, base_dir=None, extra_keys=()) -> SafetyFilter:
     """Validate a filter configuration mapping and build the SafetyFilter.
 
@@ -152,6 +164,9 @@ def build_filter(cfg: dict, base_dir=None, extra_keys=()) -> SafetyFilter:
         entries, key = load_library_entries(lib_path), f"library_file({lib_path.name}).policies"
     else:
         raise ConfigError("library_file: missing (or give 'library' inline)")
+    count = _typed(cfg, "library_count", int, 0)
+    if count:
+        entries = override_count(entries, count, key)
     try:
         library = build_library(entries, model, default_alpha=alpha, key=key)
     except ValueError as exc:
@@ -181,7 +196,8 @@ def build_filter(cfg: dict, base_dir=None, extra_keys=()) -> SafetyFilter:
         raise ConfigError(str(exc)) from None
     spec = FilterSpec(model=model, library=library, horizon_steps=int(round(horizon / dt)), dt=dt,
                       integrator=integrator, max_obstacles=_typed(cfg, "max_obstacles", int, 8),
-                      max_plan=_typed(cfg, "max_plan", int, 1), unroll=_typed(cfg, "unroll", int, 1),
+                      max_plan=_typed(cfg, "max_plan", int, 1), max_path=_typed(cfg, "max_path", int, 1),
+                      unroll=_typed(cfg, "unroll", int, 1),
                       qp_backend=backend, qp_solver=_typed(cfg, "qp_solver", str, "osqp"),
                       gradient=_typed(cfg, "gradient", str, "lie"),
                       policy_hold=_typed(cfg, "policy_hold", str, "zoh"),

@@ -125,6 +125,7 @@ class FilterSpec:
     integrator: str = "rk4"
     max_obstacles: int = 8
     max_plan: int = 1
+    max_path: int = 1
     unroll: int = 1
     qp_backend: str = "closed_form"
     qp_solver: str = "osqp"
@@ -135,6 +136,9 @@ class FilterSpec:
     def check(self) -> None:
         if self.integrator not in INTEGRATORS:
             raise ValueError(f"integrator: unknown '{self.integrator}' (known: {list(INTEGRATORS)})")
+        if self.integrator == "exact" and (self.model.linear is None or self.policy_hold != "zoh"):
+            raise ValueError(f"integrator: 'exact' needs a linear model (model '{self.model.name}' is "
+                             f"{'linear' if self.model.linear is not None else 'not linear'}) and policy_hold 'zoh'")
         if self.horizon_steps < 1:
             raise ValueError("horizon: must be at least one step (horizon >= dt)")
         if not self.dt > 0:
@@ -143,6 +147,8 @@ class FilterSpec:
             raise ValueError("max_obstacles: must be >= 1")
         if self.max_plan < 1:
             raise ValueError("max_plan: must be >= 1")
+        if self.max_path < 1:
+            raise ValueError("max_path: must be >= 1")
         if self.policy_hold not in POLICY_HOLDS:
             raise ValueError(f"policy_hold: unknown '{self.policy_hold}' (known: {list(POLICY_HOLDS)})")
         if self.gradient not in GRADIENT_MODES:
@@ -162,8 +168,12 @@ def _all_finite(*trees):
     return jnp.all(jnp.stack(leaves))
 
 
-def analyze(spec: FilterSpec, params: FilterParams, x, snapshot: Snapshot, u_nom, plan, plan_len) -> Analysis:
-    """Rollouts, H_T and gradients of all policies, volumes and selection (Alg. 1 lines 1-5)."""
+def analyze(spec: FilterSpec, params: FilterParams, x, snapshot: Snapshot, u_nom, plan, plan_len, path=None,
+            path_len=None) -> Analysis:
+    """Rollouts, H_T and gradients of all policies, volumes and selection (Alg. 1 lines 1-5).
+
+    path (max_path, d) / path_len (): the nominal planner's waypoints (PolicyContext.path).
+    """
     model, lib = spec.model, spec.library
     x_ok = jnp.all(jnp.isfinite(x))
     snap_ok = _all_finite(snapshot.obstacles, snapshot.friction)
@@ -176,8 +186,11 @@ def analyze(spec: FilterSpec, params: FilterParams, x, snapshot: Snapshot, u_nom
     u_nom_clean = jnp.where(jnp.isfinite(u_nom), u_nom, 0.0)
     plan = jnp.where(jnp.isfinite(plan), plan, 0.0)
     env = Env(mu=snapshot.friction)
+    d = len(model.position_indices)
+    path = jnp.zeros((1, d), x.dtype) if path is None else jnp.where(jnp.isfinite(path), path, 0.0)
+    path_len = jnp.asarray(0 if path_len is None else path_len)
     ctx = PolicyContext(params.u_min, params.u_max, u_nom_clean, plan, jnp.abs(plan_len), plan_len > 0,
-                        snapshot.friction)
+                        snapshot.friction, path, path_len)
     args = (model, lib.groups, params.policy_params, x, env, ctx, snapshot, params.constraints, spec.dt,
             spec.horizon_steps, spec.integrator, spec.unroll)
     zoh = spec.policy_hold == "zoh"
@@ -233,9 +246,9 @@ def finalize(params: FilterParams, an: Analysis, u_qp, feasible):
     return u, info
 
 
-def pure_step(spec: FilterSpec, params: FilterParams, x, snapshot, u_nom, plan, plan_len):
+def pure_step(spec: FilterSpec, params: FilterParams, x, snapshot, u_nom, plan, plan_len, path=None, path_len=None):
     """One complete PL-CBF step with the closed-form QP (jit this with ``spec`` closed over)."""
-    an = analyze(spec, params, x, snapshot, u_nom, plan, plan_len)
+    an = analyze(spec, params, x, snapshot, u_nom, plan, plan_len, path, path_len)
     u_qp, feasible = qp_mod.solve_box_halfspace(an.u_nom, an.a[an.selected], an.b[an.selected],
                                                 params.u_min, params.u_max)
     return finalize(params, an, u_qp, feasible)
@@ -266,9 +279,9 @@ class SafetyFilter:
         self.spec = spec
         self.params = params   # normalised by the setter below
         self.policy_names = spec.library.names
-        self._pure = jax.jit(lambda p, x, s, u, pl, n: _pack(pure_step(spec, p, x, s, u, pl, n)))
+        self._pure = jax.jit(lambda p, x, s, u, pl, n, w, nw: _pack(pure_step(spec, p, x, s, u, pl, n, w, nw)))
         self._layout = None      # (shape, dtype) of each output leaf, from the first call
-        self._analyze = jax.jit(lambda p, x, s, u, pl, n: analyze(spec, p, x, s, u, pl, n))
+        self._analyze = jax.jit(lambda p, x, s, u, pl, n, w, nw: analyze(spec, p, x, s, u, pl, n, w, nw))
         self._finalize = jax.jit(finalize)
         self._osqp = None
         if spec.qp_backend == "osqp":
@@ -310,14 +323,30 @@ class SafetyFilter:
         padded[: len(plan)] = plan
         return padded, np.int32(len(plan))
 
-    def step(self, x, snapshot: Snapshot, u_nom, plan=None):
-        """Filter one nominal command. Returns (u (m,) np.ndarray, FilterInfo of np arrays)."""
+    def _path_arrays(self, path):
+        """Padded nominal path (max_path, d) and its length. A longer path keeps its newest rows
+        (the current target last)."""
+        d = len(self.spec.model.position_indices)
+        padded = np.zeros((self.spec.max_path, d))
+        if path is None or len(path) == 0:
+            return padded, np.int32(0)
+        path = np.asarray(path, float).reshape(-1, d)[-self.spec.max_path:]
+        padded[: len(path)] = path
+        return padded, np.int32(len(path))
+
+    def step(self, x, snapshot: Snapshot, u_nom, plan=None, path=None):
+        """Filter one nominal command. Returns (u (m,) np.ndarray, FilterInfo of np arrays).
+
+        plan: optional (K, m) planned inputs (row 0 = now); path: optional (W, d) waypoints of the
+        nominal planner, oldest first, its current target last (waypoint-following policies).
+        """
         x = np.asarray(x, dtype=np.float64).reshape(self.n)
         u_nom = np.asarray(u_nom, dtype=np.float64).reshape(self.m)
         plan_arr, plan_len = self._plan_arrays(u_nom, plan)
+        path_arr, path_len = self._path_arrays(path)
         snapshot = self._normalise_snapshot(snapshot)
         if self.spec.qp_backend == "closed_form":
-            args = (self.params, x, snapshot, u_nom, plan_arr, plan_len)
+            args = (self.params, x, snapshot, u_nom, plan_arr, plan_len, path_arr, path_len)
             if self._layout is None:
                 shapes = jax.eval_shape(lambda *a: pure_step(self.spec, *a), *args)
                 self._layout = _layout_of(jax.tree_util.tree_leaves(shapes))
@@ -325,7 +354,7 @@ class SafetyFilter:
             u, info = _unpack(np.asarray(self._pure(*args)), self._layout)
             return u, info
         else:
-            an = self._analyze(self.params, x, snapshot, u_nom, plan_arr, plan_len)
+            an = self._analyze(self.params, x, snapshot, u_nom, plan_arr, plan_len, path_arr, path_len)
             an_np = jax.device_get(an)
             sel = int(an_np.selected)
             lo, hi = np.asarray(self.params.u_min), np.asarray(self.params.u_max)
@@ -342,10 +371,10 @@ class SafetyFilter:
             u, info = self._finalize(self.params, an, u_qp, np.bool_(feasible))
         return np.asarray(u), jax.device_get(info)
 
-    def timed_step(self, x, snapshot, u_nom, plan=None):
+    def timed_step(self, x, snapshot, u_nom, plan=None, path=None):
         """step() plus its wall time in ms (blocking until the result is ready)."""
         t0 = time.perf_counter()
-        u, info = self.step(x, snapshot, u_nom, plan)
+        u, info = self.step(x, snapshot, u_nom, plan, path)
         return u, info, (time.perf_counter() - t0) * 1e3
 
 

@@ -42,6 +42,8 @@ class ControlAffineModel:
         obstacles and half-planes act on these.
       project: applied after every integration step to keep states in their physical range
         (e.g. saturated actuator states); identity by default.
+      linear: optional (A, B) NumPy matrices when the model is linear, x' = A x + B u (f = A x,
+        g = B); enables the exact zero-order-hold integrator ('exact').
     """
 
     name: str
@@ -53,6 +55,7 @@ class ControlAffineModel:
     u_max: tuple
     position_indices: tuple
     project: Callable = _identity_projection
+    linear: tuple | None = dataclasses.field(default=None, compare=False, repr=False)
 
     @property
     def n(self) -> int:
@@ -111,7 +114,13 @@ def _vehicle(**params):
     return vehicle(**params)
 
 
-MODELS: dict = {"double_integrator": double_integrator, "vehicle": _vehicle}
+def _quadrotor(**params):
+    from .quadrotor import quadrotor
+
+    return quadrotor(**params)
+
+
+MODELS: dict = {"double_integrator": double_integrator, "vehicle": _vehicle, "quadrotor": _quadrotor}
 
 
 def make_model(name: str, **params) -> ControlAffineModel:

@@ -19,7 +19,7 @@ from .models import ControlAffineModel, Env
 from .policies import PolicyContext
 from .snapshot import Snapshot
 
-INTEGRATORS = ("euler", "rk2", "rk4")
+INTEGRATORS = ("euler", "rk2", "rk4", "exact")
 
 
 def integrate_step(model: ControlAffineModel, u_of, x, k, env: Env, dt, integrator: str, zoh: bool = True):
@@ -28,8 +28,17 @@ def integrate_step(model: ControlAffineModel, u_of, x, k, env: Env, dt, integrat
     zoh=True: the policy is sampled once at the step start and held over dt (what the sampled
     closed loop does: the robot holds each command for one control period). zoh=False: the
     policy is evaluated at every integrator stage (continuous-time feedback).
+    integrator 'exact' (linear models, zoh only): x_next = Ad x + Bd u with the zero-order-hold
+    matrices of (A, B) (quadrotor.zoh_matrices), exact for the held input.
     """
     u_held = u_of(x, k) if zoh else None
+    if integrator == "exact":
+        if model.linear is None or not zoh:
+            raise ValueError("integrator: 'exact' needs a linear model and policy_hold 'zoh'")
+        from .quadrotor import zoh_matrices
+
+        Ad, Bd = zoh_matrices(model.linear[0], model.linear[1], dt)
+        return model.project(jnp.asarray(Ad, x.dtype) @ x + jnp.asarray(Bd, x.dtype) @ u_held)
 
     def xdot(z):
         return model.xdot(z, u_held if zoh else u_of(z, k), env)
@@ -72,26 +81,34 @@ def batched_values(model: ControlAffineModel, groups, group_params, Z, env: Env,
     shifted = V is not None
     n_iter = steps + 1 if shifted else steps
 
-    def u_fn(fn):
-        def u_of(x, k, p):
-            return jnp.clip(fn(x, k, p, ctx), ctx.u_min, ctx.u_max)
+    def u_fn(g):
+        # u_of(x, k, p, s) -> (u clipped to the box, s_next); memoryless groups pass s through
+        if g.stateful:
+            def u_of(x, k, p, s):
+                u, s_next = g.fn(x, k, p, ctx, s)
+                return jnp.clip(u, ctx.u_min, ctx.u_max), s_next
+        else:
+            def u_of(x, k, p, s):
+                return jnp.clip(g.fn(x, k, p, ctx), ctx.u_min, ctx.u_max), s
         return u_of
 
-    u_ofs = [u_fn(g.fn) for g in groups]
+    u_ofs = [u_fn(g) for g in groups]
 
     def h_at(x, k, t0):
         return constraints.h(x, t0 + k * dt, snapshot, cp, model.position_indices)
 
-    def advance(u_of, p, x, k, v, fixed):
+    def advance(u_of, p, x, k, v, fixed, s):
+        """One step; the policy memory s advances once per step, from the state at the step start."""
+        s_next = u_of(x, k, p, s)[1]
         if v is None:
-            return integrate_step(model, lambda z, kk: u_of(z, kk, p), x, k, env, dt, integrator, zoh)
+            return integrate_step(model, lambda z, kk: u_of(z, kk, p, s)[0], x, k, env, dt, integrator, zoh), s_next
         off = jnp.where(k == 0, v, jnp.zeros_like(v))
 
         def u_first(z, kk):
-            u = u_of(z, kk, p)
+            u = u_of(z, kk, p, s)[0]
             # fixed rows hold v itself over the first step (the same input for every policy)
             return jnp.where((k == 0) & fixed, v, u + off)
-        return integrate_step(model, u_first, x, k, env, dt, integrator, zoh)
+        return integrate_step(model, u_first, x, k, env, dt, integrator, zoh), s_next
 
     h_start = jax.vmap(lambda x, t0: h_at(x, 0, t0))(X0, T0)                 # (B,)
     Vb = V if shifted else jnp.zeros((Z.shape[0], 0), Z.dtype)
@@ -99,27 +116,32 @@ def batched_values(model: ControlAffineModel, groups, group_params, Z, env: Env,
 
     def body(carry, k):
         new = []
-        for u_of, p, (X, m, mn) in zip(u_ofs, group_params, carry):
-            def adv_b(pp, xb, u_of=u_of):
-                return jax.vmap(lambda x, v, fx: advance(u_of, pp, x, k, v if shifted else None, fx))(xb, Vb, Fb)
-            Xn = jax.vmap(adv_b)(p, X)
+        for u_of, p, (X, m, mn, S) in zip(u_ofs, group_params, carry):
+            def adv_b(pp, xb, sb, u_of=u_of):
+                return jax.vmap(lambda x, v, fx, s: advance(u_of, pp, x, k, v if shifted else None, fx, s))(
+                    xb, Vb, Fb, sb)
+            Xn, Sn = jax.vmap(adv_b)(p, X, S)
             hn = jax.vmap(lambda xb: jax.vmap(lambda x, t0: h_at(x, k + 1, t0))(xb, T0))(Xn)
             m_new = jnp.where(k + 1 <= steps, jnp.minimum(m, hn), m) if shifted else jnp.minimum(m, hn)
-            new.append((Xn, m_new, jnp.minimum(mn, hn) if shifted else None))
-        return tuple(new), tuple(X[:, 0] for X, _, _ in new)
+            new.append((Xn, m_new, jnp.minimum(mn, hn) if shifted else None, Sn))
+        return tuple(new), tuple(X[:, 0] for X, _, _, _ in new)
 
     init = []
-    for p in group_params:
+    for g, p in zip(groups, group_params):
         G = p["_index"].shape[0]
         h0 = jnp.broadcast_to(h_start[None], (G, Z.shape[0]))
-        init.append((jnp.broadcast_to(X0[None], (G,) + X0.shape), h0, jnp.full_like(h0, jnp.inf) if shifted else None))
+        S0 = (jnp.broadcast_to(jax.vmap(lambda pp: g.init_state(pp, ctx))(p)[:, None], (G, Z.shape[0]))
+              if g.stateful else None)     # memoryless: no carry (None is an empty pytree for vmap/scan)
+        init.append((jnp.broadcast_to(X0[None], (G,) + X0.shape), h0, jnp.full_like(h0, jnp.inf) if shifted else None,
+                     S0))
     final, traj = jax.lax.scan(body, tuple(init), jnp.arange(n_iter), unroll=unroll)
-    H = jnp.concatenate([m for _, m, _ in final])
-    xs = jnp.concatenate([jnp.concatenate([X[:, 0][None], tr]).swapaxes(0, 1) for (X, _, _), tr in zip(init, traj)])
+    H = jnp.concatenate([m for _, m, _, _ in final])
+    xs = jnp.concatenate([jnp.concatenate([X[:, 0][None], tr]).swapaxes(0, 1) for (X, _, _, _), tr in zip(init, traj)])
     xs = xs[:, :steps + 1]
-    u0 = jnp.concatenate([jax.vmap(lambda pp, u_of=u_of: u_of(X0[0], 0, pp))(p) for u_of, p in zip(u_ofs, group_params)])
+    u0 = jnp.concatenate([jax.vmap(lambda pp, s, u_of=u_of: u_of(X0[0], 0, pp, s)[0])(p, None if S0 is None else S0[:, 0])
+                          for u_of, p, (_, _, _, S0) in zip(u_ofs, group_params, init)])
     if shifted:
-        return (H, jnp.concatenate([mn for _, _, mn in final])), (xs, u0)
+        return (H, jnp.concatenate([mn for _, _, mn, _ in final])), (xs, u0)
     return H, (xs, u0)
 
 

@@ -35,6 +35,22 @@ def _highway_planner(world):
     return MPCCPlanner(v_ref=world.v0)
 
 
+def _quadrotor_world(seed=None):
+    import numpy as np
+
+    from .quadrotor import WarehouseWorld
+
+    if seed is None or seed < 0:
+        seed = 0                                  # the default layout: trial 0 of seed 0
+    return WarehouseWorld.sampled(np.random.default_rng([int(seed), 0]))
+
+
+def _quadrotor_planner(world):
+    from .quadrotor import WaypointPlanner
+
+    return WaypointPlanner(waypoints=world.waypoints)
+
+
 def _registry():
     from .double_integrator import DoubleIntegratorWorld, GoToGoalPlanner
 
@@ -43,6 +59,7 @@ def _registry():
                                       lambda world: GoToGoalPlanner(goal=world.goal, a_max=world.a_max),
                                       "double_integrator.yaml"),
         "highway": Scenario("highway", _highway_world, _highway_planner, "highway.yaml"),
+        "quadrotor": Scenario("quadrotor", _quadrotor_world, _quadrotor_planner, "quadrotor.yaml"),
     }
 
 

@@ -54,7 +54,8 @@ def run_episode(world, planner, safety_filter=None, steps: int = 400, stop_on_co
     world: has ``x0``, ``dt``, ``step(x, u)``, ``visible_obstacles(x, t)``, ``friction(x)``, ``clearance(x, t)``
       and optionally ``failure(x, t) -> reason | None`` (collision, off road, loss of control).
     planner: ``command(x, t, mu) -> u_nom`` (mu: the world's friction estimate); if it has a
-      ``plan`` attribute (K, m) after the call, that plan is passed to the filter (nominal policy).
+      ``plan`` attribute (K, m) after the call, that plan is passed to the filter (nominal policy), and
+      likewise a ``path`` attribute (W, d): its waypoints, the current target last.
     safety_filter: a SafetyFilter (or None for the unfiltered nominal).
     on_step: optional callback (k, x, info) after each filter step (info = FilterInfo).
     """
@@ -68,13 +69,14 @@ def run_episode(world, planner, safety_filter=None, steps: int = 400, stop_on_co
         t = k * world.dt
         u_nom = np.asarray(planner.command(x, t, world.friction(x)), float)
         plan = getattr(planner, "plan", None)
+        path = getattr(planner, "path", None)
         if safety_filter is None:
             u, s, H, i_sel, dt_ms = u_nom, int(Status.OK), np.zeros(1), 0, 0.0
         else:
             snap = make_snapshot(world.visible_obstacles(x, t), world.friction(x), safety_filter.spec.max_obstacles,
                                  reference_position=x[list(safety_filter.spec.model.position_indices)])
             t0 = time.perf_counter()
-            u, info = safety_filter.step(x, snap, u_nom, plan)
+            u, info = safety_filter.step(x, snap, u_nom, plan, path)
             dt_ms = (time.perf_counter() - t0) * 1e3
             s, H, i_sel = int(info.status), np.asarray(info.H), int(info.selected)
             if on_step is not None:

@@ -1,0 +1,24 @@
+# Warehouse quadrotor safety filter (paper Sec. VI-C, Table II). ROS 2 parameters file.
+#   safety_filter --ros-args --params-file config/quadrotor.yaml [-p library_count:=16]
+/**/safety_filter:    # this node in any namespace (ros2 run ... -r __ns:=/robot1)
+  ros__parameters:
+    model: quadrotor          # 12 states [x y z vx vy vz phi theta psi p q r], 4 motor-force deviations
+    library_file: quadrotor_library.yaml   # P headings + the waypoint nominal (|Pi| = P + 1)
+    library_count: 0          # 0: the library's count (P = 64); else P headings
+    horizon: 4.0              # s (80 steps)
+    dt: 0.05
+    integrator: exact         # zero-order-hold matrix exponential of the linear model (exact for held inputs)
+    alpha: 6.0
+    cbf_condition: sampled    # eq. 11 over one held 0.05 s step; needs alpha * dt <= 1
+    qp_backend: closed_form
+    barrier_margin: 0.0
+    robot_radius: 2.3         # m: 1.0 m airframe + 1.3 m safety margin (research code)
+    max_obstacles: 40         # 16 static + up to 24 sensed dynamic (nearest kept beyond)
+    max_path: 16              # waypoints of nominal_path kept (newest)
+    fallback_command: [0.0, 0.0, 0.0, 0.0]   # hover thrust, no torque
+    state_timeout: 0.3
+    obstacles_timeout: 0.5
+    friction_timeout: 0.0     # no friction input in this scenario
+    nominal_timeout: 0.3
+    executor: lean
+    realtime_priority: 0
