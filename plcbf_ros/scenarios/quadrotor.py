@@ -156,7 +156,8 @@ class WarehouseWorld:
         return k
 
     def dynamic_at(self, t: float) -> np.ndarray:
-        return self._traj[self._k(t)].copy()
+        k = self._k(t)                 # first: _k may extend self._traj
+        return self._traj[k].copy()
 
     def obstacles_at(self, t: float) -> np.ndarray:
         """All obstacles (static first) at time t, true positions."""
