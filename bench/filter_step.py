@@ -1,6 +1,7 @@
 """Benchmark of one filter step (warm-up excluded), ending with one JSON line.
 
     .venv/bin/python bench/filter_step.py --scenario double_integrator [--steps 2000]
+    .venv/bin/python bench/filter_step.py --scenario quadrotor --policies 1,5,65,257,1025 [--steps 1000]
 
 Times SafetyFilter.step (NumPy in, NumPy out, result ready) over states sampled from a filtered
 closed-loop episode, for the closed-form QP (the default, ``p50_ms``), the persistent-OSQP backend
@@ -79,7 +80,27 @@ def scenario_inputs(name: str, overrides: dict):
 
         run_episode(world, planner, f, steps=280, on_step=record)
         return factory, inputs
-    raise SystemExit(f"unknown scenario '{name}' (known: double_integrator, highway)")
+    if name == "quadrotor":
+        from plcbf_ros.scenarios.closed_loop import run_episode
+        from plcbf_ros.scenarios.quadrotor import WarehouseWorld, WaypointPlanner
+
+        def factory(**extra):
+            return load_filter(Path(__file__).resolve().parents[1] / "config" / "quadrotor.yaml",
+                               overrides={**overrides, **extra})
+
+        world = WarehouseWorld.sampled(np.random.default_rng([0, 0]))
+        f = factory(library_count=16)
+        planner = WaypointPlanner()
+        inputs = []
+
+        def record(k, x, info):
+            snap = make_snapshot(world.visible_obstacles(x, k * world.dt), 1.0, f.spec.max_obstacles,
+                                 reference_position=x[0:2])
+            inputs.append((np.array(x), snap, np.asarray(info.u_nom), None, planner.path.copy()))
+
+        run_episode(world, planner, f, steps=350, on_step=record)
+        return factory, inputs
+    raise SystemExit(f"unknown scenario '{name}' (known: double_integrator, highway, quadrotor)")
 
 
 def time_steps(filt, inputs, n_steps: int):
@@ -90,11 +111,47 @@ def time_steps(filt, inputs, n_steps: int):
         filt.step(*inputs[k % len(inputs)])
     ms = np.empty(n_steps)
     for k in range(n_steps):
-        x, s, u, p = inputs[k % len(inputs)]
+        args = inputs[k % len(inputs)]
         t = time.perf_counter()
-        filt.step(x, s, u, p)
+        filt.step(*args)
         ms[k] = (time.perf_counter() - t) * 1e3
     return compile_s, ms
+
+
+def peak_rss_mb() -> float:
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def quadrotor_main(args, factory, inputs) -> int:
+    """One JSON line per library size P (P counts the nominal: P - 1 headings + nominal; P = 1 is the
+    nominal alone), with ratio_to_single = p50(P) / p50(1) measured in this process."""
+    sizes = [int(v) for v in args.policies.split(",")]
+    single = None
+    for P in sorted(set(sizes) | {1}):
+        if P == 1:
+            filt = factory(library=[{"name": "nominal", "type": "waypoint"}])
+        else:
+            filt = factory(library_count=P - 1)
+        compile_s, ms = time_steps(filt, inputs, args.steps)
+        p50 = float(np.percentile(ms, 50))
+        if P == 1:
+            single = p50
+        if P not in sizes:
+            continue
+        res = {"scenario": "quadrotor", "policies": len(filt.policy_names), "horizon_steps": filt.spec.horizon_steps,
+               "integrator": filt.spec.integrator, "cbf_condition": filt.spec.cbf_condition,
+               "max_obstacles": filt.spec.max_obstacles, "steps_timed": int(len(ms)), "compile_s": round(compile_s, 3),
+               "p50_ms": round(p50, 4), "p99_ms": round(float(np.percentile(ms, 99)), 4),
+               "mean_ms": round(float(np.mean(ms)), 4), "ratio_to_single": round(p50 / single, 3),
+               "single_p50_ms": round(single, 4), "peak_rss_mb": round(peak_rss_mb(), 1), "machine": machine()}
+        print(f"quadrotor: P={res['policies']} p50 {res['p50_ms']} ms p99 {res['p99_ms']} ms "
+              f"x{res['ratio_to_single']} of P=1, compile {compile_s:.1f} s, peak RSS {res['peak_rss_mb']} MB",
+              file=sys.stderr)
+        print(json.dumps(res), flush=True)
+        del filt
+    return 0
 
 
 def main(argv=None) -> int:
@@ -102,6 +159,9 @@ def main(argv=None) -> int:
     ap.add_argument("--scenario", default="double_integrator")
     ap.add_argument("--steps", type=int, default=2000)
     ap.add_argument("--unroll", type=int, default=None, help="override lax.scan unroll")
+    ap.add_argument("--policies", default="1,5,65,257,1025",
+                    help="quadrotor: library sizes P including the nominal (P - 1 headings + nominal)")
+    ap.add_argument("--max-obstacles", type=int, default=None, help="override max_obstacles")
     ap.add_argument("--integrator", default=None, help="override the config's integrator (euler, rk2, rk4)")
     ap.add_argument("--cbf-condition", default=None, help="override the config's cbf_condition (continuous, sampled)")
     args = ap.parse_args(argv)
@@ -112,7 +172,11 @@ def main(argv=None) -> int:
         overrides["integrator"] = args.integrator
     if args.cbf_condition is not None:
         overrides["cbf_condition"] = args.cbf_condition
+    if args.max_obstacles is not None:
+        overrides["max_obstacles"] = args.max_obstacles
     factory, inputs = scenario_inputs(args.scenario, overrides)
+    if args.scenario == "quadrotor":
+        return quadrotor_main(args, factory, inputs)
     filt = factory()
     compile_s, ms = time_steps(filt, inputs, args.steps)
     _, ms_osqp = time_steps(factory(qp_backend="osqp"), inputs, max(args.steps // 2, 200))

@@ -20,7 +20,7 @@ FILTER_KEYS = {
     "model": str, "model_params": dict, "library_file": str, "library": list, "horizon": float, "dt": float,
     "integrator": str, "alpha": float, "qp_backend": str, "qp_solver": str, "robot_radius": float,
     "max_obstacles": int, "max_plan": int, "halfplanes": list, "state_lower": list, "state_upper": list,
-    "fallback_command": list, "unroll": int, "max_path": int, "library_count": int, "gradient": str, "policy_hold": str,
+    "fallback_command": list, "unroll": int, "max_path": int, "library_count": int, "tangent_layout": str, "gradient": str, "policy_hold": str,
     "barrier_margin": float, "cbf_condition": str,
 }
 
@@ -201,7 +201,8 @@ def build_filter(cfg: dict, base_dir=None, extra_keys=()) -> SafetyFilter:
                       qp_backend=backend, qp_solver=_typed(cfg, "qp_solver", str, "osqp"),
                       gradient=_typed(cfg, "gradient", str, "lie"),
                       policy_hold=_typed(cfg, "policy_hold", str, "zoh"),
-                      cbf_condition=_typed(cfg, "cbf_condition", str, "continuous"))
+                      cbf_condition=_typed(cfg, "cbf_condition", str, "continuous"),
+                      tangent_layout=_typed(cfg, "tangent_layout", str, "auto"))
     try:
         return SafetyFilter(spec, params)
     except ValueError as exc:
@@ -218,7 +219,7 @@ def load_filter(path, node_name: str = "safety_filter", overrides=None) -> Safet
 
 # Parameters that belong to the ROS node (topics, QoS, timeouts), ignored by the core.
 NODE_ONLY_KEYS = {
-    "state_topic", "obstacles_topic", "friction_topic", "nominal_topic", "plan_topic", "cmd_topic",
+    "state_topic", "obstacles_topic", "friction_topic", "nominal_topic", "plan_topic", "path_topic", "cmd_topic",
     "state_qos", "obstacles_qos", "friction_qos", "nominal_qos", "state_timeout", "obstacles_timeout",
     "friction_timeout", "nominal_timeout", "fallback_mode", "rollout_marker_period", "status_period",
     "frame_id", "use_sim_time", "warn_throttle", "filter", "executor", "realtime_priority",

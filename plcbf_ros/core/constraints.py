@@ -6,11 +6,19 @@ h is the hard minimum of
   * state bounds lower_j <= x_j <= upper_j (e.g. |beta| <= 45 deg), unused with +-inf.
 A hard min is used on purpose: a smooth min (log-sum-exp) over-estimates the min and
 must never certify safety.
+
+Derivatives: h has a custom forward-mode rule. The tangent of a hard min is the tangent of the active
+(minimising) term, so only that term is differentiated, analytically, instead of all M + K + 2n terms
+(JAX's rule for min differentiates every term and averages over ties). At an exact tie the first
+minimising term is used (a valid one-sided derivative). Derivatives flow through x and t only, not
+through the obstacle rows or the constraint parameters.
 """
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -27,7 +35,8 @@ class ConstraintParams(NamedTuple):
       robot_radius: () robot radius added to every obstacle and half-plane.
       halfplanes: (K, 4) rows [nx, ny, nz, offset]: n . p - offset - r_robot >= 0, n unit.
       halfplane_mask: (K,) bool.
-      state_lower, state_upper: (n,) state bounds (use -inf/+inf for none).
+      state_lower, state_upper: (n,) state bounds (use -inf/+inf for none); both None when no
+        bound is finite (the 2n terms are then left out of h at trace time).
     """
 
     robot_radius: jnp.ndarray
@@ -57,6 +66,8 @@ def make_constraint_params(n: int, robot_radius: float = 0.0, halfplanes=None,
         raise ValueError(f"state_lower/state_upper must have {n} entries")
     if robot_radius < 0:
         raise ValueError("robot_radius must be >= 0")
+    if not np.any(np.isfinite(lo)) and not np.any(np.isfinite(hi)):
+        return ConstraintParams(jnp.asarray(float(robot_radius)), jnp.asarray(hp), jnp.asarray(mask), None, None)
     return ConstraintParams(jnp.asarray(float(robot_radius)), jnp.asarray(hp), jnp.asarray(mask),
                             jnp.asarray(lo), jnp.asarray(hi))
 
@@ -69,7 +80,7 @@ def _safe_norm(v):
 
 
 def constraint_terms(x, t, snapshot: Snapshot, cp: ConstraintParams, position_indices):
-    """All constraint values at state x (n,) and rollout time t (); returns (M + K + 2n,)."""
+    """All constraint values at state x (n,) and rollout time t (); returns (M + K [+ 2n],)."""
     p = x[jnp.asarray(position_indices)]
     d = p.shape[0]
     centres = snapshot.obstacles[:, :d] + t * snapshot.obstacles[:, 3:3 + d]
@@ -77,6 +88,8 @@ def constraint_terms(x, t, snapshot: Snapshot, cp: ConstraintParams, position_in
     h_obs = jnp.where(snapshot.obstacle_mask, h_obs, FAR)
     h_hp = cp.halfplanes[:, :d] @ p - cp.halfplanes[:, 3] - cp.robot_radius
     h_hp = jnp.where(cp.halfplane_mask, h_hp, FAR)
+    if cp.state_lower is None:
+        return jnp.concatenate([h_obs, h_hp])
     h_lo = jnp.where(jnp.isfinite(cp.state_lower), x - cp.state_lower, FAR)
     h_hi = jnp.where(jnp.isfinite(cp.state_upper), cp.state_upper - x, FAR)
     return jnp.concatenate([h_obs, h_hp, h_lo, h_hi])
@@ -84,4 +97,41 @@ def constraint_terms(x, t, snapshot: Snapshot, cp: ConstraintParams, position_in
 
 def h(x, t, snapshot: Snapshot, cp: ConstraintParams, position_indices):
     """h(x, t) = hard min of all constraint terms (paper eq. 2, 6)."""
+    return _hard_min(tuple(position_indices), x, jnp.asarray(t, x.dtype), snapshot, cp)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
+def _hard_min(position_indices, x, t, snapshot, cp):
     return jnp.min(constraint_terms(x, t, snapshot, cp, position_indices))
+
+
+@_hard_min.defjvp
+def _hard_min_jvp(position_indices, primals, tangents):
+    """Tangent of the active term only (obstacle: e . (dp - v dt); half-plane: n . dp; bound: +-dx_i)."""
+    x, t, snapshot, cp = primals
+    dx, dt_ = tangents[0], tangents[1]
+    terms = constraint_terms(x, t, snapshot, cp, position_indices)
+    j = jnp.argmin(terms)
+    value = terms[j]
+    idx = jnp.asarray(position_indices)
+    p, dp = x[idx], dx[idx]
+    d = p.shape[0]
+    M, K = snapshot.obstacles.shape[0], cp.halfplanes.shape[0]
+    jo = jnp.clip(j, 0, M - 1)
+    obstacles, obstacle_mask = jnp.asarray(snapshot.obstacles), jnp.asarray(snapshot.obstacle_mask)
+    row = obstacles[jo]
+    diff = p - (row[:d] + t * row[3:3 + d])
+    dist = _safe_norm(diff)
+    e = jnp.where(dist > 0, diff / jnp.where(dist > 0, dist, 1.0), 0.0)
+    d_obs = jnp.where(obstacle_mask[jo], jnp.dot(e, dp - dt_ * row[3:3 + d]), 0.0)
+    jh = jnp.clip(j - M, 0, K - 1)
+    d_hp = jnp.where(jnp.asarray(cp.halfplane_mask)[jh], jnp.dot(jnp.asarray(cp.halfplanes)[jh, :d], dp), 0.0)
+    tangent = jnp.where(j < M, d_obs, d_hp)
+    if cp.state_lower is not None:
+        n = x.shape[0]
+        jl = jnp.clip(j - M - K, 0, n - 1)
+        ju = jnp.clip(j - M - K - n, 0, n - 1)
+        d_lo = jnp.where(jnp.isfinite(jnp.asarray(cp.state_lower)[jl]), dx[jl], 0.0)
+        d_hi = jnp.where(jnp.isfinite(jnp.asarray(cp.state_upper)[ju]), -dx[ju], 0.0)
+        tangent = jnp.where(j < M + K, tangent, jnp.where(j < M + K + n, d_lo, d_hi))
+    return value, tangent

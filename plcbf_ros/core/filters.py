@@ -55,6 +55,10 @@ POLICY_HOLDS = ("zoh", "continuous")
 # library_values_and_step_derivatives): a . u >= b then reads H_next(u) - eps >= (1 - alpha dt)(H - eps),
 # the discrete-time CBF condition, exact up to the linearisation in the held input. Needs alpha dt <= 1.
 CBF_CONDITIONS = ("continuous", "sampled")
+# How the sampled condition's m input tangents are carried: 'rows' (m copies of the start point),
+# 'vmap' (one primal rollout, tangents vmapped), 'reverse' (one primal rollout, one backward pass with an
+# offset per policy), 'auto' (reverse for libraries of more than 16 policies, else rows).
+TANGENT_LAYOUTS = ("auto", "rows", "vmap", "reverse")
 
 
 class FilterParams(NamedTuple):
@@ -132,6 +136,13 @@ class FilterSpec:
     gradient: str = "lie"
     policy_hold: str = "zoh"
     cbf_condition: str = "continuous"
+    tangent_layout: str = "auto"
+
+    def resolved_tangent_layout(self) -> str:
+        """'rows' or 'vmap' (rollout.library_values_and_step_derivatives); 'auto': vmap above 16 policies."""
+        if self.tangent_layout != "auto":
+            return self.tangent_layout
+        return "reverse" if len(self.library) > 16 else "rows"
 
     def check(self) -> None:
         if self.integrator not in INTEGRATORS:
@@ -158,6 +169,8 @@ class FilterSpec:
         if self.cbf_condition == "sampled" and self.gradient != "lie":
             raise ValueError("gradient: cbf_condition 'sampled' differentiates with respect to the held input only; "
                              "use gradient 'lie'")
+        if self.tangent_layout not in TANGENT_LAYOUTS:
+            raise ValueError(f"tangent_layout: unknown '{self.tangent_layout}' (known: {list(TANGENT_LAYOUTS)})")
         if self.qp_backend not in QP_BACKENDS:
             raise ValueError(f"qp_backend: unknown '{self.qp_backend}' (known: {list(QP_BACKENDS)})")
 
@@ -196,7 +209,8 @@ def analyze(spec: FilterSpec, params: FilterParams, x, snapshot: Snapshot, u_nom
     zoh = spec.policy_hold == "zoh"
     if spec.cbf_condition == "sampled":
         u_chk = jnp.clip(u_nom_clean, params.u_min, params.u_max)
-        H, H_next, dH_next, xs, u_pol, H_chk = library_values_and_step_derivatives(*args, zoh=zoh, u_check=u_chk)
+        H, H_next, dH_next, xs, u_pol, H_chk = library_values_and_step_derivatives(
+            *args, zoh=zoh, u_check=u_chk, tangent_layout=spec.resolved_tangent_layout())
         # Secant check at the nominal: where the linear model over-predicts H_next(u_nom), tilt it
         # along d = u_nom - pi(x) so it is exact at both ends (never made more optimistic).
         d = u_chk[None, :] - u_pol                                         # (P, m)

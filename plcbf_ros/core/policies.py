@@ -290,17 +290,30 @@ def build_library(entries, model: ControlAffineModel, default_alpha: float = 1.0
             values.append(vals)
             alphas.append(alpha)
     type_list = tuple(dict.fromkeys(types))
-    merged = {"_index": jnp.arange(len(names), dtype=jnp.int32),
-              "_type": jnp.asarray([type_list.index(t) for t in types], dtype=jnp.int32)}
-    for type_name in type_list:
-        first = types.index(type_name)   # rows of other types get this entry's (valid) values
-        rows = [values[i] if t == type_name else values[first] for i, t in enumerate(types)]
-        merged[type_name] = {p: jnp.asarray(np.stack([r[p] for r in rows])) for p in ptypes[type_name].schema}
-    tl = [ptypes[t] for t in type_list]
-    fn, init = _dispatcher(type_list, tl)
-    group = PolicyGroup("library", fn, tuple(range(len(names))), init)
-    return Library(tuple(names), tuple(types), (group,), (merged,), np.asarray(alphas, float),
-                   np.arange(len(names)))
+    if len(names) <= SINGLE_GROUP_MAX or len(type_list) == 1:
+        members = [("library", type_list, list(range(len(names))))]
+    else:   # one group per type: each policy function runs only for its own policies
+        members = [(t, (t,), [i for i, ti in enumerate(types) if ti == t]) for t in type_list]
+    groups, params, concat = [], [], []
+    for label, tl_names, idx in members:
+        merged = {"_index": jnp.asarray(idx, dtype=jnp.int32),
+                  "_type": jnp.asarray([tl_names.index(types[i]) for i in idx], dtype=jnp.int32)}
+        for type_name in tl_names:
+            first = next(i for i in idx if types[i] == type_name)   # rows of other types get valid values
+            rows = [values[i] if types[i] == type_name else values[first] for i in idx]
+            merged[type_name] = {p: jnp.asarray(np.stack([r[p] for r in rows])) for p in ptypes[type_name].schema}
+        fn, init = _dispatcher(tl_names, [ptypes[t] for t in tl_names])
+        groups.append(PolicyGroup(label, fn, tuple(idx), init))
+        params.append(merged)
+        concat.extend(idx)
+    order = np.argsort(np.asarray(concat))     # library index i sits at position order[i] of the concatenation
+    return Library(tuple(names), tuple(types), tuple(groups), tuple(params), np.asarray(alphas, float), order)
+
+
+# Libraries up to this size run as one dispatching group (every type evaluated for every policy, one
+# fused body: fastest for small libraries, where the scan's per-iteration cost dominates); larger
+# mixed libraries get one group per type (measured: 64 headings + waypoint nominal, 17.4 -> see README).
+SINGLE_GROUP_MAX = 16
 
 
 def _dispatcher(type_list, ptypes):

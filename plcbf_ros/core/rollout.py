@@ -60,7 +60,7 @@ def integrate_step(model: ControlAffineModel, u_of, x, k, env: Env, dt, integrat
 
 def batched_values(model: ControlAffineModel, groups, group_params, Z, env: Env, ctx: PolicyContext,
                    snapshot: Snapshot, cp: constraints.ConstraintParams, dt, steps: int, integrator: str,
-                   unroll: int = 1, zoh: bool = True, V=None, fixed_rows=None):
+                   unroll: int = 1, zoh: bool = True, V=None, fixed_rows=None, per_policy_v: bool = False):
     """H_T of every policy from each of B start points.
 
     Args:
@@ -72,6 +72,8 @@ def batched_values(model: ControlAffineModel, groups, group_params, Z, env: Env,
         H_next = min over samples 1 .. steps + 1 (the sampled-data condition, eq. 11 over one held step).
       fixed_rows: optional (B,) bools: those start points hold V itself (not pi(x_0) + V) over the
         first step, the same input for every policy.
+      per_policy_v: V is a tuple with one (G, B, m) array per group (an offset per policy and start
+        point) instead of one (B, m) array shared by all policies (reverse-mode derivatives per policy).
     Returns:
       H (P, B) in concatenated group order (with V: the pair (H, H_next)), and as auxiliaries the
       rollouts from Z[0], xs (P, steps + 1, n), and pi(Z[0]) (P, m).
@@ -111,16 +113,20 @@ def batched_values(model: ControlAffineModel, groups, group_params, Z, env: Env,
         return integrate_step(model, u_first, x, k, env, dt, integrator, zoh), s_next
 
     h_start = jax.vmap(lambda x, t0: h_at(x, 0, t0))(X0, T0)                 # (B,)
-    Vb = V if shifted else jnp.zeros((Z.shape[0], 0), Z.dtype)
+    if per_policy_v:
+        Vgs = tuple(V)
+    else:
+        Vb = V if shifted else jnp.zeros((Z.shape[0], 0), Z.dtype)
+        Vgs = (Vb,) * len(groups)
     Fb = jnp.zeros(Z.shape[0], bool) if fixed_rows is None else fixed_rows
 
     def body(carry, k):
         new = []
-        for u_of, p, (X, m, mn, S) in zip(u_ofs, group_params, carry):
-            def adv_b(pp, xb, sb, u_of=u_of):
+        for u_of, p, (X, m, mn, S), Vg in zip(u_ofs, group_params, carry, Vgs):
+            def adv_b(pp, xb, sb, vb, u_of=u_of):
                 return jax.vmap(lambda x, v, fx, s: advance(u_of, pp, x, k, v if shifted else None, fx, s))(
-                    xb, Vb, Fb, sb)
-            Xn, Sn = jax.vmap(adv_b)(p, X, S)
+                    xb, vb, Fb, sb)
+            Xn, Sn = jax.vmap(adv_b, in_axes=(0, 0, 0, 0 if per_policy_v else None))(p, X, S, Vg)
             hn = jax.vmap(lambda xb: jax.vmap(lambda x, t0: h_at(x, k + 1, t0))(xb, T0))(Xn)
             m_new = jnp.where(k + 1 <= steps, jnp.minimum(m, hn), m) if shifted else jnp.minimum(m, hn)
             new.append((Xn, m_new, jnp.minimum(mn, hn) if shifted else None, Sn))
@@ -177,7 +183,7 @@ def library_values_and_lie_derivatives(model, groups, group_params, x0, env, ctx
 
 
 def library_values_and_step_derivatives(model, groups, group_params, x0, env, ctx, snapshot, cp, dt, steps,
-                                        integrator, unroll=1, zoh=True, u_check=None):
+                                        integrator, unroll=1, zoh=True, u_check=None, tangent_layout="rows"):
     """The sampled-data form of eq. 11: values now and one held control period later.
 
     With x_1(u) = x_0 advanced over dt with u held and the policy from x_1 on,
@@ -190,9 +196,20 @@ def library_values_and_step_derivatives(model, groups, group_params, x0, env, ct
 
     u_check: optional (m,) input (the nominal command): one more start point holds it over the first
     step for every policy and H_next(u_check) (P,) is returned as a sixth value (no tangent).
+
+    tangent_layout: 'rows' carries the m tangents as m copies of the start point, one tangent each
+    (one fused batch: fastest for small libraries, where the scan's per-step overhead dominates);
+    'vmap' runs one primal rollout (plus the u_check one) and vmaps the m tangents over it, so the
+    constraint terms are evaluated for 2 start points instead of m + 1 (large libraries, many obstacles).
     """
     m = model.m
     check = u_check is not None
+    if tangent_layout == "reverse":
+        return _step_derivatives_reverse(model, groups, group_params, x0, env, ctx, snapshot, cp, dt, steps,
+                                         integrator, unroll, zoh, u_check)
+    if tangent_layout == "vmap":
+        return _step_derivatives_vmapped(model, groups, group_params, x0, env, ctx, snapshot, cp, dt, steps,
+                                         integrator, unroll, zoh, u_check)
     B = m + 1 if check else m
     z0 = jnp.concatenate([x0, jnp.zeros(1, dtype=x0.dtype)])
     Z = jnp.broadcast_to(z0, (B, z0.shape[0]))
@@ -210,6 +227,65 @@ def library_values_and_step_derivatives(model, groups, group_params, x0, env, ct
     (H, Hn), (dH, dHn), (xs, u0) = jax.jvp(values, (V,), (tangents,), has_aux=True)
     if check:
         return H[:, 0], Hn[:, 0], dHn[:, :m], xs, u0, Hn[:, m]
+    return H[:, 0], Hn[:, 0], dHn, xs, u0
+
+
+def _step_derivatives_vmapped(model, groups, group_params, x0, env, ctx, snapshot, cp, dt, steps, integrator,
+                              unroll, zoh, u_check):
+    """library_values_and_step_derivatives with tangent_layout 'vmap' (same outputs)."""
+    m = model.m
+    check = u_check is not None
+    B = 2 if check else 1
+    z0 = jnp.concatenate([x0, jnp.zeros(1, dtype=x0.dtype)])
+    Z = jnp.broadcast_to(z0, (B, z0.shape[0]))
+    V = jnp.zeros((B, m), dtype=x0.dtype)
+    fixed = None
+    if check:
+        V = V.at[1].set(u_check)
+        fixed = jnp.arange(B) == 1
+
+    def values(Vb):
+        return batched_values(model, groups, group_params, Z, env, ctx, snapshot, cp, dt, steps, integrator, unroll,
+                              zoh, V=Vb, fixed_rows=fixed)
+
+    tangents = jnp.zeros((m, B, m), x0.dtype).at[:, 0, :].set(jnp.eye(m, dtype=x0.dtype))   # row 0 only
+
+    def one(tv):
+        return jax.jvp(values, (V,), (tv,), has_aux=True)
+
+    (H, Hn), (_, dHn), (xs, u0) = jax.vmap(one, out_axes=((None, None), (0, 0), (None, None)))(tangents)
+    dHn = dHn[:, :, 0].T                                                   # (P, m)
+    if check:
+        return H[:, 0], Hn[:, 0], dHn, xs, u0, Hn[:, 1]
+    return H[:, 0], Hn[:, 0], dHn, xs, u0
+
+
+def _step_derivatives_reverse(model, groups, group_params, x0, env, ctx, snapshot, cp, dt, steps, integrator,
+                              unroll, zoh, u_check):
+    """library_values_and_step_derivatives with tangent_layout 'reverse' (same outputs): one primal
+    rollout (plus the u_check one) and one backward pass. Each policy gets its own first-step offset, so
+    the gradient of sum_i H_next,i with respect to the offsets is dH_next,i / du_0 for every policy at
+    once (H_next,i depends on policy i's offset only)."""
+    m = model.m
+    check = u_check is not None
+    B = 2 if check else 1
+    z0 = jnp.concatenate([x0, jnp.zeros(1, dtype=x0.dtype)])
+    Z = jnp.broadcast_to(z0, (B, z0.shape[0]))
+    fixed = (jnp.arange(B) == 1) if check else None
+    V0 = []
+    for p in group_params:
+        v = jnp.zeros((p["_index"].shape[0], B, m), x0.dtype)
+        V0.append(v.at[:, 1, :].set(u_check) if check else v)
+
+    def total(Vs):
+        (H, Hn), aux = batched_values(model, groups, group_params, Z, env, ctx, snapshot, cp, dt, steps, integrator,
+                                      unroll, zoh, V=Vs, fixed_rows=fixed, per_policy_v=True)
+        return jnp.sum(Hn[:, 0]), (H, Hn, aux)
+
+    grads, (H, Hn, (xs, u0)) = jax.grad(total, has_aux=True)(tuple(V0))
+    dHn = jnp.concatenate([g[:, 0, :] for g in grads])                    # (P, m), concatenated group order
+    if check:
+        return H[:, 0], Hn[:, 0], dHn, xs, u0, Hn[:, 1]
     return H[:, 0], Hn[:, 0], dHn, xs, u0
 
 
