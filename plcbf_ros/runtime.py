@@ -7,8 +7,8 @@ yields the configured fallback with an error reason, and good data restores norm
 
 Fallback command (``fallback_mode``):
   * ``safest_policy``: the control of the policy with the largest H_T, evaluated on the latest
-    good state (even if stale) and the latest good obstacles; the fixed command if no state
-    was ever received or that evaluation fails.
+    good state (even if stale), the latest good obstacles and the nominal path while it is fresh;
+    the fixed command if no state was ever received or that evaluation fails.
   * ``command``: always the fixed ``fallback_command``.
 """
 from __future__ import annotations
@@ -45,6 +45,8 @@ class Decision:
     info: object = None          # FilterInfo (NumPy leaves) when a filter step ran
     solve_ms: float = 0.0
     u_nom: Optional[np.ndarray] = None
+    obstacles_dropped: int = 0   # obstacles beyond max_obstacles left out of the snapshot (nearest kept)
+    path_points: int = 0         # waypoints of the nominal path handed to the filter (0: none or stale)
 
     @property
     def level(self) -> int:
@@ -67,6 +69,10 @@ class FilterRuntime:
       timeouts: seconds per input ('state', 'obstacles', 'friction', 'nominal'); 0 disables.
         With obstacles/friction timeout 0 and no message yet, no obstacles / default friction.
       fallback_mode: see module docstring. fallback_command: (m,) finite.
+
+    The nominal plan and path are optional companions of the nominal command: the newest of each
+    is used while it is at most nominal_timeout old (no timeout: always), else the filter runs
+    without it (a stale path makes the waypoint policies stop, core behaviour).
     """
 
     def __init__(self, safety_filter, timeouts: dict, fallback_mode: str = "safest_policy",
@@ -88,7 +94,8 @@ class FilterRuntime:
         lo, hi = np.asarray(safety_filter.params.u_min), np.asarray(safety_filter.params.u_max)
         self.fallback_command = np.clip(fb, lo, hi)
         self.default_friction = float(default_friction)
-        self.inputs = {k: _Input() for k in ("state", "obstacles", "friction", "plan")}
+        self.inputs = {k: _Input() for k in ("state", "obstacles", "friction", "plan", "path")}
+        self.obstacles_dropped = 0      # of the last snapshot built
         self.last_nominal_stamp: Optional[float] = None
         self.last_decision: Optional[Decision] = None
 
@@ -115,6 +122,11 @@ class FilterRuntime:
 
     def on_plan(self, plan, t: float):
         self._good("plan", np.asarray(plan, float), t)
+
+    def on_path(self, path, t: float):
+        """The nominal planner's waypoints (W, d), oldest first, current target last."""
+        d = len(self.filter.spec.model.position_indices)
+        self._good("path", np.asarray(path, float).reshape(-1, d), t)
 
     def on_input_error(self, key: str, status: Status, detail: str):
         """A message on input ``key`` could not be used (bad names, size, cloud, non-finite)."""
@@ -149,25 +161,41 @@ class FilterRuntime:
         mu = self.inputs["friction"].value
         x = self.inputs["state"].value
         pos = None if x is None else x[list(self.filter.spec.model.position_indices)]
+        self.obstacles_dropped = 0 if obs is None else max(0, len(obs) - self.filter.spec.max_obstacles)
         return make_snapshot(obs, self.default_friction if mu is None else mu, self.filter.spec.max_obstacles,
                              reference_position=pos)
 
-    def _plan(self, t):
-        pl = self.inputs["plan"]
-        if pl.value is None or (self.timeouts["nominal"] > 0 and t - pl.stamp > self.timeouts["nominal"]):
+    def _companion(self, key, t):
+        """The newest plan or path, or None when there is none or it is older than nominal_timeout."""
+        inp = self.inputs[key]
+        if inp.value is None or (self.timeouts["nominal"] > 0 and t - inp.stamp > self.timeouts["nominal"]):
             return None
-        return pl.value
+        return inp.value
+
+    def _plan(self, t):
+        return self._companion("plan", t)
+
+    def _path(self, t):
+        return self._companion("path", t)
 
     # ---------------------------------------------------------------------------- decisions
-    def fallback(self, status: Status, detail: str, u_nom=None) -> Decision:
-        """The fallback Decision for an input problem."""
+    def fallback(self, status: Status, detail: str, u_nom=None, t: Optional[float] = None) -> Decision:
+        """The fallback Decision for an input problem.
+
+        ``t``: the time of the decision; the safest-policy evaluation then sees the nominal path
+        if it is fresh (the waypoint policies follow it, as in the normal step).
+        """
         u = self.fallback_command
         info, ms = None, 0.0
         x = self.inputs["state"].value
+        path = None if t is None else self._path(t)
+        dropped = 0
         if self.fallback_mode == "safest_policy" and x is not None:
             try:
                 t0 = time.perf_counter()
-                _, info = self.filter.step(x, self._snapshot(), self.fallback_command)
+                snap = self._snapshot()
+                dropped = self.obstacles_dropped
+                _, info = self.filter.step(x, snap, self.fallback_command, None, path)
                 ms = (time.perf_counter() - t0) * 1e3
                 cand = np.asarray(info.u_policy)[int(np.argmax(info.H))]
                 if np.all(np.isfinite(cand)):
@@ -175,7 +203,8 @@ class FilterRuntime:
             except Exception as exc:  # never let the fallback itself fail
                 detail = f"{detail}; safest-policy fallback failed ({exc!r}), fixed command used"
                 info = None
-        return Decision(self._finite(u), status, detail, info, ms, u_nom)
+        return Decision(self._finite(u), status, detail, info, ms, u_nom, dropped,
+                        0 if path is None or info is None else min(len(path), self.filter.spec.max_path))
 
     def _finite(self, u):
         u = np.asarray(u, float).reshape(-1)
@@ -188,13 +217,15 @@ class FilterRuntime:
         self.last_nominal_stamp = t
         problem = self.input_problem(t)
         if problem is not None:
-            d = self.fallback(*problem, u_nom=u_nom)
+            d = self.fallback(*problem, u_nom=u_nom, t=t)
         else:
             bad_nominal = u_nom is None
             u_in = np.full(self.m, np.nan) if bad_nominal else np.asarray(u_nom, float)
+            path = self._path(t)
             try:
                 t0 = time.perf_counter()
-                u, info = self.filter.step(self.inputs["state"].value, self._snapshot(), u_in, self._plan(t))
+                snap = self._snapshot()
+                u, info = self.filter.step(self.inputs["state"].value, snap, u_in, self._plan(t), path)
                 ms = (time.perf_counter() - t0) * 1e3
                 status = Status(int(info.status))
                 detail = status.reason
@@ -202,9 +233,10 @@ class FilterRuntime:
                     detail = f"ok: policy '{self.filter.policy_names[int(info.selected)]}'"
                 elif bad_nominal:
                     detail = "nominal command unusable (size or non-finite); selected policy's control applied"
-                d = Decision(self._finite(u), status, detail, info, ms, None if bad_nominal else u_in)
+                d = Decision(self._finite(u), status, detail, info, ms, None if bad_nominal else u_in,
+                             self.obstacles_dropped, 0 if path is None else min(len(path), self.filter.spec.max_path))
             except Exception as exc:
-                d = self.fallback(Status.INTERNAL_ERROR, f"filter step raised {exc!r}", u_nom)
+                d = self.fallback(Status.INTERNAL_ERROR, f"filter step raised {exc!r}", u_nom, t)
         self.last_decision = d
         return d
 
@@ -219,7 +251,7 @@ class FilterRuntime:
                 return None, Status.STALE_NOMINAL, "waiting for the first nominal command"
             d = self.fallback(Status.STALE_NOMINAL,
                               f"nominal is {t - self.last_nominal_stamp:.3f} s old "
-                              f"(nominal_timeout {self.timeouts['nominal']} s)")
+                              f"(nominal_timeout {self.timeouts['nominal']} s)", t=t)
             return d, d.status, d.detail
         problem = self.input_problem(t)
         if problem is not None:

@@ -2,7 +2,10 @@
 
 Publishes one nominal_cmd (Float64MultiArray) per received state, i.e. at the simulator's
 control rate, and, for planners that plan (the highway MPCC), the planned input sequence on
-nominal_plan (Float64MultiArray, dims ('steps', 'inputs'), one row per dt = 0.05 s, row 0 = now).
+nominal_plan (Float64MultiArray, dims ('steps', 'inputs'), one row per dt = 0.05 s, row 0 = now),
+and, for planners that follow waypoints (the warehouse quadrotor), its path on nominal_path
+(nav_msgs/Path in ``frame_id``: the waypoints visited and the current target, oldest first,
+target last). Plan and path are published before the command they belong to.
 It subscribes friction (std_msgs/Float64) for planners that use the friction estimate. It knows
 nothing about obstacles: the safety filter sits between it and the robot.
 """
@@ -11,6 +14,7 @@ from __future__ import annotations
 import sys
 
 from rclpy.node import Node
+from nav_msgs.msg import Path
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, Float64MultiArray
 
@@ -18,7 +22,7 @@ from ..ros import conversions as conv
 from ..scenarios import get_scenario
 from .common import StartupError, declare_defaults, spin_main
 
-DEFAULTS = {"scenario": "double_integrator", "layout_seed": -1}
+DEFAULTS = {"scenario": "double_integrator", "layout_seed": -1, "frame_id": "map"}
 
 
 class NominalPlannerNode(Node):
@@ -34,6 +38,8 @@ class NominalPlannerNode(Node):
         self.mu = 1.0
         self.pub = self.create_publisher(Float64MultiArray, "nominal_cmd", 10)
         self.pub_plan = self.create_publisher(Float64MultiArray, "nominal_plan", 10)
+        self.pub_path = self.create_publisher(Path, "nominal_path", 10)
+        self.frame_id = str(self.get_parameter("frame_id").value)
         self.create_subscription(JointState, "state", self._on_state, 10)
         self.create_subscription(Float64, "friction", self._on_friction, 10)
 
@@ -50,8 +56,12 @@ class NominalPlannerNode(Node):
         t = self.get_clock().now().nanoseconds * 1e-9
         u = self.planner.command(x, t, self.mu)
         plan = getattr(self.planner, "plan", None)
-        if plan is not None:          # plan first: the filter uses the latest plan with this command
+        path = getattr(self.planner, "path", None)
+        # plan and path first: the filter uses the latest of each with this command
+        if plan is not None:
             self.pub_plan.publish(conv.plan_to_msg(plan))
+        if path is not None:
+            self.pub_path.publish(conv.path_to_msg(path, self.frame_id, self.get_clock().now()))
         self.pub.publish(conv.command_to_msg(u))
 
 

@@ -3,7 +3,8 @@
 Subscribes (relative names, so the node runs under a namespace):
   state (sensor_msgs/JointState, names = model state names), obstacles (sensor_msgs/PointCloud2,
   fields x y z vx vy vz radius), friction (std_msgs/Float64), nominal_cmd and nominal_plan
-  (std_msgs/Float64MultiArray).
+  (std_msgs/Float64MultiArray), nominal_path (nav_msgs/Path: the nominal planner's waypoints,
+  oldest first, current target last; the waypoint and retrace policies follow it).
 Publishes: cmd (std_msgs/Float64MultiArray), /diagnostics (diagnostic_msgs/DiagnosticArray),
   ~/selected_policy (std_msgs/String), ~/rollouts (visualization_msgs/MarkerArray, rate-limited),
   ~/selected_rollout (nav_msgs/Path).
@@ -34,7 +35,7 @@ from .common import (StartupError, check_realtime_priority, declare_defaults, no
 
 NODE_DEFAULTS = {
     "state_topic": "state", "obstacles_topic": "obstacles", "friction_topic": "friction",
-    "nominal_topic": "nominal_cmd", "plan_topic": "nominal_plan", "cmd_topic": "cmd",
+    "nominal_topic": "nominal_cmd", "plan_topic": "nominal_plan", "path_topic": "nominal_path", "cmd_topic": "cmd",
     "state_qos": "reliable", "obstacles_qos": "reliable", "friction_qos": "reliable", "nominal_qos": "reliable",
     "state_timeout": 0.5, "obstacles_timeout": 0.0, "friction_timeout": 0.0, "nominal_timeout": 0.5,
     "fallback_mode": "safest_policy", "rollout_marker_period": 0.2, "status_period": 0.5,
@@ -97,7 +98,8 @@ class SafetyFilterNode(Node):
             self.create_subscription(JointState, self.cfg["state_topic"], self._on_state, q["state"]),
             self.create_subscription(PointCloud2, self.cfg["obstacles_topic"], self._on_obstacles, q["obstacles"]),
             self.create_subscription(Float64, self.cfg["friction_topic"], self._on_friction, q["friction"]),
-            self.create_subscription(Float64MultiArray, self.cfg["plan_topic"], self._on_plan, q["nominal"])]
+            self.create_subscription(Float64MultiArray, self.cfg["plan_topic"], self._on_plan, q["nominal"]),
+            self.create_subscription(Path, self.cfg["path_topic"], self._on_path, q["nominal"])]
         nominal = self.create_subscription(Float64MultiArray, self.cfg["nominal_topic"], self._on_nominal, q["nominal"])
         # For the lean spin loop (nodes/lean_spin.py): inputs first and only their newest message,
         # then every nominal command in order.
@@ -114,6 +116,9 @@ class SafetyFilterNode(Node):
             f"{self.cfg['executor']} loop{', SCHED_FIFO %d' % self.cfg['realtime_priority'] if self.realtime else ''}")
 
     def _validate_node_params(self):
+        for k in NODE_DEFAULTS:
+            if k.endswith("_topic") and (not isinstance(self.cfg[k], str) or not self.cfg[k]):
+                raise ConfigError(f"{k}: must be a non-empty topic name, got {self.cfg[k]!r}")
         for k in ("state", "obstacles", "friction", "nominal"):
             v = self.cfg[f"{k}_timeout"]
             if isinstance(v, bool) or not isinstance(v, (int, float)) or v < 0:
@@ -170,6 +175,15 @@ class SafetyFilterNode(Node):
             self.runtime.on_plan(conv.plan_from_msg(msg, self.filter.m), t)
         except conv.MessageError as exc:
             self.get_logger().error(f"nominal_plan ignored: {exc}", throttle_duration_sec=float(self.cfg["warn_throttle"]))
+
+    def _on_path(self, msg):
+        t = self._time()
+        if t is None:
+            return
+        try:
+            self.runtime.on_path(conv.path_from_msg(msg, len(self.filter.spec.model.position_indices)), t)
+        except conv.MessageError as exc:
+            self.get_logger().error(f"nominal_path ignored: {exc}", throttle_duration_sec=float(self.cfg["warn_throttle"]))
 
     def _on_nominal(self, msg):
         t_in = time.perf_counter()
@@ -239,7 +253,9 @@ class SafetyFilterNode(Node):
             sel = int(d.info.selected)
             self.pub_sel.publish(String(data=self.filter.policy_names[sel]))
             t = now_s(self)
-            if t - self._last_markers >= float(self.cfg["rollout_marker_period"]):
+            # Rate-limited, and only built when someone listens (65 quadrotor rollouts: ~15 ms of Python).
+            if t - self._last_markers >= float(self.cfg["rollout_marker_period"]) and (
+                    self.pub_markers.get_subscription_count() or self.pub_path.get_subscription_count()):
                 self._last_markers = t
                 pos = np.asarray(d.info.rollouts)[:, :, list(self.filter.spec.model.position_indices)]
                 stamp = self.get_clock().now().to_msg()
@@ -257,6 +273,8 @@ class SafetyFilterNode(Node):
             sel = int(info.selected)
             values.update({
                 "selected_policy": self.filter.policy_names[sel],
+                "obstacles_dropped": int(d.obstacles_dropped),
+                "path_points": int(d.path_points),
                 "intervention_norm": float(np.linalg.norm(u - d.u_nom)) if d.u_nom is not None else "n/a",
                 "solve_time_ms": float(d.solve_ms),
                 "node_latency_ms": "n/a" if latency is None else float(latency),

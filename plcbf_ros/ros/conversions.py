@@ -248,6 +248,47 @@ def plan_to_msg(plan) -> Float64MultiArray:
     return msg
 
 
+# ---------------------------------------------------------------- nav_msgs/Path
+
+def path_to_msg(path, frame_id: str, stamp) -> Path:
+    """nav_msgs/Path of a planner's waypoints (W, 2|3), oldest first, current target last.
+
+    Every pose carries the path's header (frame and stamp) and an identity orientation; an empty
+    (0, d) path gives a Path without poses.
+    """
+    pts = np.asarray(path, dtype=np.float64)
+    if pts.size == 0 and pts.ndim < 2:
+        pts = pts.reshape(0, 2)
+    if pts.ndim != 2 or pts.shape[1] not in (2, 3):
+        raise MessageError("bad_size", f"path must be (W, 2|3), got shape {pts.shape}")
+    return path_from_positions(pts, frame_id, stamp)
+
+
+def path_from_msg(msg: Path, d: int) -> np.ndarray:
+    """Waypoints (W, d) from a nav_msgs/Path: the pose positions x, y (d = 2) or x, y, z (d = 3),
+    in message order (oldest first, current target last). Orientations are ignored.
+
+    A pose whose own header names another frame than the path's is an error (``bad_layout``: the
+    filter does not transform); an empty pose frame means the path's. An empty path is (0, d).
+    """
+    if d not in (2, 3):
+        raise ValueError(f"path dimension must be 2 or 3, got {d}")
+    frame = msg.header.frame_id
+    poses = list(msg.poses)
+    foreign = [i for i, p in enumerate(poses) if p.header.frame_id and p.header.frame_id != frame]
+    if foreign:
+        frames = sorted({poses[i].header.frame_id for i in foreign})
+        raise MessageError("bad_layout", f"path poses {_listing(foreign)} are in frame(s) {_listing(frames)}, "
+                                         f"not the path's frame {frame!r}")
+    pts = np.array([(p.pose.position.x, p.pose.position.y, p.pose.position.z) for p in poses],
+                   dtype=np.float64).reshape(-1, 3)[:, :d]
+    if not np.isfinite(pts).all():
+        axes = "xyz"
+        bad = [f"poses[{i}].position.{axes[j]}" for i, j in zip(*np.nonzero(~np.isfinite(pts)))]
+        raise MessageError("non_finite", f"path has non-finite values in {_listing(bad)}")
+    return pts
+
+
 # -------------------------------------------------------------------- PointCloud2
 
 def obstacles_to_cloud(obs, frame_id: str, stamp) -> PointCloud2:
@@ -394,14 +435,16 @@ def _points_array(positions, what: str, ndim: int) -> np.ndarray:
 
 
 def path_from_positions(positions, frame_id: str, stamp) -> Path:
-    """nav_msgs/Path through (N, 2|3) positions, identity orientations."""
+    """nav_msgs/Path through (N, 2|3) positions, identity orientations; each pose has its own
+    copy of the path's header (editing one pose's header leaves the others alone)."""
     pts = _points_array(positions, "positions", 2)
     _check_finite(pts, ["x", "y", "z"], "path")
     header = make_header(frame_id, stamp)
     path = Path(header=header)
     poses = []
     for x, y, z in pts.tolist():
-        pose = PoseStamped(header=header)
+        pose = PoseStamped(header=Header(frame_id=header.frame_id, stamp=Time(sec=header.stamp.sec,
+                                                                                nanosec=header.stamp.nanosec)))
         pose.pose.position = Point(x=x, y=y, z=z)
         pose.pose.orientation.w = 1.0
         poses.append(pose)

@@ -298,6 +298,7 @@ def test_nan_nominal_gives_finite_cmd(harness, di_shipped):
     ("fallback_mode", "bogus"),
     ("executor", "multi"),
     ("realtime_priority", 120),
+    ("path_topic", ""),
 ])
 def test_invalid_parameter_raises_startup_error(harness, name, value):
     with pytest.raises(StartupError, match=name) as exc_info:
