@@ -18,9 +18,12 @@ $(STAMP): requirements.txt setup.py setup.cfg package.xml
 SCENARIO ?= highway
 
 # `make demo` runs the ROS closed loop of the highway scenario (simulator + MPCC + filter);
-# `make demo SCENARIO=double_integrator` the double integrator.
+# `make demo SCENARIO=double_integrator` the double integrator, `make demo SCENARIO=quadrotor` the
+# warehouse quadrotor (17.5 s: the paper's 350-step episode).
+DEMO_DURATION = $(if $(filter highway,$(SCENARIO)),14,$(if $(filter quadrotor,$(SCENARIO)),17.5,40))
+
 demo: $(STAMP)
-	$(PY) -m plcbf_ros.eval.launch $(SCENARIO) --duration $(if $(filter highway,$(SCENARIO)),14,40)
+	$(PY) -m plcbf_ros.eval.launch $(SCENARIO) --duration $(DEMO_DURATION)
 
 test: $(STAMP)
 	$(PY) -m pytest -q test

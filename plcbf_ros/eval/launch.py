@@ -75,6 +75,7 @@ def run(scenario: str, out: Path, duration: float, params_file=None, rate_factor
     os.environ.update({k: env[k] for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")})
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
+    from nav_msgs.msg import Path as PathMsg
     from rclpy.serialization import deserialize_message  # noqa: F401
     from sensor_msgs.msg import JointState, PointCloud2
     from std_msgs.msg import Float64, Float64MultiArray, String
@@ -97,8 +98,9 @@ def run(scenario: str, out: Path, duration: float, params_file=None, rate_factor
             selected.append(decode().data)
 
     topics = {"/state": JointState, "/obstacles": PointCloud2, "/friction": Float64, "/nominal_cmd": Float64MultiArray,
-              "/nominal_plan": Float64MultiArray, "/cmd": Float64MultiArray, "/diagnostics": DiagnosticArray,
-              "/safety_filter/selected_policy": String, "/simulator/clearance": Float64}
+              "/nominal_plan": Float64MultiArray, "/nominal_path": PathMsg, "/cmd": Float64MultiArray,
+              "/diagnostics": DiagnosticArray, "/safety_filter/selected_policy": String,
+              "/simulator/clearance": Float64}
     rec = Recorder(out / "run.mcap", topics, on_message=on_message)
     procs = {}
     interrupted = False
@@ -111,12 +113,20 @@ def run(scenario: str, out: Path, duration: float, params_file=None, rate_factor
             rclpy.spin_once(rec, timeout_sec=0.1)
             if procs["safety_filter"][0].poll() is not None or time.monotonic() > ready_by:
                 raise RuntimeError(f"safety_filter did not become ready; see {out / 'safety_filter.log'}")
-        procs["nominal_planner"] = _start("nominal_planner", ["-p", f"scenario:={scenario}",
-                                                              "-p", f"layout_seed:={int(seed)}"], env, out)
+        # The simulator first: it publishes its initial state but only advances once commands flow, so
+        # the recorder, once it has its state, records the episode from t = 0 (starting the planner
+        # first let the loop run for a second before the recorder had matched the simulator).
         procs["simulator"] = _start("simulator", ["-p", f"scenario:={scenario}", "-p", f"max_steps:={steps_cap}",
                                                   "-p", f"layout_seed:={int(seed)}",
                                                   "-p", f"rate_factor:={float(rate_factor)}",
                                                   "-p", f"summary_path:={out / 'sim_summary.json'}"], env, out)
+        ready_by = time.monotonic() + 60.0
+        while rec.received["/state"] == 0:
+            rclpy.spin_once(rec, timeout_sec=0.05)
+            if procs["simulator"][0].poll() is not None or time.monotonic() > ready_by:
+                raise RuntimeError(f"simulator did not publish a state; see {out / 'simulator.log'}")
+        procs["nominal_planner"] = _start("nominal_planner", ["-p", f"scenario:={scenario}",
+                                                              "-p", f"layout_seed:={int(seed)}"], env, out)
         wall_limit = 60.0 + 2.0 * duration / rate_factor
         last_print = 0.0
         while procs["simulator"][0].poll() is None:
@@ -159,6 +169,7 @@ def run(scenario: str, out: Path, duration: float, params_file=None, rate_factor
     interv = [float(d["intervention_norm"]) for d in diags if d.get("intervention_norm", "n/a") != "n/a"]
     node_lat = [float(d["node_latency_ms"]) for d in diags if d.get("node_latency_ms", "n/a") != "n/a"]
     codes_seen = sorted({int(d["status_code"]) for d in diags if "status_code" in d})
+    dropped = [int(d["obstacles_dropped"]) for d in diags if "obstacles_dropped" in d]
     summary = {
         "scenario": scenario,
         "collided": bool(sim.get("collided", True)),
@@ -175,6 +186,7 @@ def run(scenario: str, out: Path, duration: float, params_file=None, rate_factor
         "missed_commands": int(missed),
         "startup_unanswered_nominals": int(startup_unanswered),
         "status_codes_seen": codes_seen,
+        "obstacles_dropped_max": max(dropped) if dropped else 0,
         "messages_received": received,
         "messages_written": written,
         "recorder_errors": errors,
@@ -188,7 +200,8 @@ def run(scenario: str, out: Path, duration: float, params_file=None, rate_factor
     try:
         from .plots import plot_run
 
-        plot_run(out / "run.png", world, np.array(traj) if traj else np.zeros((0, 4)), diags, selected)
+        plot_run(out / "run.png", world, np.array(traj) if traj else np.zeros((0, 4)), diags, selected,
+                 steps=sim.get("steps"))
         summary["plot"] = str(out / "run.png")
         (out / "summary.json").write_text(json.dumps(summary, indent=2))
     except Exception as exc:  # a plot failure must not lose the run
@@ -205,7 +218,8 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, default=None, help="output directory (default out/<scenario>-<time>)")
     ap.add_argument("--params", default=None, help="safety_filter parameters file (default config/<scenario>.yaml)")
     ap.add_argument("--rate-factor", type=float, default=1.0, help="simulated seconds per wall second")
-    ap.add_argument("--seed", type=int, default=-1, help="random obstacle layout (highway); -1: the default layout")
+    ap.add_argument("--seed", type=int, default=-1,
+                    help="random obstacle layout (highway, quadrotor); -1: the default layout")
     ap.add_argument("--domain-id", type=int, default=None, help="ROS_DOMAIN_ID (default: derived from the pid)")
     args = ap.parse_args(argv)
     out = args.out or Path("out") / f"{args.scenario}-{time.strftime('%Y%m%d-%H%M%S')}"

@@ -1,6 +1,6 @@
 """`plcbf-replay <run.mcap>`: re-run the core filter over a recorded episode and compare commands.
 
-Walks the bag in log-time order keeping the latest state, obstacles, friction and plan (as the
+Walks the bag in log-time order keeping the latest state, obstacles, friction, plan and path (as the
 node's input supervision would), runs SafetyFilter.step on every nominal command, and compares
 with the command the node reported for that same nominal in its /diagnostics (status ok; fallbacks
 depend on the node's input timing, not on the filter). The filter is a pure function of its
@@ -24,12 +24,12 @@ def replay(bag_path, params_path, tol: float = 1e-9) -> dict:
 
     filt = load_filter(resolve_path(str(params_path), key="--params"))
     names = filt.spec.model.state_names
-    x = obstacles = plan = None
+    x = obstacles = plan = path = None
     mu = 1.0
     replayed = {}         # nominal command (exact floats) -> replayed filtered command
     recorded = []         # (nominal, cmd) pairs from the node's diagnostics
     for topic, _type, _t, msg in read_bag(bag_path, topics=["/state", "/obstacles", "/friction", "/nominal_plan",
-                                                            "/nominal_cmd", "/diagnostics"]):
+                                                            "/nominal_path", "/nominal_cmd", "/diagnostics"]):
         if topic == "/state":
             x = conv.state_from_joint_state(msg, names)
         elif topic == "/obstacles":
@@ -38,11 +38,13 @@ def replay(bag_path, params_path, tol: float = 1e-9) -> dict:
             mu = float(msg.data)
         elif topic == "/nominal_plan":
             plan = conv.plan_from_msg(msg, filt.m)
+        elif topic == "/nominal_path":
+            path = conv.path_from_msg(msg, len(filt.spec.model.position_indices))
         elif topic == "/nominal_cmd" and x is not None and obstacles is not None:
             u_nom = conv.command_from_msg(msg, filt.m)
             snap = make_snapshot(obstacles, mu, filt.spec.max_obstacles,
                                  reference_position=x[list(filt.spec.model.position_indices)])
-            replayed[tuple(float(v) for v in u_nom)] = filt.step(x, snap, u_nom, plan)[0]
+            replayed[tuple(float(v) for v in u_nom)] = filt.step(x, snap, u_nom, plan, path)[0]
         elif topic == "/diagnostics":
             for st in msg.status:
                 vals = {kv.key: kv.value for kv in st.values}

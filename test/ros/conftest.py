@@ -9,8 +9,9 @@ import os
 import pytest
 
 IN_PROCESS_DOMAIN_ID = 1 + os.getpid() % 200
-# The multi-process launcher test uses a different domain than the in-process tests.
+# The multi-process launcher tests use different domains than the in-process tests (and each other).
 LAUNCH_DOMAIN_ID = 1 + (IN_PROCESS_DOMAIN_ID + 99) % 200
+QUADROTOR_LAUNCH_DOMAIN_ID = 1 + (IN_PROCESS_DOMAIN_ID + 49) % 200
 
 
 @pytest.fixture(scope="session")
@@ -31,6 +32,12 @@ def ros_isolation():
 def launch_domain_id():
     assert LAUNCH_DOMAIN_ID != IN_PROCESS_DOMAIN_ID
     return LAUNCH_DOMAIN_ID
+
+
+@pytest.fixture(scope="session")
+def quadrotor_launch_domain_id():
+    assert len({QUADROTOR_LAUNCH_DOMAIN_ID, LAUNCH_DOMAIN_ID, IN_PROCESS_DOMAIN_ID}) == 3
+    return QUADROTOR_LAUNCH_DOMAIN_ID
 
 
 @pytest.fixture
