@@ -45,8 +45,8 @@ def plot_run(path, world, traj: np.ndarray, diags: list, selected: list, steps=N
     if selected:
         idx = [names.index(s) for s in selected]
         ax.plot(np.arange(len(idx)), idx, "k.", ms=2)
-        small = {"fontsize": max(4, 96 // len(names))} if len(names) > 12 else {}   # up to 65 quadrotor policies
-        ax.set_yticks(range(len(names)), names, **small)
+        every = -(-len(names) // 16)         # at most 16 labels (the quadrotor has up to 65 policies)
+        ax.set_yticks(range(0, len(names), every), names[::every], fontsize=8 if every > 1 else None)
     ax.set_xlabel("command #")
     ax.set_title("selected policy")
     ax = axes[2]
@@ -71,7 +71,7 @@ def _draw_moving_obstacles(ax, world, steps: int) -> None:
         steps = max(int(steps), 0)
         track = np.stack([world.dynamic_at(k * world.dt)[:, :2] for k in range(steps + 1)])   # (T, N, 2)
         for j in range(track.shape[1]):
-            ax.plot(track[:, j, 0], track[:, j, 1], "-", color="tab:orange", lw=0.5, alpha=0.5)
+            ax.plot(track[:, j, 0], track[:, j, 1], "-", color="tab:orange", lw=0.4, alpha=0.3)
         for k, ob in enumerate(dyn0):
             ax.add_patch(plt.Circle((ob[0], ob[1]), ob[6], color="tab:orange", alpha=0.5,
                                     label="dynamic obstacles (t = 0)" if k == 0 else None))
