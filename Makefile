@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test bench table1 venv clean
+.PHONY: demo test bench table1 table2 venv clean
 
 venv: $(STAMP)
 
@@ -31,11 +31,18 @@ test: $(STAMP)
 bench: $(STAMP)
 	$(PY) bench/filter_step.py --scenario double_integrator
 	$(PY) bench/filter_step.py --scenario highway
+	$(PY) bench/filter_step.py --scenario quadrotor --policies 1,5,65,257,1025 --steps 1000
 	$(PY) bench/mpcc_step.py
 	$(PY) bench/ros_latency.py
 
 table1: $(STAMP)
 	$(PY) -m plcbf_ros.eval.cli highway --trials 50 --workers 2 --out out/table1 --plot
+
+# Table II: PL-CBF with P = 4..64 headings (+ the research code's +stop library at P = 64) and PCBF retrace,
+# 100 warehouse trials each, into out/table2 (results.md, results.json, trials.json, quadrotor_fig3.png).
+table2: $(STAMP)
+	$(PY) -m plcbf_ros.eval.cli quadrotor --trials 100 --workers 2 --policies 4,8,16,32,64 --stop-variant 64 \
+		--out out/table2 --plot
 
 clean:
 	rm -rf $(VENV) build *.egg-info

@@ -11,7 +11,8 @@
     alpha: 6.0
     cbf_condition: sampled    # eq. 11 over one held 0.05 s step; needs alpha * dt <= 1
     qp_backend: closed_form
-    barrier_margin: 0.0
+    barrier_margin: 0.1       # QP keeps H >= 0.1 m (sampled-data gap; certification still H > 0)
+    verify_step: true         # exact rollout check of the QP input, backtracking toward the policy (filters.verify_step)
     robot_radius: 2.3         # m: 1.0 m airframe + 1.3 m safety margin (research code)
     max_obstacles: 40         # 16 static + up to 24 sensed dynamic (nearest kept beyond)
     max_path: 16              # waypoints of nominal_path kept (newest)

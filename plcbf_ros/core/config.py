@@ -20,7 +20,7 @@ FILTER_KEYS = {
     "model": str, "model_params": dict, "library_file": str, "library": list, "horizon": float, "dt": float,
     "integrator": str, "alpha": float, "qp_backend": str, "qp_solver": str, "robot_radius": float,
     "max_obstacles": int, "max_plan": int, "halfplanes": list, "state_lower": list, "state_upper": list,
-    "fallback_command": list, "unroll": int, "max_path": int, "library_count": int, "tangent_layout": str, "gradient": str, "policy_hold": str,
+    "fallback_command": list, "unroll": int, "max_path": int, "library_count": int, "tangent_layout": str, "verify_step": bool, "gradient": str, "policy_hold": str,
     "barrier_margin": float, "cbf_condition": str,
 }
 
@@ -202,7 +202,8 @@ def build_filter(cfg: dict, base_dir=None, extra_keys=()) -> SafetyFilter:
                       gradient=_typed(cfg, "gradient", str, "lie"),
                       policy_hold=_typed(cfg, "policy_hold", str, "zoh"),
                       cbf_condition=_typed(cfg, "cbf_condition", str, "continuous"),
-                      tangent_layout=_typed(cfg, "tangent_layout", str, "auto"))
+                      tangent_layout=_typed(cfg, "tangent_layout", str, "auto"),
+                      verify_step=_typed(cfg, "verify_step", bool, False))
     try:
         return SafetyFilter(spec, params)
     except ValueError as exc:

@@ -36,7 +36,7 @@ from . import qp as qp_mod
 from .constraints import ConstraintParams, make_constraint_params
 from .models import ControlAffineModel, Env
 from .policies import Library, PolicyContext
-from .rollout import (INTEGRATORS, library_values_and_gradients, library_values_and_lie_derivatives,
+from .rollout import (INTEGRATORS, batched_values, library_values_and_gradients, library_values_and_lie_derivatives,
                       library_values_and_step_derivatives)
 from .snapshot import Snapshot, make_snapshot
 from .status import Status
@@ -137,6 +137,7 @@ class FilterSpec:
     policy_hold: str = "zoh"
     cbf_condition: str = "continuous"
     tangent_layout: str = "auto"
+    verify_step: bool = False
 
     def resolved_tangent_layout(self) -> str:
         """'rows' or 'vmap' (rollout.library_values_and_step_derivatives); 'auto': vmap above 16 policies."""
@@ -169,6 +170,8 @@ class FilterSpec:
         if self.cbf_condition == "sampled" and self.gradient != "lie":
             raise ValueError("gradient: cbf_condition 'sampled' differentiates with respect to the held input only; "
                              "use gradient 'lie'")
+        if self.verify_step and (self.cbf_condition != "sampled" or self.qp_backend != "closed_form"):
+            raise ValueError("verify_step: needs cbf_condition 'sampled' and qp_backend 'closed_form'")
         if self.tangent_layout not in TANGENT_LAYOUTS:
             raise ValueError(f"tangent_layout: unknown '{self.tangent_layout}' (known: {list(TANGENT_LAYOUTS)})")
         if self.qp_backend not in QP_BACKENDS:
@@ -179,6 +182,24 @@ def _all_finite(*trees):
     leaves = [jnp.all(jnp.isfinite(leaf)) for t in trees for leaf in jax.tree_util.tree_leaves(t)
               if jnp.issubdtype(jnp.asarray(leaf).dtype, jnp.floating)]
     return jnp.all(jnp.stack(leaves))
+
+
+def _context(spec: FilterSpec, params: FilterParams, x, snapshot: Snapshot, u_nom, plan, plan_len, path, path_len):
+    """Sanitised inputs (non-finite values zeroed so every intermediate stays finite; the output is
+    overridden by the fault rules anyway), the Env and the PolicyContext of one step."""
+    x_ok = jnp.all(jnp.isfinite(x))
+    snap_ok = _all_finite(snapshot.obstacles, snapshot.friction)
+    x = jnp.where(x_ok, x, 0.0)
+    snapshot = Snapshot(jnp.where(snap_ok, snapshot.obstacles, 0.0), snapshot.obstacle_mask,
+                        jnp.where(snap_ok, snapshot.friction, 1.0))
+    u_nom_clean = jnp.where(jnp.isfinite(u_nom), u_nom, 0.0)
+    plan = jnp.where(jnp.isfinite(plan), plan, 0.0)
+    d = len(spec.model.position_indices)
+    path = jnp.zeros((1, d), x.dtype) if path is None else jnp.where(jnp.isfinite(path), path, 0.0)
+    path_len = jnp.asarray(0 if path_len is None else path_len)
+    ctx = PolicyContext(params.u_min, params.u_max, u_nom_clean, plan, jnp.abs(plan_len), plan_len > 0,
+                        snapshot.friction, path, path_len)
+    return x, snapshot, Env(mu=snapshot.friction), ctx
 
 
 def analyze(spec: FilterSpec, params: FilterParams, x, snapshot: Snapshot, u_nom, plan, plan_len, path=None,
@@ -192,18 +213,8 @@ def analyze(spec: FilterSpec, params: FilterParams, x, snapshot: Snapshot, u_nom
     snap_ok = _all_finite(snapshot.obstacles, snapshot.friction)
     nom_ok = jnp.all(jnp.isfinite(u_nom)) & jnp.all(jnp.isfinite(plan))
     bad_input = ~(x_ok & snap_ok)
-    # Sanitise so every intermediate stays finite; the output is overridden below anyway.
-    x = jnp.where(x_ok, x, 0.0)
-    snapshot = Snapshot(jnp.where(snap_ok, snapshot.obstacles, 0.0), snapshot.obstacle_mask,
-                        jnp.where(snap_ok, snapshot.friction, 1.0))
-    u_nom_clean = jnp.where(jnp.isfinite(u_nom), u_nom, 0.0)
-    plan = jnp.where(jnp.isfinite(plan), plan, 0.0)
-    env = Env(mu=snapshot.friction)
-    d = len(model.position_indices)
-    path = jnp.zeros((1, d), x.dtype) if path is None else jnp.where(jnp.isfinite(path), path, 0.0)
-    path_len = jnp.asarray(0 if path_len is None else path_len)
-    ctx = PolicyContext(params.u_min, params.u_max, u_nom_clean, plan, jnp.abs(plan_len), plan_len > 0,
-                        snapshot.friction, path, path_len)
+    x, snapshot, env, ctx = _context(spec, params, x, snapshot, u_nom, plan, plan_len, path, path_len)
+    u_nom_clean = ctx.u_nom
     args = (model, lib.groups, params.policy_params, x, env, ctx, snapshot, params.constraints, spec.dt,
             spec.horizon_steps, spec.integrator, spec.unroll)
     zoh = spec.policy_hold == "zoh"
@@ -265,7 +276,50 @@ def pure_step(spec: FilterSpec, params: FilterParams, x, snapshot, u_nom, plan, 
     an = analyze(spec, params, x, snapshot, u_nom, plan, plan_len, path, path_len)
     u_qp, feasible = qp_mod.solve_box_halfspace(an.u_nom, an.a[an.selected], an.b[an.selected],
                                                 params.u_min, params.u_max)
+    if spec.verify_step:
+        u_qp = verify_step(spec, params, an, x, snapshot, u_nom, plan, plan_len, path, path_len, u_qp)
     return finalize(params, an, u_qp, feasible)
+
+
+BACKTRACK = (1.0, 0.5, 0.25, 0.125, 0.0)
+
+
+def verify_step(spec: FilterSpec, params: FilterParams, an: Analysis, x, snapshot, u_nom, plan, plan_len, path,
+                path_len, u_qp):
+    """Exact check of the QP's input against the discrete CBF condition (cbf_condition 'sampled').
+
+    The QP enforces the condition with H_next linearised in the held input; far from pi_i(x) (motor
+    forces can move by 20 N) and where the active constraint switches, the linear model over-predicts.
+    Here the selected policy is rolled out from x with each candidate u(l) = pi_i(x) + l (u_qp - pi_i(x)),
+    l in BACKTRACK, held over the first step, and the largest l with
+        H_next(u(l)) - eps >= (1 - alpha_i dt)(H_i - eps)
+    is applied (l = 1: the QP's input unchanged). If no candidate satisfies it, the one with the largest
+    H_next is applied. One single-policy rollout of len(BACKTRACK) start points per policy group.
+    """
+    model, lib = spec.model, spec.library
+    sel = an.selected
+    pi = an.u_policy[sel]
+    lam = jnp.asarray(BACKTRACK, x.dtype)
+    cands = jnp.clip(pi[None, :] + lam[:, None] * (u_qp - pi)[None, :], params.u_min, params.u_max)   # (C, m)
+    xc, snap, env, ctx = _context(spec, params, x, snapshot, u_nom, plan, plan_len, path, path_len)
+    z0 = jnp.concatenate([xc, jnp.zeros(1, xc.dtype)])
+    Z = jnp.broadcast_to(z0, (len(BACKTRACK), z0.shape[0]))
+    fixed = jnp.ones(len(BACKTRACK), bool)
+    h_next = jnp.full(len(BACKTRACK), -jnp.inf, x.dtype)
+    for g, gp in zip(lib.groups, params.policy_params):
+        members = jnp.asarray(g.indices)
+        here = members == sel
+        j = jnp.argmax(here)
+        one = jax.tree_util.tree_map(lambda a: jax.lax.dynamic_slice_in_dim(a, j, 1), gp)
+        (_, hn), _ = batched_values(model, (g,), (one,), Z, env, ctx, snap, params.constraints, spec.dt,
+                                    spec.horizon_steps, spec.integrator, spec.unroll, spec.policy_hold == "zoh",
+                                    V=cands, fixed_rows=fixed)
+        h_next = jnp.where(jnp.any(here), hn[0], h_next)
+    eps = params.barrier_margin
+    need = (1.0 - params.alphas[sel] * spec.dt) * (an.H[sel] - eps) + eps
+    ok = h_next >= need
+    pick = jnp.where(jnp.any(ok), jnp.argmax(ok), jnp.argmax(h_next))     # BACKTRACK is in decreasing l
+    return cands[pick]
 
 
 def check_sampled_alphas(names, alphas, dt: float) -> None:

@@ -20,6 +20,17 @@ def main(argv=None) -> int:
     hw.add_argument("--sweep-vref", action="store_true", help="compute the v_ref^max column instead")
     hw.add_argument("--plot", action="store_true", help="also draw the Fig. 2-like plot")
     hw.add_argument("--plot-trial", type=int, default=0)
+    qd = sub.add_parser("quadrotor", help="Table II: warehouse quadrotor")
+    qd.add_argument("--trials", type=int, default=100)
+    qd.add_argument("--seed", type=int, default=0)
+    qd.add_argument("--out", default="out/quadrotor_eval")
+    qd.add_argument("--workers", type=int, default=1)
+    qd.add_argument("--policies", default="4,8,16,32,64", help="comma-separated P (headings; |Pi| = P + 1)")
+    qd.add_argument("--stop-variant", default="", help="P values also run with stop added (|Pi| = P + 2)")
+    qd.add_argument("--no-retrace", action="store_true", help="skip the PCBF retrace row")
+    qd.add_argument("--steps", type=int, default=350, help="steps per trial (0.05 s each)")
+    qd.add_argument("--plot", action="store_true", help="also draw the Fig. 3-like top view")
+    qd.add_argument("--plot-trial", type=int, default=0)
     args = ap.parse_args(argv)
     from ..precision import configure_cpu_runtime, enable_x64
 
@@ -29,6 +40,10 @@ def main(argv=None) -> int:
         from .highway_eval import main_highway
 
         return main_highway(args)
+    if args.scenario == "quadrotor":
+        from .quadrotor_eval import main_quadrotor
+
+        return main_quadrotor(args)
     return 2
 
 

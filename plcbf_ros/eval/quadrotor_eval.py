@@ -1,0 +1,220 @@
+"""Table II of the paper (warehouse quadrotor): PL-CBF with P headings vs single-fallback PCBF (retrace).
+
+Each trial samples the 45 dynamic obstacles of one warehouse (scenarios.quadrotor, seeded by
+[seed, trial]); every method runs the same trials with the same world, the waypoint nominal planner
+and the filter functions the ROS node uses, for 350 steps (17.5 s) or until the first collision.
+Sensing is enforced (13 m). A trial fails on collision (true geometry, airframe radius 1.0 m). It is
+counted ``infeasible`` when at some step no policy was certified (every H_T <= 0: the certificate was
+lost), whether or not it then collided; the paper's "Collision/Infeasible" column is
+``fail_or_infeasible``. Steps with a certified policy but an infeasible CBF-QP are ``qp_fallback``
+(the policy's own control is applied, Alg. 1).
+
+Methods (``method:fallback`` strings of results.json):
+  PL-CBF:P=<n>       P headings + the waypoint nominal (|Pi| = P + 1, the paper's rows)
+  PL-CBF+stop:P=<n>  P headings + stop + nominal (|Pi| = P + 2, the research code's library)
+  PCBF:retrace       the single retrace fallback (paper Sec. II-B: the same machinery, one policy)
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+# Paper Table II (collision or infeasible / 100; ms per step on an Apple M4)
+PAPER = {"MPS": (77, 5.605), "gatekeeper": (68, 32.257), "Backup CBF": (74, 96.621), "PCBF:retrace": (79, 15.474),
+         "MI-MPC:P=64": (73, 688.230), "PL-CBF:P=4": (8, 15.043), "PL-CBF:P=8": (6, 15.503),
+         "PL-CBF:P=16": (5, 16.989), "PL-CBF:P=32": (3, 19.886), "PL-CBF:P=64": (0, 27.986)}
+LIBRARIES = {"PL-CBF": "quadrotor_library.yaml", "PL-CBF+stop": "quadrotor_library_stop.yaml",
+             "PCBF": "quadrotor_retrace_library.yaml"}
+
+
+@dataclasses.dataclass
+class TrialResult:
+    method: str
+    fallback: str
+    trial: int
+    failure: str | None
+    infeasible_steps: int          # steps without any certified policy (all H_T <= 0)
+    qp_fallback_steps: int         # certified policy, QP infeasible: the policy's own control applied
+    steps: int
+    ms: list
+    min_clearance: float
+    final_xy: list
+    waypoint_index: int            # the nominal planner's target index at the end
+    max_sensed: int                # most dynamic obstacles sensed at once
+    dropped_steps: int             # steps where more obstacles were perceived than max_obstacles
+    nearest_dropped: float         # smallest surface distance of a dropped obstacle [m] (inf: none dropped)
+    first_lost_step: int           # first step without a certified policy (-1: none)
+
+
+def methods_for(policies, stop_variant, retrace: bool = True) -> list:
+    out = [("PL-CBF", f"P={p}") for p in policies]
+    out += [("PL-CBF+stop", f"P={p}") for p in stop_variant]
+    if retrace:
+        out.append(("PCBF", "retrace"))
+    return out
+
+
+def filter_for(method: str, fallback: str, config_dir: Path):
+    from ..core.config import load_filter
+
+    overrides = {"library_file": LIBRARIES[method]}
+    if fallback.startswith("P="):
+        overrides["library_count"] = int(fallback[2:])
+    return load_filter(config_dir / "quadrotor.yaml", overrides=overrides)
+
+
+_WORKER: dict = {}
+
+
+def _init_worker(config_dir: str):
+    from ..precision import configure_cpu_runtime, enable_x64
+
+    configure_cpu_runtime()
+    enable_x64()
+    _WORKER.update(config_dir=config_dir, filters={})
+
+
+def run_trial(job) -> TrialResult:
+    """One (method, fallback, trial, seed, steps) job in this process (filters cached per process)."""
+    from ..eval.highway_eval import count_fallbacks
+    from ..scenarios.closed_loop import run_episode
+    from ..scenarios.quadrotor import WarehouseWorld, WaypointPlanner
+
+    method, fallback, trial, seed, steps = job
+    key = (method, fallback)
+    filters = _WORKER["filters"]
+    if key not in filters:
+        filters.clear()                       # one compiled filter per process at a time (memory)
+        filters[key] = filter_for(method, fallback, Path(_WORKER["config_dir"]))
+    filt = filters[key]
+    world = WarehouseWorld.sampled(np.random.default_rng([seed, trial]))
+    planner = WaypointPlanner(waypoints=world.waypoints)
+    stats = {"max_sensed": 0, "dropped_steps": 0, "nearest_dropped": np.inf}
+    cap = filt.spec.max_obstacles
+
+    def on_step(k, x, info):
+        t = k * world.dt
+        stats["max_sensed"] = max(stats["max_sensed"], int(np.sum(world.sensed_mask(x, t))))
+        obs = world.visible_obstacles(x, t)
+        if len(obs) > cap:
+            d = np.sort(np.hypot(obs[:, 0] - x[0], obs[:, 1] - x[1]) - obs[:, 6])
+            stats["dropped_steps"] += 1
+            stats["nearest_dropped"] = min(stats["nearest_dropped"], float(d[cap]))
+
+    ep = run_episode(world, planner, filt, steps=steps, stop_on_collision=True, on_step=on_step)
+    lost, qp_fb = count_fallbacks(ep.H, ep.status)
+    H = np.asarray(ep.H, float).reshape(len(ep.status), -1)
+    lost_steps = np.flatnonzero(~np.any(H > 0, axis=1))
+    return TrialResult(method, fallback, trial, ep.failure, lost, qp_fb, int(len(ep.u)),
+                       [float(v) for v in ep.filter_ms[1:]], float(np.min(ep.clearance)),
+                       [float(v) for v in ep.states[-1][:2]], int(planner.wp_idx), stats["max_sensed"],
+                       stats["dropped_steps"], float(stats["nearest_dropped"]),
+                       int(lost_steps[0]) if len(lost_steps) else -1)
+
+
+def _parallel(jobs, config_dir, workers, progress):
+    if workers <= 1:
+        _init_worker(config_dir)
+        out = []
+        for job in jobs:
+            out.append(run_trial(job))
+            progress(out[-1])
+        return out
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")           # JAX is not fork-safe
+    results = []
+    ordered = sorted(jobs, key=lambda j: (j[0], j[1], j[2]))   # each worker reuses its compiled filter
+    with ctx.Pool(workers, initializer=_init_worker, initargs=(config_dir,)) as pool:
+        for r in pool.imap_unordered(run_trial, ordered, chunksize=1):
+            progress(r)
+            results.append(r)
+    return results
+
+
+def summarize(results: list, methods) -> list:
+    rows = []
+    for method, fallback in methods:
+        rs = sorted((r for r in results if r.method == method and r.fallback == fallback), key=lambda r: r.trial)
+        if not rs:
+            continue
+        ms = np.concatenate([np.asarray(r.ms) for r in rs if r.ms]) if any(r.ms for r in rs) else np.zeros(1)
+        rows.append({
+            "method": method, "fallback": fallback, "trials": len(rs),
+            "policies": None if not fallback.startswith("P=") else int(fallback[2:]) + (2 if "+stop" in method else 1),
+            "failures": sum(r.failure is not None for r in rs),
+            "collisions": sum(r.failure == "collision" for r in rs),
+            "infeasible": sum(r.infeasible_steps > 0 for r in rs),
+            "fail_or_infeasible": sum((r.failure is not None) or r.infeasible_steps > 0 for r in rs),
+            "qp_fallback": sum(r.qp_fallback_steps > 0 for r in rs),
+            "infeasible_steps": int(sum(r.infeasible_steps for r in rs)),
+            "qp_fallback_steps": int(sum(r.qp_fallback_steps for r in rs)),
+            "steps": int(sum(r.steps for r in rs)),
+            "min_clearance_p5": float(np.percentile([r.min_clearance for r in rs], 5)),
+            "mean_waypoint_index": float(np.mean([r.waypoint_index for r in rs])),
+            "max_sensed": int(max(r.max_sensed for r in rs)),
+            "dropped_steps": int(sum(r.dropped_steps for r in rs)),
+            "nearest_dropped_m": float(min(r.nearest_dropped for r in rs)),
+            "failed_trials": [r.trial for r in rs if r.failure is not None],
+            "ms_p50": float(np.percentile(ms, 50)), "ms_mean": float(np.mean(ms)), "ms_p99": float(np.percentile(ms, 99)),
+        })
+    return rows
+
+
+def table_markdown(rows) -> str:
+    lines = ["| Algorithm | Fallback (\\|Pi\\|) | Collision | Infeasible trials (certificate lost; steps) | "
+             "Collision or infeasible | QP-fallback trials | paper: coll./inf. | Time p50 / mean [ms] | paper [ms] |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        key = f"{r['method']}:{r['fallback']}"
+        paper = PAPER.get(key)
+        n = r["trials"]
+        fb = r["fallback"] + (f" ({r['policies']})" if r["policies"] else "")
+        lines.append(f"| {r['method']} | {fb} | {r['collisions']}/{n} | {r['infeasible']}/{n} ({r['infeasible_steps']}/"
+                     f"{r['steps']}) | {r['fail_or_infeasible']}/{n} ({100.0 * r['fail_or_infeasible'] / n:.1f}%) | "
+                     f"{r['qp_fallback']}/{n} | {'' if paper is None else f'{paper[0]}/100'} | "
+                     f"{r['ms_p50']:.3f} / {r['ms_mean']:.3f} | {'' if paper is None else f'{paper[1]:.3f}'} |")
+    return "\n".join(lines) + "\n"
+
+
+def main_quadrotor(args) -> int:
+    from ..core.config import resolve_path
+
+    config_dir = str(resolve_path("quadrotor.yaml", key="config").parent)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    policies = [int(v) for v in str(args.policies).split(",") if v]
+    stop_variant = [int(v) for v in str(args.stop_variant).split(",") if v]
+    for p in policies + stop_variant:
+        if p < 1:
+            raise SystemExit(f"--policies: every P must be >= 1, got {p}")
+    methods = methods_for(policies, stop_variant, retrace=not args.no_retrace)
+    jobs = [(m, fb, t, args.seed, args.steps) for (m, fb) in methods for t in range(args.trials)]
+    done = {"n": 0, "total": len(jobs)}
+    t0 = time.time()
+
+    def progress(r):
+        done["n"] += 1
+        tag = "ok" if r.failure is None else r.failure
+        print(f"\r  [{done['n']:4d}/{done['total']}] {r.method}:{r.fallback} trial {r.trial:3d} -> {tag:<10s} "
+              f"lost {r.infeasible_steps:3d} ({time.time() - t0:7.1f} s)", end="", flush=True)
+
+    results = _parallel(jobs, config_dir, args.workers, progress)
+    print()
+    rows = summarize(results, methods)
+    (out / "results.json").write_text(json.dumps(rows, indent=2))
+    (out / "trials.json").write_text(json.dumps([dataclasses.asdict(r) | {"ms": None} for r in results], indent=1))
+    md = (f"Warehouse quadrotor, {args.trials} trials (seed {args.seed}, {args.steps} steps of 0.05 s, sensing "
+          f"range 13 m enforced, workers {args.workers})\n\n" + table_markdown(rows))
+    (out / "results.md").write_text(md)
+    print(md)
+    if args.plot:
+        from .quadrotor_plot import plot_fig3
+
+        plot_fig3(out / "quadrotor_fig3.png", Path(config_dir), args.seed, args.plot_trial, max(policies))
+        print(f"plot: {out / 'quadrotor_fig3.png'}")
+    return 0

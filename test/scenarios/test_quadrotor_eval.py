@@ -1,0 +1,46 @@
+"""plcbf-eval quadrotor on one short trial: the files and rows of Table II, counted from the trials."""
+import json
+
+import numpy as np
+
+from plcbf_ros.eval.cli import main
+from plcbf_ros.eval.quadrotor_eval import PAPER, methods_for, summarize, TrialResult
+
+
+def test_eval_one_short_trial(tmp_path):
+    out = tmp_path / "t2"
+    assert main(["quadrotor", "--trials", "1", "--steps", "12", "--policies", "4", "--stop-variant", "4",
+                 "--out", str(out)]) == 0
+    rows = json.loads((out / "results.json").read_text())
+    trials = json.loads((out / "trials.json").read_text())
+    assert [(r["method"], r["fallback"]) for r in rows] == [("PL-CBF", "P=4"), ("PL-CBF+stop", "P=4"),
+                                                            ("PCBF", "retrace")]
+    assert [r["policies"] for r in rows] == [5, 6, None]
+    for r in rows:
+        t = [tr for tr in trials if tr["method"] == r["method"] and tr["fallback"] == r["fallback"]]
+        assert len(t) == 1 and r["trials"] == 1
+        assert 1 <= t[0]["steps"] <= 12
+        assert r["steps"] == t[0]["steps"]
+        assert r["collisions"] == int(t[0]["failure"] == "collision")
+        assert r["infeasible"] == int(t[0]["infeasible_steps"] > 0)
+        assert r["fail_or_infeasible"] == int(t[0]["failure"] is not None or t[0]["infeasible_steps"] > 0)
+        assert r["ms_p50"] > 0
+        # 12 steps from rest at the start: the robot cannot have reached the first waypoint (20 m away)
+        assert t[0]["waypoint_index"] == 1
+        assert np.hypot(t[0]["final_xy"][0] - 10.0, t[0]["final_xy"][1] - 10.0) < 5.0
+    md = (out / "results.md").read_text()
+    assert "PL-CBF | P=4 (5)" in md and f"{PAPER['PL-CBF:P=4'][0]}/100" in md
+
+
+def _trial(method, fallback, trial, failure, lost):
+    return TrialResult(method, fallback, trial, failure, lost, 0, 10, [1.0, 3.0], 0.5, [0, 0], 1, 2, 0, np.inf,
+                       -1 if lost == 0 else 3)
+
+
+def test_summary_counts_collisions_and_lost_certificates_separately():
+    res = [_trial("PL-CBF", "P=8", 0, None, 0), _trial("PL-CBF", "P=8", 1, None, 4),
+           _trial("PL-CBF", "P=8", 2, "collision", 0), _trial("PL-CBF", "P=8", 3, "collision", 7)]
+    (row,) = summarize(res, methods_for([8], [], retrace=False))
+    assert (row["collisions"], row["infeasible"], row["fail_or_infeasible"]) == (2, 2, 3)
+    assert row["infeasible_steps"] == 11 and row["failed_trials"] == [2, 3]
+    assert row["ms_p50"] == 2.0 and row["policies"] == 9
