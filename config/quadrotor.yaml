@@ -12,9 +12,11 @@
     cbf_condition: sampled    # eq. 11 over one held 0.05 s step; needs alpha * dt <= 1
     qp_backend: closed_form
     barrier_margin: 0.1       # QP keeps H >= 0.1 m (sampled-data gap; certification still H > 0)
+    rollout_output: positions # FilterInfo.rollouts (P, 81, 2): what markers and plots use
+    obstacle_box: [2.0, 98.0, 2.0, 98.0]   # dynamic obstacles predicted to bounce off the arena walls (one mirror reflection)
     verify_step: true         # exact rollout check of the QP input, backtracking toward the policy (filters.verify_step)
     robot_radius: 2.3         # m: 1.0 m airframe + 1.3 m safety margin (research code)
-    max_obstacles: 40         # 16 static + up to 24 sensed dynamic (nearest kept beyond)
+    max_obstacles: 28         # 16 static + 12 sensed dynamic (nearest kept beyond; at most 9 were sensed at once in Table II)
     max_path: 16              # waypoints of nominal_path kept (newest)
     fallback_command: [0.0, 0.0, 0.0, 0.0]   # hover thrust, no torque
     state_timeout: 0.3

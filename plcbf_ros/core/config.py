@@ -20,7 +20,7 @@ FILTER_KEYS = {
     "model": str, "model_params": dict, "library_file": str, "library": list, "horizon": float, "dt": float,
     "integrator": str, "alpha": float, "qp_backend": str, "qp_solver": str, "robot_radius": float,
     "max_obstacles": int, "max_plan": int, "halfplanes": list, "state_lower": list, "state_upper": list,
-    "fallback_command": list, "unroll": int, "max_path": int, "library_count": int, "tangent_layout": str, "verify_step": bool, "gradient": str, "policy_hold": str,
+    "fallback_command": list, "unroll": int, "max_path": int, "library_count": int, "tangent_layout": str, "verify_step": bool, "rollout_output": str, "obstacle_box": list, "gradient": str, "policy_hold": str,
     "barrier_margin": float, "cbf_condition": str,
 }
 
@@ -191,7 +191,8 @@ def build_filter(cfg: dict, base_dir=None, extra_keys=()) -> SafetyFilter:
         params = make_params(model, library, robot_radius=_typed(cfg, "robot_radius", float, 0.0),
                              halfplanes=np.asarray(hp, float).reshape(-1, 4) if hp else None,
                              state_lower=bounds("state_lower"), state_upper=bounds("state_upper"),
-                             fallback_u=fallback, barrier_margin=_typed(cfg, "barrier_margin", float, 0.0))
+                             fallback_u=fallback, barrier_margin=_typed(cfg, "barrier_margin", float, 0.0),
+                             obstacle_box=cfg.get("obstacle_box"))
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
     spec = FilterSpec(model=model, library=library, horizon_steps=int(round(horizon / dt)), dt=dt,
@@ -203,7 +204,8 @@ def build_filter(cfg: dict, base_dir=None, extra_keys=()) -> SafetyFilter:
                       policy_hold=_typed(cfg, "policy_hold", str, "zoh"),
                       cbf_condition=_typed(cfg, "cbf_condition", str, "continuous"),
                       tangent_layout=_typed(cfg, "tangent_layout", str, "auto"),
-                      verify_step=_typed(cfg, "verify_step", bool, False))
+                      verify_step=_typed(cfg, "verify_step", bool, False),
+                      rollout_output=_typed(cfg, "rollout_output", str, "states"))
     try:
         return SafetyFilter(spec, params)
     except ValueError as exc:

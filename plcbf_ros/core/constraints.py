@@ -1,7 +1,10 @@
 """Constraint function h(x, t; snapshot) whose 0-superlevel set is the perceived safe set (eq. 6).
 
 h is the hard minimum of
-  * moving disks/spheres: ||p - (p_o + v_o t)|| - (r_o + r_robot), obstacle at rollout time t,
+  * moving disks/spheres: ||p - c_o(t)|| - (r_o + r_robot), obstacle at rollout time t predicted at
+    constant velocity, c_o(t) = p_o + v_o t, optionally mirrored once at the walls of an
+    ``obstacle_box`` [x_lo, x_hi, y_lo, y_hi] (c < lo -> 2 lo - c, c > hi -> 2 hi - c: obstacles that
+    bounce off known walls, as in the warehouse),
   * half-planes n . p >= offset + r_robot (road edges, walls),
   * state bounds lower_j <= x_j <= upper_j (e.g. |beta| <= 45 deg), unused with +-inf.
 A hard min is used on purpose: a smooth min (log-sum-exp) over-estimates the min and
@@ -37,6 +40,7 @@ class ConstraintParams(NamedTuple):
       halfplane_mask: (K,) bool.
       state_lower, state_upper: (n,) state bounds (use -inf/+inf for none); both None when no
         bound is finite (the 2n terms are then left out of h at trace time).
+      obstacle_box: (4,) [x_lo, x_hi, y_lo, y_hi] walls the predicted obstacles bounce off, or None.
     """
 
     robot_radius: jnp.ndarray
@@ -44,10 +48,11 @@ class ConstraintParams(NamedTuple):
     halfplane_mask: jnp.ndarray
     state_lower: jnp.ndarray
     state_upper: jnp.ndarray
+    obstacle_box: jnp.ndarray = None
 
 
 def make_constraint_params(n: int, robot_radius: float = 0.0, halfplanes=None,
-                           state_lower=None, state_upper=None) -> ConstraintParams:
+                           state_lower=None, state_upper=None, obstacle_box=None) -> ConstraintParams:
     """Build ConstraintParams from plain lists (validated here, before jit)."""
     hp = np.zeros((0, 4)) if halfplanes is None or len(halfplanes) == 0 else np.asarray(halfplanes, float)
     if hp.ndim != 2 or hp.shape[1] != 4:
@@ -66,10 +71,19 @@ def make_constraint_params(n: int, robot_radius: float = 0.0, halfplanes=None,
         raise ValueError(f"state_lower/state_upper must have {n} entries")
     if robot_radius < 0:
         raise ValueError("robot_radius must be >= 0")
+    box = None
+    if obstacle_box is not None:
+        try:
+            box = np.asarray(obstacle_box, float)
+        except (TypeError, ValueError):
+            raise ValueError(f"obstacle_box: must be 4 numbers [x_lo, x_hi, y_lo, y_hi], got {obstacle_box!r}") from None
+        if box.shape != (4,) or not np.all(np.isfinite(box)) or box[0] >= box[1] or box[2] >= box[3]:
+            raise ValueError(f"obstacle_box: must be [x_lo, x_hi, y_lo, y_hi] with lo < hi, got {obstacle_box!r}")
+        box = jnp.asarray(box)
     if not np.any(np.isfinite(lo)) and not np.any(np.isfinite(hi)):
-        return ConstraintParams(jnp.asarray(float(robot_radius)), jnp.asarray(hp), jnp.asarray(mask), None, None)
+        return ConstraintParams(jnp.asarray(float(robot_radius)), jnp.asarray(hp), jnp.asarray(mask), None, None, box)
     return ConstraintParams(jnp.asarray(float(robot_radius)), jnp.asarray(hp), jnp.asarray(mask),
-                            jnp.asarray(lo), jnp.asarray(hi))
+                            jnp.asarray(lo), jnp.asarray(hi), box)
 
 
 def _safe_norm(v):
@@ -83,7 +97,7 @@ def constraint_terms(x, t, snapshot: Snapshot, cp: ConstraintParams, position_in
     """All constraint values at state x (n,) and rollout time t (); returns (M + K [+ 2n],)."""
     p = x[jnp.asarray(position_indices)]
     d = p.shape[0]
-    centres = snapshot.obstacles[:, :d] + t * snapshot.obstacles[:, 3:3 + d]
+    centres = predicted_centres(snapshot.obstacles, t, d, cp.obstacle_box)[0]
     h_obs = _safe_norm(p[None, :] - centres) - snapshot.obstacles[:, 6] - cp.robot_radius
     h_obs = jnp.where(snapshot.obstacle_mask, h_obs, FAR)
     h_hp = cp.halfplanes[:, :d] @ p - cp.halfplanes[:, 3] - cp.robot_radius
@@ -93,6 +107,20 @@ def constraint_terms(x, t, snapshot: Snapshot, cp: ConstraintParams, position_in
     h_lo = jnp.where(jnp.isfinite(cp.state_lower), x - cp.state_lower, FAR)
     h_hi = jnp.where(jnp.isfinite(cp.state_upper), cp.state_upper - x, FAR)
     return jnp.concatenate([h_obs, h_hp, h_lo, h_hi])
+
+
+def predicted_centres(obstacles, t, d: int, box=None):
+    """(centres (M, d), dc/dt (M, d)) at time t: constant velocity, mirrored once at the box walls."""
+    obstacles = jnp.asarray(obstacles)
+    c = obstacles[..., :d] + t * obstacles[..., 3:3 + d]
+    v = obstacles[..., 3:3 + d]
+    if box is None:
+        return c, v
+    lo = jnp.concatenate([box[0::2], jnp.full(d - 2, -jnp.inf)])[:d]
+    hi = jnp.concatenate([box[1::2], jnp.full(d - 2, jnp.inf)])[:d]
+    below, above = c < lo, c > hi
+    c = jnp.where(below, 2.0 * lo - c, jnp.where(above, 2.0 * hi - c, c))
+    return c, jnp.where(below | above, -v, v)
 
 
 def h(x, t, snapshot: Snapshot, cp: ConstraintParams, position_indices):
@@ -107,7 +135,7 @@ def _hard_min(position_indices, x, t, snapshot, cp):
 
 @_hard_min.defjvp
 def _hard_min_jvp(position_indices, primals, tangents):
-    """Tangent of the active term only (obstacle: e . (dp - v dt); half-plane: n . dp; bound: +-dx_i)."""
+    """Tangent of the active term only (obstacle: e . (dp - c'(t) dt); half-plane: n . dp; bound: +-dx_i)."""
     x, t, snapshot, cp = primals
     dx, dt_ = tangents[0], tangents[1]
     terms = constraint_terms(x, t, snapshot, cp, position_indices)
@@ -119,11 +147,11 @@ def _hard_min_jvp(position_indices, primals, tangents):
     M, K = snapshot.obstacles.shape[0], cp.halfplanes.shape[0]
     jo = jnp.clip(j, 0, M - 1)
     obstacles, obstacle_mask = jnp.asarray(snapshot.obstacles), jnp.asarray(snapshot.obstacle_mask)
-    row = obstacles[jo]
-    diff = p - (row[:d] + t * row[3:3 + d])
+    centre, rate = predicted_centres(obstacles[jo], t, d, cp.obstacle_box)
+    diff = p - centre
     dist = _safe_norm(diff)
     e = jnp.where(dist > 0, diff / jnp.where(dist > 0, dist, 1.0), 0.0)
-    d_obs = jnp.where(obstacle_mask[jo], jnp.dot(e, dp - dt_ * row[3:3 + d]), 0.0)
+    d_obs = jnp.where(obstacle_mask[jo], jnp.dot(e, dp - dt_ * rate), 0.0)
     jh = jnp.clip(j - M, 0, K - 1)
     d_hp = jnp.where(jnp.asarray(cp.halfplane_mask)[jh], jnp.dot(jnp.asarray(cp.halfplanes)[jh, :d], dp), 0.0)
     tangent = jnp.where(j < M, d_obs, d_hp)

@@ -59,6 +59,9 @@ CBF_CONDITIONS = ("continuous", "sampled")
 # 'vmap' (one primal rollout, tangents vmapped), 'reverse' (one primal rollout, one backward pass with an
 # offset per policy), 'auto' (reverse for libraries of more than 16 policies, else rows).
 TANGENT_LAYOUTS = ("auto", "rows", "vmap", "reverse")
+# FilterInfo.rollouts: the predicted 'states' (P, N + 1, n) or only their 'positions' (P, N + 1, d), which
+# is what markers and plots use (65 quadrotor rollouts: 6x less to copy out of the step every time).
+ROLLOUT_OUTPUTS = ("states", "positions")
 
 
 class FilterParams(NamedTuple):
@@ -82,7 +85,8 @@ class FilterInfo(NamedTuple):
       H + dt (LfH + LgH . u) is the linearised H_T one period later). safe: (P,) H > 0. volume: (P,) admissible fraction
       of the input box (0 for policies outside the safe set). selected: () index i*.
       u_policy: (P, m) pi_i(x). u_nom: (m,) nominal used. intervention: () ||u - u_nom||.
-      qp_feasible: (). status: () Status code. rollouts: (P, N + 1, n) predicted states.
+      qp_feasible: (). status: () Status code. rollouts: (P, N + 1, n) predicted states, or (P, N + 1, d)
+      predicted positions with rollout_output 'positions' (SafetyFilter.rollout_positions reads either).
     """
 
     H: jnp.ndarray
@@ -138,9 +142,11 @@ class FilterSpec:
     cbf_condition: str = "continuous"
     tangent_layout: str = "auto"
     verify_step: bool = False
+    rollout_output: str = "states"
 
     def resolved_tangent_layout(self) -> str:
-        """'rows' or 'vmap' (rollout.library_values_and_step_derivatives); 'auto': vmap above 16 policies."""
+        """'rows', 'vmap' or 'reverse' (rollout.library_values_and_step_derivatives); 'auto': reverse above
+        16 policies."""
         if self.tangent_layout != "auto":
             return self.tangent_layout
         return "reverse" if len(self.library) > 16 else "rows"
@@ -170,6 +176,8 @@ class FilterSpec:
         if self.cbf_condition == "sampled" and self.gradient != "lie":
             raise ValueError("gradient: cbf_condition 'sampled' differentiates with respect to the held input only; "
                              "use gradient 'lie'")
+        if self.rollout_output not in ROLLOUT_OUTPUTS:
+            raise ValueError(f"rollout_output: unknown '{self.rollout_output}' (known: {list(ROLLOUT_OUTPUTS)})")
         if self.verify_step and (self.cbf_condition != "sampled" or self.qp_backend != "closed_form"):
             raise ValueError("verify_step: needs cbf_condition 'sampled' and qp_backend 'closed_form'")
         if self.tangent_layout not in TANGENT_LAYOUTS:
@@ -242,6 +250,8 @@ def analyze(spec: FilterSpec, params: FilterParams, x, snapshot: Snapshot, u_nom
         lfh = grad_H @ f + dH_dt                    # dH_dt != 0 only for moving obstacles
     order = jnp.asarray(lib.order)
     H, grad_H, a, lfh, xs, u_pol = H[order], grad_H[order], a[order], lfh[order], xs[order], u_pol[order]
+    if spec.rollout_output == "positions":
+        xs = xs[:, :, jnp.asarray(model.position_indices)]
     # (P,): K_cbf = {u : a . u >= b} (eq. 11), tightened by barrier_margin: the sampled closed loop
     # then settles at H ~ eps instead of creeping a few O(dt^2) below 0 and losing certification.
     b = -params.alphas * (H - params.barrier_margin) - lfh
@@ -294,7 +304,9 @@ def verify_step(spec: FilterSpec, params: FilterParams, an: Analysis, x, snapsho
     l in BACKTRACK, held over the first step, and the largest l with
         H_next(u(l)) - eps >= (1 - alpha_i dt)(H_i - eps)
     is applied (l = 1: the QP's input unchanged). If no candidate satisfies it, the one with the largest
-    H_next is applied. One single-policy rollout of len(BACKTRACK) start points per policy group.
+    H_next is applied (this happens when 0 < H < eps, where the tightened condition asks H to grow, and
+    when the horizon's extra sample lowers H whatever the first input). One single-policy rollout of
+    len(BACKTRACK) start points per policy group.
     """
     model, lib = spec.model, spec.library
     sel = an.selected
@@ -377,6 +389,13 @@ class SafetyFilter:
     @property
     def m(self):
         return self.spec.model.m
+
+    def rollout_positions(self, info) -> np.ndarray:
+        """(P, N + 1, d) predicted positions of every policy from a FilterInfo of this filter."""
+        ro = np.asarray(info.rollouts)
+        if self.spec.rollout_output == "positions":
+            return ro
+        return ro[:, :, list(self.spec.model.position_indices)]
 
     def empty_snapshot(self, friction: float = 1.0) -> Snapshot:
         return make_snapshot(None, friction, self.spec.max_obstacles)
@@ -477,12 +496,13 @@ def _unpack(flat: np.ndarray, layout):
 
 
 def make_params(model: ControlAffineModel, library: Library, robot_radius: float = 0.0, halfplanes=None,
-                state_lower=None, state_upper=None, fallback_u=None, barrier_margin: float = 0.0) -> FilterParams:
+                state_lower=None, state_upper=None, fallback_u=None, barrier_margin: float = 0.0,
+                obstacle_box=None) -> FilterParams:
     """Assemble FilterParams from a model, a validated library and constraint settings."""
     fb = np.zeros(model.m) if fallback_u is None else np.asarray(fallback_u, float)
     if fb.shape != (model.m,) or not np.all(np.isfinite(fb)):
         raise ValueError(f"fallback_command: must be {model.m} finite numbers")
-    cp = make_constraint_params(model.n, robot_radius, halfplanes, state_lower, state_upper)
+    cp = make_constraint_params(model.n, robot_radius, halfplanes, state_lower, state_upper, obstacle_box)
     if not barrier_margin >= 0:
         raise ValueError("barrier_margin: must be >= 0")
     return FilterParams(jnp.asarray(library.alphas), library.params, cp, jnp.asarray(model.u_min, dtype=float),

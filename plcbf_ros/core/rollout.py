@@ -200,7 +200,10 @@ def library_values_and_step_derivatives(model, groups, group_params, x0, env, ct
     tangent_layout: 'rows' carries the m tangents as m copies of the start point, one tangent each
     (one fused batch: fastest for small libraries, where the scan's per-step overhead dominates);
     'vmap' runs one primal rollout (plus the u_check one) and vmaps the m tangents over it, so the
-    constraint terms are evaluated for 2 start points instead of m + 1 (large libraries, many obstacles).
+    constraint terms are evaluated for 2 start points instead of m + 1; 'reverse' runs the same 2
+    start points and one backward pass with a first-step offset per policy (the fastest for large
+    libraries: 65 quadrotor policies, about 6 vs 10 ('vmap') vs 14 ms ('rows') per step on a busy 2-core
+    Xeon). Same values.
     """
     m = model.m
     check = u_check is not None

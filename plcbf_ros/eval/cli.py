@@ -29,6 +29,9 @@ def main(argv=None) -> int:
     qd.add_argument("--stop-variant", default="", help="P values also run with stop added (|Pi| = P + 2)")
     qd.add_argument("--no-retrace", action="store_true", help="skip the PCBF retrace row")
     qd.add_argument("--steps", type=int, default=350, help="steps per trial (0.05 s each)")
+    qd.add_argument("--sensing-range", type=float, default=13.0,
+                    help="dynamic obstacles reach the filter within this surface distance [m] (inf: all, as the "
+                         "research code)")
     qd.add_argument("--plot", action="store_true", help="also draw the Fig. 3-like top view")
     qd.add_argument("--plot-trial", type=int, default=0)
     args = ap.parse_args(argv)

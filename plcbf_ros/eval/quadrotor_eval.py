@@ -79,19 +79,19 @@ def _init_worker(config_dir: str):
 
 
 def run_trial(job) -> TrialResult:
-    """One (method, fallback, trial, seed, steps) job in this process (filters cached per process)."""
+    """One (method, fallback, trial, seed, steps, sensing range) job in this process (filters cached per process)."""
     from ..eval.highway_eval import count_fallbacks
     from ..scenarios.closed_loop import run_episode
     from ..scenarios.quadrotor import WarehouseWorld, WaypointPlanner
 
-    method, fallback, trial, seed, steps = job
+    method, fallback, trial, seed, steps, sensing = job
     key = (method, fallback)
     filters = _WORKER["filters"]
     if key not in filters:
         filters.clear()                       # one compiled filter per process at a time (memory)
         filters[key] = filter_for(method, fallback, Path(_WORKER["config_dir"]))
     filt = filters[key]
-    world = WarehouseWorld.sampled(np.random.default_rng([seed, trial]))
+    world = WarehouseWorld.sampled(np.random.default_rng([seed, trial]), sensing_range=sensing)
     planner = WaypointPlanner(waypoints=world.waypoints)
     stats = {"max_sensed": 0, "dropped_steps": 0, "nearest_dropped": np.inf}
     cap = filt.spec.max_obstacles
@@ -193,7 +193,7 @@ def main_quadrotor(args) -> int:
         if p < 1:
             raise SystemExit(f"--policies: every P must be >= 1, got {p}")
     methods = methods_for(policies, stop_variant, retrace=not args.no_retrace)
-    jobs = [(m, fb, t, args.seed, args.steps) for (m, fb) in methods for t in range(args.trials)]
+    jobs = [(m, fb, t, args.seed, args.steps, float(args.sensing_range)) for (m, fb) in methods for t in range(args.trials)]
     done = {"n": 0, "total": len(jobs)}
     t0 = time.time()
 
@@ -208,8 +208,10 @@ def main_quadrotor(args) -> int:
     rows = summarize(results, methods)
     (out / "results.json").write_text(json.dumps(rows, indent=2))
     (out / "trials.json").write_text(json.dumps([dataclasses.asdict(r) | {"ms": None} for r in results], indent=1))
-    md = (f"Warehouse quadrotor, {args.trials} trials (seed {args.seed}, {args.steps} steps of 0.05 s, sensing "
-          f"range 13 m enforced, workers {args.workers})\n\n" + table_markdown(rows))
+    sensing = "none (every obstacle known, as the research code)" if not np.isfinite(args.sensing_range) else \
+        f"{args.sensing_range:g} m enforced"
+    md = (f"Warehouse quadrotor, {args.trials} trials (seed {args.seed}, {args.steps} steps of 0.05 s, sensing range "
+          f"{sensing}, workers {args.workers})\n\n" + table_markdown(rows))
     (out / "results.md").write_text(md)
     print(md)
     if args.plot:

@@ -23,7 +23,7 @@ def plot_fig3(path, config_dir, seed: int, trial: int, P: int, instant: float | 
     snaps = []
 
     def on_step(k, x, info):
-        snaps.append((k, np.array(x), np.asarray(info.rollouts)[:, :, :2].copy(), int(info.selected),
+        snaps.append((k, np.array(x), filt.rollout_positions(info)[:, :, :2].copy(), int(info.selected),
                       float(info.intervention)))
 
     ep = run_episode(world, WaypointPlanner(world.waypoints), filt, steps=steps, on_step=on_step)

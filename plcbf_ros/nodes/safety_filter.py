@@ -88,7 +88,7 @@ class SafetyFilterNode(Node):
         # Load every input and output type's C type support now (rclpy does it lazily at the first publish:
         # a one-off ~0.3 s stall that delayed the first real commands).
         sample = self.filter.step(np.zeros(model.n), self.filter.empty_snapshot(), np.zeros(model.m))[1]
-        pos = np.asarray(sample.rollouts)[:, :, list(model.position_indices)]
+        pos = self.filter.rollout_positions(sample)
         for msg in (conv.command_to_msg(np.zeros(model.m)), String(data="warm-up"), DiagnosticArray(),
                     conv.rollout_markers(pos, 0, list(self.filter.policy_names), "map", None),
                     conv.path_from_positions(pos[0], "map", None), JointState(), PointCloud2(), Float64()):
@@ -257,7 +257,7 @@ class SafetyFilterNode(Node):
             if t - self._last_markers >= float(self.cfg["rollout_marker_period"]) and (
                     self.pub_markers.get_subscription_count() or self.pub_path.get_subscription_count()):
                 self._last_markers = t
-                pos = np.asarray(d.info.rollouts)[:, :, list(self.filter.spec.model.position_indices)]
+                pos = self.filter.rollout_positions(d.info)
                 stamp = self.get_clock().now().to_msg()
                 if np.all(np.isfinite(pos)):
                     self.pub_markers.publish(conv.rollout_markers(pos, sel, list(self.filter.policy_names),
