@@ -292,6 +292,7 @@ def pure_step(spec: FilterSpec, params: FilterParams, x, snapshot, u_nom, plan, 
 
 
 BACKTRACK = (1.0, 0.5, 0.25, 0.125, 0.0)
+VERIFY_UNROLL = 4      # the verification scan is tiny (one policy per group): unrolled, its per-step overhead drops
 
 
 def verify_step(spec: FilterSpec, params: FilterParams, an: Analysis, x, snapshot, u_nom, plan, plan_len, path,
@@ -317,16 +318,17 @@ def verify_step(spec: FilterSpec, params: FilterParams, an: Analysis, x, snapsho
     z0 = jnp.concatenate([xc, jnp.zeros(1, xc.dtype)])
     Z = jnp.broadcast_to(z0, (len(BACKTRACK), z0.shape[0]))
     fixed = jnp.ones(len(BACKTRACK), bool)
-    h_next = jnp.full(len(BACKTRACK), -jnp.inf, x.dtype)
+    # the selected policy's row of every group (one scan for all groups; only the group holding it counts)
+    ones, holds = [], []
     for g, gp in zip(lib.groups, params.policy_params):
-        members = jnp.asarray(g.indices)
-        here = members == sel
+        here = jnp.asarray(g.indices) == sel
         j = jnp.argmax(here)
-        one = jax.tree_util.tree_map(lambda a: jax.lax.dynamic_slice_in_dim(a, j, 1), gp)
-        (_, hn), _ = batched_values(model, (g,), (one,), Z, env, ctx, snap, params.constraints, spec.dt,
-                                    spec.horizon_steps, spec.integrator, spec.unroll, spec.policy_hold == "zoh",
-                                    V=cands, fixed_rows=fixed)
-        h_next = jnp.where(jnp.any(here), hn[0], h_next)
+        ones.append(jax.tree_util.tree_map(lambda a, j=j: jax.lax.dynamic_slice_in_dim(a, j, 1), gp))
+        holds.append(jnp.any(here))
+    (_, hn), _ = batched_values(model, lib.groups, tuple(ones), Z, env, ctx, snap, params.constraints, spec.dt,
+                                spec.horizon_steps, spec.integrator, VERIFY_UNROLL, spec.policy_hold == "zoh",
+                                V=cands, fixed_rows=fixed)                       # hn: (groups, C)
+    h_next = jnp.sum(jnp.where(jnp.asarray(holds)[:, None], hn, 0.0), axis=0)
     eps = params.barrier_margin
     need = (1.0 - params.alphas[sel] * spec.dt) * (an.H[sel] - eps) + eps
     ok = h_next >= need

@@ -23,6 +23,7 @@ def main(argv=None) -> int:
     qd = sub.add_parser("quadrotor", help="Table II: warehouse quadrotor")
     qd.add_argument("--trials", type=int, default=100)
     qd.add_argument("--seed", type=int, default=0)
+    qd.add_argument("--first-trial", type=int, default=0, help="trials first .. first + trials - 1 (to split a run)")
     qd.add_argument("--out", default="out/quadrotor_eval")
     qd.add_argument("--workers", type=int, default=1)
     qd.add_argument("--policies", default="4,8,16,32,64", help="comma-separated P (headings; |Pi| = P + 1)")

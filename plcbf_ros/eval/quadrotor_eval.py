@@ -193,7 +193,9 @@ def main_quadrotor(args) -> int:
         if p < 1:
             raise SystemExit(f"--policies: every P must be >= 1, got {p}")
     methods = methods_for(policies, stop_variant, retrace=not args.no_retrace)
-    jobs = [(m, fb, t, args.seed, args.steps, float(args.sensing_range)) for (m, fb) in methods for t in range(args.trials)]
+    first = int(getattr(args, "first_trial", 0))
+    jobs = [(m, fb, t, args.seed, args.steps, float(args.sensing_range)) for (m, fb) in methods
+            for t in range(first, first + args.trials)]
     done = {"n": 0, "total": len(jobs)}
     t0 = time.time()
 
@@ -210,7 +212,7 @@ def main_quadrotor(args) -> int:
     (out / "trials.json").write_text(json.dumps([dataclasses.asdict(r) | {"ms": None} for r in results], indent=1))
     sensing = "none (every obstacle known, as the research code)" if not np.isfinite(args.sensing_range) else \
         f"{args.sensing_range:g} m enforced"
-    md = (f"Warehouse quadrotor, {args.trials} trials (seed {args.seed}, {args.steps} steps of 0.05 s, sensing range "
+    md = (f"Warehouse quadrotor, {args.trials} trials ({first}..{first + args.trials - 1}, seed {args.seed}, {args.steps} steps of 0.05 s, sensing range "
           f"{sensing}, workers {args.workers})\n\n" + table_markdown(rows))
     (out / "results.md").write_text(md)
     print(md)
