@@ -125,8 +125,9 @@ class FilterRuntime:
 
     def on_path(self, path, t: float):
         """The nominal planner's waypoints (W, d), oldest first, current target last."""
-        d = len(self.filter.spec.model.position_indices)
-        self._good("path", np.asarray(path, float).reshape(-1, d), t)
+        from .core.filters import as_path
+
+        self._good("path", as_path(path, len(self.filter.spec.model.position_indices)), t)
 
     def on_input_error(self, key: str, status: Status, detail: str):
         """A message on input ``key`` could not be used (bad names, size, cloud, non-finite)."""

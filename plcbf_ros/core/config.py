@@ -127,7 +127,9 @@ def build_filter(cfg: dict, base_dir=None, extra_keys=()) -> SafetyFilter:
     Keys: model, model_params, library_file | library, horizon [s], dt [s], integrator, alpha,
     qp_backend, qp_solver, robot_radius, max_obstacles, max_plan, halfplanes (flat list of
     [nx, ny, nz, offset] quadruples), state_lower/state_upper (n values, null for none),
-    fallback_command (m values), unroll. Unknown keys are errors unless listed in extra_keys.
+    fallback_command (m values), unroll, and the keys of FILTER_KEYS documented in the README
+    (library_count, max_path, tangent_layout, verify_step, rollout_output, obstacle_box, gradient,
+    policy_hold, barrier_margin, cbf_condition). Unknown keys are errors unless listed in extra_keys.
     """
     if not isinstance(cfg, dict):
         raise ConfigError("filter configuration must be a mapping")

@@ -1,9 +1,9 @@
 """The PL-CBF safety filter (paper Alg. 1) as one jitted step, plus the same-interface baselines.
 
-    step(x, snapshot, u_nom[, plan]) -> (u, FilterInfo)
+    step(x, snapshot, u_nom[, plan, path]) -> (u, FilterInfo)
 
 For every policy pi_i of the library (vmapped per policy type, lax.scan over the horizon):
-  H_i = min_t h(phi_t^{pi_i}(x), t)                    (eq. 4, 9), gradient by forward-mode AD,
+  H_i = min_t h(phi_t^{pi_i}(x), t)                    (eq. 4, 9), derivatives by AD (forward, or one reverse pass),
   a_i = g(x)^T grad H_i, b_i = -alpha_i H_i - grad H_i . f(x) - dH_i/dt   (K_cbf = {u in U: a_i . u >= b_i}, eq. 11;
        dH_i/dt is the explicit time derivative from moving obstacles, zero for a static snapshot)
   (cbf_condition 'sampled': a_i, b_i from the rollout one held period dt later instead,
@@ -65,7 +65,8 @@ ROLLOUT_OUTPUTS = ("states", "positions")
 
 
 class FilterParams(NamedTuple):
-    """Traced parameters: changing any of them never recompiles."""
+    """Traced parameters: changing their values never recompiles (a change of structure does: e.g. state
+    bounds or an obstacle_box appearing where there were none, since absent ones are None)."""
 
     alphas: jnp.ndarray            # (P,)
     policy_params: tuple           # per policy group, dict of stacked arrays
@@ -87,6 +88,9 @@ class FilterInfo(NamedTuple):
       u_policy: (P, m) pi_i(x). u_nom: (m,) nominal used. intervention: () ||u - u_nom||.
       qp_feasible: (). status: () Status code. rollouts: (P, N + 1, n) predicted states, or (P, N + 1, d)
       predicted positions with rollout_output 'positions' (SafetyFilter.rollout_positions reads either).
+      verify_scale: () verify_step's l: 1 = the QP's input applied, 0 <= l < 1 = backtracked toward the
+      policy's input (0: the policy's own input), -1 = no candidate met the exact condition (the one with
+      the largest H_next was applied); 1 without verify_step.
     """
 
     H: jnp.ndarray
@@ -102,6 +106,7 @@ class FilterInfo(NamedTuple):
     qp_feasible: jnp.ndarray
     status: jnp.ndarray
     rollouts: jnp.ndarray
+    verify_scale: jnp.ndarray = 1.0
 
 
 class Analysis(NamedTuple):
@@ -220,6 +225,8 @@ def analyze(spec: FilterSpec, params: FilterParams, x, snapshot: Snapshot, u_nom
     x_ok = jnp.all(jnp.isfinite(x))
     snap_ok = _all_finite(snapshot.obstacles, snapshot.friction)
     nom_ok = jnp.all(jnp.isfinite(u_nom)) & jnp.all(jnp.isfinite(plan))
+    if path is not None:          # a non-finite nominal path is a fault of the nominal, like the plan
+        nom_ok = nom_ok & jnp.all(jnp.isfinite(path))
     bad_input = ~(x_ok & snap_ok)
     x, snapshot, env, ctx = _context(spec, params, x, snapshot, u_nom, plan, plan_len, path, path_len)
     u_nom_clean = ctx.u_nom
@@ -268,7 +275,7 @@ def analyze(spec: FilterSpec, params: FilterParams, x, snapshot: Snapshot, u_nom
     return Analysis(H, grad_H, safe, vol, sel, u_pol, a, b, lfh, u_nom_eff, status, bad_input, xs)
 
 
-def finalize(params: FilterParams, an: Analysis, u_qp, feasible):
+def finalize(params: FilterParams, an: Analysis, u_qp, feasible, verify_scale=1.0):
     """Apply the fallback rules to a QP solution and assemble the command and FilterInfo."""
     u_pol_sel = an.u_policy[an.selected]
     u = jnp.where(feasible, u_qp, u_pol_sel)
@@ -277,7 +284,8 @@ def finalize(params: FilterParams, an: Analysis, u_qp, feasible):
     status = jnp.where((an.status == int(Status.OK)) & ~feasible, int(Status.QP_INFEASIBLE), an.status)
     status = jnp.where((an.status == int(Status.NO_SAFE_POLICY)) & ~feasible, int(Status.QP_INFEASIBLE), status)
     info = FilterInfo(an.H, an.grad_H, an.a, an.lfh, an.safe, an.volume, an.selected, an.u_policy, an.u_nom,
-                      jnp.linalg.norm(u - an.u_nom), feasible, status, an.rollouts)
+                      jnp.linalg.norm(u - an.u_nom), feasible, status, an.rollouts,
+                      jnp.asarray(verify_scale, u.dtype))
     return u, info
 
 
@@ -286,9 +294,10 @@ def pure_step(spec: FilterSpec, params: FilterParams, x, snapshot, u_nom, plan, 
     an = analyze(spec, params, x, snapshot, u_nom, plan, plan_len, path, path_len)
     u_qp, feasible = qp_mod.solve_box_halfspace(an.u_nom, an.a[an.selected], an.b[an.selected],
                                                 params.u_min, params.u_max)
+    scale = jnp.ones((), u_qp.dtype)
     if spec.verify_step:
-        u_qp = verify_step(spec, params, an, x, snapshot, u_nom, plan, plan_len, path, path_len, u_qp)
-    return finalize(params, an, u_qp, feasible)
+        u_qp, scale = verify_step(spec, params, an, x, snapshot, u_nom, plan, plan_len, path, path_len, u_qp)
+    return finalize(params, an, u_qp, feasible, scale)
 
 
 BACKTRACK = (1.0, 0.5, 0.25, 0.125, 0.0)
@@ -305,9 +314,9 @@ def verify_step(spec: FilterSpec, params: FilterParams, an: Analysis, x, snapsho
     l in BACKTRACK, held over the first step, and the largest l with
         H_next(u(l)) - eps >= (1 - alpha_i dt)(H_i - eps)
     is applied (l = 1: the QP's input unchanged). If no candidate satisfies it, the one with the largest
-    H_next is applied (this happens when 0 < H < eps, where the tightened condition asks H to grow, and
-    when the horizon's extra sample lowers H whatever the first input). One single-policy rollout of
-    len(BACKTRACK) start points per policy group.
+    H_next is applied and the scale returned is -1 (this happens when 0 < H < eps, where the tightened
+    condition asks H to grow, and when the horizon's extra sample lowers H whatever the first input).
+    Cost: one scan of len(BACKTRACK) start points with one policy per group.
     """
     model, lib = spec.model, spec.library
     sel = an.selected
@@ -333,7 +342,15 @@ def verify_step(spec: FilterSpec, params: FilterParams, an: Analysis, x, snapsho
     need = (1.0 - params.alphas[sel] * spec.dt) * (an.H[sel] - eps) + eps
     ok = h_next >= need
     pick = jnp.where(jnp.any(ok), jnp.argmax(ok), jnp.argmax(h_next))     # BACKTRACK is in decreasing l
-    return cands[pick]
+    return cands[pick], jnp.where(jnp.any(ok), lam[pick], -1.0)
+
+
+def as_path(path, d: int) -> np.ndarray:
+    """(W, d) waypoints from (W, d) or (W, 3) positions (z dropped for planar models); raises ValueError."""
+    arr = np.asarray(path, dtype=float)
+    if arr.ndim != 2 or arr.shape[1] not in (d, 3):
+        raise ValueError(f"path: must be (W, {d}) or (W, 3) waypoint positions, got shape {arr.shape}")
+    return arr[:, :d]
 
 
 def check_sampled_alphas(names, alphas, dt: float) -> None:
@@ -419,7 +436,7 @@ class SafetyFilter:
         padded = np.zeros((self.spec.max_path, d))
         if path is None or len(path) == 0:
             return padded, np.int32(0)
-        path = np.asarray(path, float).reshape(-1, d)[-self.spec.max_path:]
+        path = as_path(path, d)[-self.spec.max_path:]
         padded[: len(path)] = path
         return padded, np.int32(len(path))
 

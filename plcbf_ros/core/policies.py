@@ -7,8 +7,9 @@ Policy types are registered with a parameter schema; a library is built from a Y
     - {name: stop, type: stop, params: {v_eps: 0.1}, alpha: 1.0}
 
 and validated eagerly: an unknown type, a missing or an extra parameter, or a wrong size
-raises a ValueError naming the key (``library[2].params.goal``). All policies are stacked and
-vmapped together, so a 64-maneuver library costs one vmapped rollout.
+raises a ValueError naming the key (``library[2].params.goal``). Policies are stacked and vmapped
+inside one scan over the horizon: up to SINGLE_GROUP_MAX policies as one dispatching group, larger
+libraries as one group per type, so a 64-maneuver library costs one vmapped rollout.
 """
 from __future__ import annotations
 
@@ -175,7 +176,8 @@ class Library:
     Attributes:
       names: policy names in library order.
       types: policy type per entry.
-      groups: static grouping (one dispatching group for the whole library, vmapped together).
+      groups: static grouping (one dispatching group for small libraries, one group per type above
+        SINGLE_GROUP_MAX policies), vmapped together inside one scan.
       params: per group, a dict of stacked arrays (traced): ``_index``, ``_type`` and one
         sub-dict of (P, ...) parameter arrays per policy type.
       alphas: (P,) class-K gains, alpha(H) = alpha * H.
@@ -227,7 +229,11 @@ def _expand_count(entry: dict, ptype: PolicyType, type_name: str, where: str):
     if not isinstance(given, dict):
         raise ValueError(f"{where}.params: must be a mapping")
     width = len(str(count - 1))
-    return [(f"{name}_{i:0{width}d}", p) for i, p in enumerate(ptype.expand(dict(given), count))]
+    try:
+        expanded = ptype.expand(dict(given), count)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{where}.params: cannot expand 'count' for type '{type_name}': {exc}") from None
+    return [(f"{name}_{i:0{width}d}", p) for i, p in enumerate(expanded)]
 
 
 def build_library(entries, model: ControlAffineModel, default_alpha: float = 1.0, key: str = "library") -> Library:
@@ -312,12 +318,12 @@ def build_library(entries, model: ControlAffineModel, default_alpha: float = 1.0
 
 # Libraries up to this size run as one dispatching group (every type evaluated for every policy, one
 # fused body: fastest for small libraries, where the scan's per-iteration cost dominates); larger
-# mixed libraries get one group per type (measured: 64 headings + waypoint nominal, 17.4 -> see README).
+# mixed libraries get one group per type, so each policy function runs only for its own policies.
 SINGLE_GROUP_MAX = 16
 
 
 def _dispatcher(type_list, ptypes):
-    """One policy function for the whole library: evaluate each type, select by ``_type``.
+    """One policy function for a group of types: evaluate each type, select by ``_type``.
 
     All policies then share one vmapped rollout whose elementwise work XLA fuses; this measured
     about 2.5x faster on CPU than one vmapped rollout per policy type (the scan's per-iteration

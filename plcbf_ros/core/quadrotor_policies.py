@@ -72,7 +72,10 @@ def _p_xy(x):
 def _expand_headings(params: dict, count: int) -> list:
     """count headings offset + 2 pi i / count, i = 0..count-1 (uniform on [0, 2 pi), the first along +x
     when the entry's ``heading`` offset is 0)."""
-    offset = float(params.get("heading", 0.0))
+    raw = params.get("heading", 0.0)
+    if isinstance(raw, bool) or not isinstance(raw, (int, float)):
+        raise ValueError(f"heading (the offset of the first heading) must be a number, got {raw!r}")
+    offset = float(raw)
     return [{**params, "heading": offset + 2.0 * math.pi * i / count} for i in range(count)]
 
 
@@ -104,7 +107,8 @@ def waypoint_velocity(p, target, prev, params):
     s = unit(target - prev), n = (-s_y, s_x), d = (target - p) . s,
     v_long = sign(d) min(v_max, sqrt(2 a_max |d|)) (d = 0 counts as +),
     v_lat = clip(-k_lat (p - prev) . n, +-v_lat_max), v_des = v_long s + v_lat n scaled to norm <= v_max."""
-    s, _ = _safe_unit(target - prev)
+    s_seg, seg_len = _safe_unit(target - prev)
+    s = jnp.where(seg_len > 0, s_seg, _safe_unit(target - p)[0])    # one waypoint: head straight for it
     nrm = jnp.stack([-s[1], s[0]])
     d = jnp.dot(target - p, s)
     v_long = jnp.where(d >= 0, 1.0, -1.0) * jnp.minimum(params["v_max"], _sqrt_pos(2.0 * params["a_max"] * jnp.abs(d)))
@@ -122,7 +126,8 @@ def waypoint_velocity(p, target, prev, params):
 def quad_waypoint(x, k, params, ctx):
     """pi_nom: track the segment path[-2] -> path[-1] of the nominal planner's path (the target is kept
     over the whole rollout, so the rollout brakes to a stop at the current waypoint). With a single
-    waypoint, prev = target; without a path, stop (a_xy = -kp_stop v_xy)."""
+    waypoint (prev = target) the segment direction is the direction to it; without a path, stop
+    (a_xy = -kp_stop v_xy)."""
     path, n = _path(ctx)
     target = path[jnp.maximum(n - 1, 0)]
     prev = path[jnp.maximum(n - 2, 0)]

@@ -2,12 +2,14 @@
 
 H_T^pi(x) = min over the rollout samples t = 0, dt, ..., T of h(phi_t^pi(x), t) (hard min,
 t = 0 included), kept as a running minimum in the scan carry. All policies of a library advance
-inside ONE lax.scan over the horizon (one vmapped computation per policy group; the library is
-one dispatching group), so the per-iteration cost of the scan is paid once.
+inside ONE lax.scan over the horizon (one vmapped computation per policy group: one dispatching
+group for small libraries, one per type for large ones), so the per-iteration cost of the scan is
+paid once.
 
-Derivatives use forward mode with the tangent directions folded into an explicit batch of start
-states inside the scan body (B copies of x0, one tangent each) rather than a vmap over jvp(scan):
-measured 1.7x faster for the 8-state vehicle (XLA keeps one fused batched body).
+Derivatives: for small libraries, forward mode with the tangent directions folded into an explicit
+batch of start states inside the scan body (B copies of x0, one tangent each) rather than a vmap over
+jvp(scan): measured 1.7x faster for the 8-state vehicle (XLA keeps one fused batched body). For large
+libraries with the sampled condition, one reverse pass (tangent_layout 'reverse').
 """
 from __future__ import annotations
 

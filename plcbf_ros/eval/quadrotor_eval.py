@@ -216,9 +216,10 @@ def main_quadrotor(args) -> int:
           f"{sensing}, workers {args.workers})\n\n" + table_markdown(rows))
     (out / "results.md").write_text(md)
     print(md)
-    if args.plot:
+    if args.plot and policies:
         from .quadrotor_plot import plot_fig3
 
-        plot_fig3(out / "quadrotor_fig3.png", Path(config_dir), args.seed, args.plot_trial, max(policies))
+        plot_fig3(out / "quadrotor_fig3.png", Path(config_dir), args.seed, args.plot_trial, max(policies),
+                  steps=args.steps, sensing_range=float(args.sensing_range))
         print(f"plot: {out / 'quadrotor_fig3.png'}")
     return 0

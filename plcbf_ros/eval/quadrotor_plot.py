@@ -12,13 +12,14 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 
-def plot_fig3(path, config_dir, seed: int, trial: int, P: int, instant: float | None = None, steps: int = 350):
+def plot_fig3(path, config_dir, seed: int, trial: int, P: int, instant: float | None = None, steps: int = 350,
+              sensing_range: float = 13.0):
     """instant: time [s] of the rollout snapshot (default: the step with the largest intervention)."""
     from ..scenarios.closed_loop import run_episode
     from ..scenarios.quadrotor import GOAL, GOAL_RADIUS, WarehouseWorld, WaypointPlanner
     from .quadrotor_eval import filter_for
 
-    world = WarehouseWorld.sampled(np.random.default_rng([seed, trial]))
+    world = WarehouseWorld.sampled(np.random.default_rng([seed, trial]), sensing_range=sensing_range)
     filt = filter_for("PL-CBF", f"P={P}", Path(config_dir))
     snaps = []
 
@@ -27,7 +28,8 @@ def plot_fig3(path, config_dir, seed: int, trial: int, P: int, instant: float | 
                       float(info.intervention)))
 
     ep = run_episode(world, WaypointPlanner(world.waypoints), filt, steps=steps, on_step=on_step)
-    base = run_episode(WarehouseWorld.sampled(np.random.default_rng([seed, trial])), WaypointPlanner(world.waypoints),
+    base = run_episode(WarehouseWorld.sampled(np.random.default_rng([seed, trial]), sensing_range=sensing_range),
+                       WaypointPlanner(world.waypoints),
                        filter_for("PCBF", "retrace", Path(config_dir)), steps=steps)
     if instant is None:
         k_snap = max(snaps, key=lambda s: s[4])[0]

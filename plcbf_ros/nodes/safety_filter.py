@@ -279,6 +279,7 @@ class SafetyFilterNode(Node):
                 "solve_time_ms": float(d.solve_ms),
                 "node_latency_ms": "n/a" if latency is None else float(latency),
                 "qp_feasible": bool(info.qp_feasible),
+                "verify_scale": float(info.verify_scale),
                 "no_safe_policy": not bool(np.any(info.safe)),
             })
             for name, h, v in zip(self.filter.policy_names, np.asarray(info.H), np.asarray(info.volume)):

@@ -107,8 +107,17 @@ def test_empty_path_is_no_path():
 
 
 def test_wrong_path_width_is_refused():
-    with pytest.raises(ValueError):
-        _runtime(FakeFilter()).on_path(np.zeros((3, 3)), 1.0)
+    with pytest.raises(ValueError, match="path"):
+        _runtime(FakeFilter()).on_path(np.zeros((3, 4)), 1.0)
+    with pytest.raises(ValueError, match="path"):
+        _runtime(FakeFilter()).on_path(np.zeros(6), 1.0)
+
+
+def test_three_column_path_keeps_the_planar_positions():
+    filt = FakeFilter()
+    rt = _runtime(filt)
+    rt.on_path(np.c_[PATH, np.ones(len(PATH))], 1.0)
+    np.testing.assert_array_equal(rt.inputs["path"].value, PATH)
 
 
 def test_safest_policy_fallback_sees_the_fresh_path():
