@@ -25,6 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .pool import run_jobs
+
 METHODS = (("PL-CBF", "library"), ("PCBF", "stop"), ("PCBF", "left"), ("PCBF", "right"))
 EPISODE_STEPS = 280            # 14 s at dt = 0.05
 
@@ -112,13 +114,7 @@ def count_fallbacks(H, status) -> tuple:
 
 def run_trials(jobs, config_dir: str, planner: str = "mpcc", progress=None) -> list:
     """Run jobs sequentially in this process; returns TrialResults."""
-    _init_worker(config_dir, planner)
-    out = []
-    for job in jobs:
-        out.append(run_trial(job))
-        if progress is not None:
-            progress(out[-1])
-    return out
+    return run_jobs(run_trial, jobs, _init_worker, (config_dir, planner), 1, progress)
 
 
 def _set_v_ref(filt, v_ref: float):
@@ -136,19 +132,9 @@ def _set_v_ref(filt, v_ref: float):
 
 
 def _parallel(jobs, config_dir, planner, workers, progress):
-    if workers <= 1:
-        return run_trials(jobs, config_dir, planner, progress)
-    import multiprocessing as mp
-
-    ctx = mp.get_context("spawn")           # JAX is not fork-safe
-    results = []
-    # Jobs sorted by fallback so each worker reuses its compiled filters.
-    ordered = sorted(jobs, key=lambda j: (j[1], j[2]))
-    with ctx.Pool(workers, initializer=_init_worker, initargs=(config_dir, planner)) as pool:
-        for r in pool.imap_unordered(run_trial, ordered, chunksize=1):
-            progress(r)
-            results.append(r)
-    return results
+    # sorted by fallback so each worker reuses its compiled filters
+    return run_jobs(run_trial, jobs, _init_worker, (config_dir, planner), workers, progress,
+                    sort_key=lambda j: (j[1], j[2]))
 
 
 def summarize(results: list, methods=METHODS) -> list:

@@ -23,6 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .pool import run_jobs
+
 # Paper Table II (collision or infeasible / 100; ms per step on an Apple M4)
 PAPER = {"MPS": (77, 5.605), "gatekeeper": (68, 32.257), "Backup CBF": (74, 96.621), "PCBF:retrace": (79, 15.474),
          "MI-MPC:P=64": (73, 688.230), "PL-CBF:P=4": (8, 15.043), "PL-CBF:P=8": (6, 15.503),
@@ -117,23 +119,9 @@ def run_trial(job) -> TrialResult:
 
 
 def _parallel(jobs, config_dir, workers, progress):
-    if workers <= 1:
-        _init_worker(config_dir)
-        out = []
-        for job in jobs:
-            out.append(run_trial(job))
-            progress(out[-1])
-        return out
-    import multiprocessing as mp
-
-    ctx = mp.get_context("spawn")           # JAX is not fork-safe
-    results = []
-    ordered = sorted(jobs, key=lambda j: (j[0], j[1], j[2]))   # each worker reuses its compiled filter
-    with ctx.Pool(workers, initializer=_init_worker, initargs=(config_dir,)) as pool:
-        for r in pool.imap_unordered(run_trial, ordered, chunksize=1):
-            progress(r)
-            results.append(r)
-    return results
+    # sorted by method so each worker reuses its compiled filter
+    return run_jobs(run_trial, jobs, _init_worker, (config_dir,), workers, progress,
+                    sort_key=lambda j: (j[0], j[1], j[2]))
 
 
 def summarize(results: list, methods) -> list:
