@@ -125,7 +125,7 @@ class FilterRuntime:
 
     def on_path(self, path, t: float):
         """The nominal planner's waypoints (W, d), oldest first, current target last."""
-        from .core.filters import as_path
+        from .methods.base import as_path
 
         self._good("path", as_path(path, len(self.filter.spec.model.position_indices)), t)
 

@@ -1,7 +1,9 @@
 """ROS-free PL-CBF core: models, constraints, policies, rollouts, volume, QP, filters, config."""
 from .config import ConfigError, build_filter, load_filter
-from .filters import FilterInfo, FilterParams, FilterSpec, SafetyFilter, make_params
-from .models import ControlAffineModel, Env, double_integrator, make_model
+from ..methods.base import FilterInfo, FilterParams, FilterSpec, make_params
+from ..methods.pl_cbf import SafetyFilter
+from ..models import ControlAffineModel, Env, make_model
+from ..models.double_integrator import double_integrator
 from .policies import Library, PolicyContext, build_library, register_policy
 from .snapshot import Snapshot, make_snapshot
 from .status import Status

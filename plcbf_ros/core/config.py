@@ -11,8 +11,9 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from .filters import QP_BACKENDS, FilterSpec, SafetyFilter, make_params
-from .models import make_model
+from ..methods.base import QP_BACKENDS, FilterSpec, make_params
+from ..methods.pl_cbf import SafetyFilter
+from ..models import make_model
 from .policies import build_library
 from .rollout import INTEGRATORS
 

@@ -19,7 +19,7 @@ from typing import Callable, NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
-from .models import ControlAffineModel
+from ..models.base import ControlAffineModel
 
 
 class PolicyContext(NamedTuple):
@@ -129,23 +129,6 @@ def nominal_plan(x, k, params, ctx: PolicyContext):
 def constant_input(x, k, params, ctx):
     """A constant input (e.g. the double integrator's pi_up = [0, +a_max]); clipped to the box."""
     return params["u"]
-
-
-# ----------------------------------------------------------------------------------------------
-# Double integrator (paper Sec. VI-A)
-# ----------------------------------------------------------------------------------------------
-@register_policy("stop", schema={"v_eps": "scalar"}, models=("double_integrator",), defaults={"v_eps": 0.1})
-def di_stop(x, k, params, ctx):
-    """pi_stop = -a_max sign(v) per axis until rest, smoothed: -a_max clip(v / v_eps, -1, 1)."""
-    v = x[2:4]
-    return -ctx.u_max * jnp.clip(v / params["v_eps"], -1.0, 1.0)
-
-
-@register_policy("go_to_goal", schema={"goal": "position", "kp": "scalar", "kd": "scalar"},
-                 models=("double_integrator",), defaults={"kp": 0.5, "kd": 1.0})
-def di_go_to_goal(x, k, params, ctx):
-    """PD attraction to a fixed goal, u = kp (goal - p) - kd v (saturated by the box)."""
-    return params["kp"] * (params["goal"] - x[0:2]) - params["kd"] * x[2:4]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -367,4 +350,4 @@ def _dispatcher(type_list, ptypes):
 
 
 # Scenario policy modules register themselves on import.
-from . import quadrotor_policies, vehicle_policies  # noqa: E402,F401
+from ..models import double_integrator, quadrotor_policies, vehicle_policies  # noqa: E402,F401

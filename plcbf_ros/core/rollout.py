@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 
 from . import constraints
-from .models import ControlAffineModel, Env
+from ..models.base import ControlAffineModel, Env
 from .policies import PolicyContext
 from .snapshot import Snapshot
 
@@ -31,13 +31,13 @@ def integrate_step(model: ControlAffineModel, u_of, x, k, env: Env, dt, integrat
     closed loop does: the robot holds each command for one control period). zoh=False: the
     policy is evaluated at every integrator stage (continuous-time feedback).
     integrator 'exact' (linear models, zoh only): x_next = Ad x + Bd u with the zero-order-hold
-    matrices of (A, B) (quadrotor.zoh_matrices), exact for the held input.
+    matrices of (A, B) (models.base.zoh_matrices), exact for the held input.
     """
     u_held = u_of(x, k) if zoh else None
     if integrator == "exact":
         if model.linear is None or not zoh:
             raise ValueError("integrator: 'exact' needs a linear model and policy_hold 'zoh'")
-        from .quadrotor import zoh_matrices
+        from ..models.base import zoh_matrices
 
         Ad, Bd = zoh_matrices(model.linear[0], model.linear[1], dt)
         return model.project(jnp.asarray(Ad, x.dtype) @ x + jnp.asarray(Bd, x.dtype) @ u_held)

@@ -27,8 +27,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..core.models import Env
-from ..core.vehicle import STATE_NAMES, INPUT_NAMES, VehicleParams, vehicle
+from ..models import Env
+from ..models.vehicle import STATE_NAMES, INPUT_NAMES, VehicleParams, vehicle
 
 LANES = (-4.0, 0.0, 4.0)
 LANE_WIDTH = 4.0

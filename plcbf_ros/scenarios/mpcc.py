@@ -44,8 +44,8 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
-from ..core.models import Env
-from ..core.vehicle import VehicleParams, vehicle
+from ..models import Env
+from ..models.vehicle import VehicleParams, vehicle
 
 NX, NU = 9, 3            # vehicle state + theta; [delta_dot, tau_dot, v_theta]
 PX, PY, PSI, R, BETA, V, DELTA, TAU, TH = range(9)

@@ -27,7 +27,8 @@ import dataclasses
 
 import numpy as np
 
-from ..core.quadrotor import INPUT_NAMES, STATE_NAMES, QuadrotorParams, linear_matrices, zoh_matrices
+from ..models.base import zoh_matrices
+from ..models.quadrotor import INPUT_NAMES, STATE_NAMES, QuadrotorParams, linear_matrices
 
 ARENA = 100.0
 BOUNCE_LO, BOUNCE_HI = 2.0, 98.0
@@ -206,7 +207,7 @@ GAINS = {"a_max": 8.0, "k_ang": 10.0, "kd_ang": 4.0, "kp_z": 4.0, "kd_z": 3.0, "
 
 def accel_to_input_np(x, a_xy, gains=GAINS, p: QuadrotorParams = QuadrotorParams()) -> np.ndarray:
     """NumPy attitude loop: motor forces that track a_xy at constant altitude and yaw (not clipped)."""
-    from ..core.quadrotor import wrench_matrix
+    from ..models.quadrotor import wrench_matrix
 
     a = np.asarray(a_xy, float)
     n = float(np.hypot(*a))
@@ -226,7 +227,7 @@ class WaypointPlanner:
 
     wp_idx starts at 1. Per command: if the target is within ``switch_radius`` (1 m), advance; then, if
     the target has been passed along its segment (d < 0), advance once more. The law tracks the
-    segment W[wp_idx - 1] -> W[wp_idx] (core.quadrotor_policies.waypoint_velocity). ``path`` =
+    segment W[wp_idx - 1] -> W[wp_idx] (models.quadrotor_policies.waypoint_velocity). ``path`` =
     W[0 .. wp_idx] after each call (what the filter's waypoint and retrace policies read).
     """
 

@@ -8,7 +8,8 @@ import yaml
 
 from plcbf_ros.core import policies
 from plcbf_ros.core.config import ConfigError, build_filter, load_filter
-from plcbf_ros.core.models import double_integrator, make_model
+from plcbf_ros.models import make_model
+from plcbf_ros.models.double_integrator import di_go_to_goal, di_stop, double_integrator
 from plcbf_ros.core.policies import PolicyContext, PolicyType, build_library
 from plcbf_ros.core.snapshot import make_snapshot
 
@@ -180,13 +181,13 @@ def test_policy_functions_values():
     ctx = PolicyContext(lo, hi, jnp.array([0.1, 0.2]), plan, jnp.asarray(2))
     x = jnp.array([1.0, -1.0, 0.05, -0.3])
     # stop: -a_max clip(v / v_eps)
-    u = policies.di_stop(x, 0, {"v_eps": jnp.asarray(0.1)}, ctx)
+    u = di_stop(x, 0, {"v_eps": jnp.asarray(0.1)}, ctx)
     np.testing.assert_allclose(u, [-0.25, 0.5], atol=1e-15)
     # nominal: plan rows, holding the last valid row past plan_len
     for k, expect in ((0, [0.1, 0.2]), (1, [0.3, 0.4]), (2, [0.3, 0.4]), (50, [0.3, 0.4])):
         np.testing.assert_array_equal(policies.nominal_plan(x, jnp.asarray(k), {}, ctx), expect)
     # go_to_goal: kp (goal - p) - kd v (unclipped here; the rollout clips)
-    u = policies.di_go_to_goal(x, 0, {"goal": jnp.array([2.0, 0.0]), "kp": jnp.asarray(0.5),
+    u = di_go_to_goal(x, 0, {"goal": jnp.array([2.0, 0.0]), "kp": jnp.asarray(0.5),
                                       "kd": jnp.asarray(2.0)}, ctx)
     np.testing.assert_allclose(u, [0.5 * 1.0 - 0.1, 0.5 * 1.0 + 0.6], atol=1e-15)
 

@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 
 from plcbf_ros.core.config import ConfigError, build_filter, load_filter
-from plcbf_ros.core.models import make_model
+from plcbf_ros.models import make_model
 from plcbf_ros.core.policies import PolicyContext, build_library, resolve_policy_type
-from plcbf_ros.core.quadrotor import (QuadrotorParams, STATE_NAMES, linear_matrices, quadrotor, wrench_matrix,
-                                      zoh_matrices)
+from plcbf_ros.models.base import zoh_matrices
+from plcbf_ros.models.quadrotor import QuadrotorParams, STATE_NAMES, linear_matrices, quadrotor, wrench_matrix
 from plcbf_ros.core.snapshot import make_snapshot
 from plcbf_ros.scenarios.quadrotor import WaypointPlanner
 

@@ -8,7 +8,8 @@ import pytest
 from plcbf_ros.core import rollout as rollout_mod
 from plcbf_ros.core.config import build_filter
 from plcbf_ros.core.constraints import make_constraint_params
-from plcbf_ros.core.models import default_env, double_integrator
+from plcbf_ros.models import default_env
+from plcbf_ros.models.double_integrator import double_integrator
 from plcbf_ros.core.policies import POLICY_TYPES, PolicyContext
 from plcbf_ros.core.snapshot import make_snapshot
 

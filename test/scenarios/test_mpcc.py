@@ -6,7 +6,7 @@ import numpy as np
 import osqp
 import pytest
 
-from plcbf_ros.core.vehicle import VehicleParams
+from plcbf_ros.models.vehicle import VehicleParams
 from plcbf_ros.scenarios.closed_loop import run_episode
 from plcbf_ros.scenarios.highway import HighwayWorld
 from plcbf_ros.scenarios.mpcc import MPCCPlanner

@@ -7,8 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from plcbf_ros.core.models import Env
-from plcbf_ros.core.vehicle import (VehicleParams, fiala_from_tan, fiala_lateral_force, slip_angles,
+from plcbf_ros.models import Env
+from plcbf_ros.models.vehicle import (VehicleParams, fiala_from_tan, fiala_lateral_force, slip_angles,
                                     tire_forces, vehicle)
 from plcbf_ros.scenarios.highway import HighwayWorld
 

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from .policies import register_policy
+from ..core.policies import register_policy
 
 G = 9.81
 WHEELBASE = 2.8          # a + b of the reference vehicle

@@ -1,4 +1,4 @@
-"""Control-affine models, x_dot = f(x, env) + g(x, env) u (paper eq. 1).
+"""The model interface: control-affine x_dot = f(x, env) + g(x, env) u (paper eq. 1).
 
 A model is data plus pure functions. ``env`` is the perceived operating condition
 (currently the friction estimate ``mu``) so that dynamics that depend on perception,
@@ -7,6 +7,7 @@ such as the highway vehicle's tire forces, take it as a traced argument.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Callable, NamedTuple
 
 import jax.numpy as jnp
@@ -85,52 +86,23 @@ class ControlAffineModel:
             raise ValueError(f"model '{self.name}': position_indices must name 2 or 3 states")
 
 
-def double_integrator(a_max: float = 0.5) -> ControlAffineModel:
-    """Planar double integrator p_dot = v, v_dot = u, |u_i| <= a_max (paper eq. 21)."""
-    if not a_max > 0:
-        raise ValueError("double_integrator: a_max must be > 0")
+@functools.lru_cache(maxsize=32)
+def _zoh_cached(A_bytes, B_bytes, n, m, dt):
+    from scipy.linalg import expm
 
-    def f(x, env):
-        return jnp.concatenate([x[2:4], jnp.zeros(2, dtype=x.dtype)])
-
-    def g(x, env):
-        return jnp.concatenate([jnp.zeros((2, 2)), jnp.eye(2)]).astype(x.dtype)
-
-    return ControlAffineModel(
-        name="double_integrator",
-        state_names=("px", "py", "vx", "vy"),
-        input_names=("ax", "ay"),
-        f=f,
-        g=g,
-        u_min=(-a_max, -a_max),
-        u_max=(a_max, a_max),
-        position_indices=(0, 1),
-    )
+    A = np.frombuffer(A_bytes).reshape(n, n)
+    B = np.frombuffer(B_bytes).reshape(n, m)
+    M = np.zeros((n + m, n + m))
+    M[:n, :n], M[:n, n:] = A * dt, B * dt
+    E = expm(M)
+    return E[:n, :n].copy(), E[:n, n:].copy()
 
 
-def _vehicle(**params):
-    from .vehicle import vehicle
+def zoh_matrices(A, B, dt: float):
+    """Exact zero-order-hold discretisation: x_{k+1} = Ad x_k + Bd u_k for u held over dt.
 
-    return vehicle(**params)
-
-
-def _quadrotor(**params):
-    from .quadrotor import quadrotor
-
-    return quadrotor(**params)
-
-
-MODELS: dict = {"double_integrator": double_integrator, "vehicle": _vehicle, "quadrotor": _quadrotor}
-
-
-def make_model(name: str, **params) -> ControlAffineModel:
-    """Build a registered model by name; unknown names raise a ValueError naming the key."""
-    if name not in MODELS:
-        raise ValueError(f"model: unknown model '{name}' (known: {sorted(MODELS)})")
-    try:
-        model = MODELS[name](**params)
-    except TypeError as exc:
-        raise ValueError(f"model.{name}: bad parameters {sorted(params)}: {exc}") from None
-    model.check()
-    return model
-
+    [[Ad, Bd], [0, I]] = expm([[A, B], [0, 0]] dt) (Van Loan); cached per (A, B, dt).
+    """
+    A = np.ascontiguousarray(A, dtype=np.float64)
+    B = np.ascontiguousarray(B, dtype=np.float64)
+    return _zoh_cached(A.tobytes(), B.tobytes(), A.shape[0], B.shape[1], float(dt))

@@ -20,12 +20,10 @@ tau_phi a force difference.) The system is linear, x' = A x + B u, with A^4 = 0 
 from __future__ import annotations
 
 import dataclasses
-import functools
-
 import jax.numpy as jnp
 import numpy as np
 
-from .models import ControlAffineModel
+from .base import ControlAffineModel
 
 STATE_NAMES = ("x", "y", "z", "vx", "vy", "vz", "phi", "theta", "psi", "p", "q", "r")
 INPUT_NAMES = ("u1", "u2", "u3", "u4")
@@ -77,28 +75,6 @@ def linear_matrices(p: QuadrotorParams = QuadrotorParams()):
     B[IP] = W[2] / p.Ix
     B[IR] = W[3] / p.Iz
     return A, B
-
-
-@functools.lru_cache(maxsize=32)
-def _zoh_cached(A_bytes, B_bytes, n, m, dt):
-    from scipy.linalg import expm
-
-    A = np.frombuffer(A_bytes).reshape(n, n)
-    B = np.frombuffer(B_bytes).reshape(n, m)
-    M = np.zeros((n + m, n + m))
-    M[:n, :n], M[:n, n:] = A * dt, B * dt
-    E = expm(M)
-    return E[:n, :n].copy(), E[:n, n:].copy()
-
-
-def zoh_matrices(A, B, dt: float):
-    """Exact zero-order-hold discretisation: x_{k+1} = Ad x_k + Bd u_k for u held over dt.
-
-    [[Ad, Bd], [0, I]] = expm([[A, B], [0, 0]] dt) (Van Loan); cached per (A, B, dt).
-    """
-    A = np.ascontiguousarray(A, dtype=np.float64)
-    B = np.ascontiguousarray(B, dtype=np.float64)
-    return _zoh_cached(A.tobytes(), B.tobytes(), A.shape[0], B.shape[1], float(dt))
 
 
 def quadrotor(**params) -> ControlAffineModel:

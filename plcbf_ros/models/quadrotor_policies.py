@@ -20,7 +20,7 @@ import math
 import jax.numpy as jnp
 import numpy as np
 
-from .policies import register_policy
+from ..core.policies import register_policy
 from .quadrotor import (IP, IPHI, IPSI, IQ, IR, ITHETA, IVX, IVY, IVZ, IX, IY, IZ, QuadrotorParams,
                         wrench_matrix)
 

@@ -27,7 +27,7 @@ import math
 
 import jax.numpy as jnp
 
-from .models import ControlAffineModel
+from .base import ControlAffineModel
 
 STATE_NAMES = ("px", "py", "psi", "r", "beta", "V", "delta", "tau")
 INPUT_NAMES = ("delta_dot", "tau_dot")

@@ -1,0 +1,1 @@
+"""Safety-filter methods, one file each, all with the same step interface (base.py)."""

@@ -1,0 +1,44 @@
+"""The planar double integrator (paper Sec. VI-A, eq. 21) and its policies (stop, go_to_goal)."""
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+from ..core.policies import register_policy
+from .base import ControlAffineModel
+
+
+def double_integrator(a_max: float = 0.5) -> ControlAffineModel:
+    """Planar double integrator p_dot = v, v_dot = u, |u_i| <= a_max (paper eq. 21)."""
+    if not a_max > 0:
+        raise ValueError("double_integrator: a_max must be > 0")
+
+    def f(x, env):
+        return jnp.concatenate([x[2:4], jnp.zeros(2, dtype=x.dtype)])
+
+    def g(x, env):
+        return jnp.concatenate([jnp.zeros((2, 2)), jnp.eye(2)]).astype(x.dtype)
+
+    return ControlAffineModel(
+        name="double_integrator",
+        state_names=("px", "py", "vx", "vy"),
+        input_names=("ax", "ay"),
+        f=f,
+        g=g,
+        u_min=(-a_max, -a_max),
+        u_max=(a_max, a_max),
+        position_indices=(0, 1),
+    )
+
+
+@register_policy("stop", schema={"v_eps": "scalar"}, models=("double_integrator",), defaults={"v_eps": 0.1})
+def di_stop(x, k, params, ctx):
+    """pi_stop = -a_max sign(v) per axis until rest, smoothed: -a_max clip(v / v_eps, -1, 1)."""
+    v = x[2:4]
+    return -ctx.u_max * jnp.clip(v / params["v_eps"], -1.0, 1.0)
+
+
+@register_policy("go_to_goal", schema={"goal": "position", "kp": "scalar", "kd": "scalar"},
+                 models=("double_integrator",), defaults={"kp": 0.5, "kd": 1.0})
+def di_go_to_goal(x, k, params, ctx):
+    """PD attraction to a fixed goal, u = kp (goal - p) - kd v (saturated by the box)."""
+    return params["kp"] * (params["goal"] - x[0:2]) - params["kd"] * x[2:4]
