@@ -188,6 +188,9 @@ class FilterRuntime:
         """
         u = self.fallback_command
         info, ms = None, 0.0
+        reset = getattr(self.filter, "reset", None)
+        if reset is not None:
+            reset()          # a fallback breaks any commitment (gatekeeper's trajectory is no longer followed)
         x = self.inputs["state"].value
         path = None if t is None else self._path(t)
         dropped = 0
@@ -196,7 +199,12 @@ class FilterRuntime:
                 t0 = time.perf_counter()
                 snap = self._snapshot()
                 dropped = self.obstacles_dropped
-                _, info = self.filter.step(x, snap, self.fallback_command, None, path)
+                if hasattr(self.filter, "step_with_state"):
+                    # a method with a commitment (gatekeeper): evaluate without committing to the fallback
+                    _, info, _ = self.filter.step_with_state(self.filter.state, x, snap, self.fallback_command,
+                                                             None, path)
+                else:
+                    _, info = self.filter.step(x, snap, self.fallback_command, None, path)
                 ms = (time.perf_counter() - t0) * 1e3
                 cand = np.asarray(info.u_policy)[int(np.argmax(info.H))]
                 if np.all(np.isfinite(cand)):

@@ -12,13 +12,13 @@ import numpy as np
 import yaml
 
 from ..methods.base import QP_BACKENDS, FilterSpec, make_params
-from ..methods.pl_cbf import SafetyFilter
+from .. import methods
 from ..models import make_model
 from .policies import build_library
 from .rollout import INTEGRATORS
 
 FILTER_KEYS = {
-    "model": str, "model_params": dict, "library_file": str, "library": list, "horizon": float, "dt": float,
+    "method": str, "model": str, "model_params": dict, "library_file": str, "library": list, "horizon": float, "dt": float,
     "integrator": str, "alpha": float, "qp_backend": str, "qp_solver": str, "robot_radius": float,
     "max_obstacles": int, "max_plan": int, "halfplanes": list, "state_lower": list, "state_upper": list,
     "fallback_command": list, "unroll": int, "max_path": int, "library_count": int, "tangent_layout": str, "verify_step": bool, "rollout_output": str, "obstacle_box": list, "gradient": str, "policy_hold": str,
@@ -122,8 +122,9 @@ def override_count(entries, count: int, key: str = "library") -> list:
     return out
 
 
-def build_filter(cfg: dict, base_dir=None, extra_keys=()) -> SafetyFilter:
-    """Validate a filter configuration mapping and build the SafetyFilter.
+def build_filter(cfg: dict, base_dir=None, extra_keys=()):
+    """Validate a filter configuration mapping and build the filter of its ``method`` (default pl_cbf:
+    a SafetyFilter; see plcbf_ros.methods).
 
     Keys: model, model_params, library_file | library, horizon [s], dt [s], integrator, alpha,
     qp_backend, qp_solver, robot_radius, max_obstacles, max_plan, halfplanes (flat list of
@@ -134,9 +135,20 @@ def build_filter(cfg: dict, base_dir=None, extra_keys=()) -> SafetyFilter:
     """
     if not isinstance(cfg, dict):
         raise ConfigError("filter configuration must be a mapping")
-    unknown = set(cfg) - set(FILTER_KEYS) - set(extra_keys)
+    method = _typed(cfg, "method", str, "pl_cbf")
+    if method not in methods.METHODS:
+        raise ConfigError(f"method: unknown '{method}' (known: {sorted(methods.METHODS)})")
+    unknown = set(cfg) - set(FILTER_KEYS) - methods.all_method_keys() - set(extra_keys)
     if unknown:
-        raise ConfigError(f"{sorted(unknown)[0]}: unknown parameter (known: {sorted(FILTER_KEYS)})")
+        raise ConfigError(f"{sorted(unknown)[0]}: unknown parameter (known: {sorted(FILTER_KEYS)} and the method "
+                          f"keys {sorted(methods.all_method_keys())})")
+    own = methods.method_keys(method)
+    for key in sorted(set(cfg) & (methods.all_method_keys() | methods.PL_CBF_ONLY_KEYS)):
+        if key in own or (key in methods.PL_CBF_ONLY_KEYS and method in ("pl_cbf", "pcbf")):
+            continue
+        raise ConfigError(f"{key}: does not apply to method '{method}' (its own keys: {sorted(own) or 'none'})")
+    options = {methods.short_name(method, key): _typed(cfg, key, typ, default)
+               for key, (typ, default, _) in methods.METHOD_OPTIONS[method].items()}
     if "model" not in cfg:
         raise ConfigError("model: missing")
     try:
@@ -170,6 +182,7 @@ def build_filter(cfg: dict, base_dir=None, extra_keys=()) -> SafetyFilter:
     count = _typed(cfg, "library_count", int, 0)
     if count:
         entries = override_count(entries, count, key)
+    entries = _method_entries(method, cfg, entries, key)
     try:
         library = build_library(entries, model, default_alpha=alpha, key=key)
     except ValueError as exc:
@@ -210,16 +223,47 @@ def build_filter(cfg: dict, base_dir=None, extra_keys=()) -> SafetyFilter:
                       verify_step=_typed(cfg, "verify_step", bool, False),
                       rollout_output=_typed(cfg, "rollout_output", str, "states"))
     try:
-        return SafetyFilter(spec, params)
+        return methods.build(method, spec, params, options)
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
 
 
-def load_filter(path, node_name: str = "safety_filter", overrides=None) -> SafetyFilter:
-    """Build a filter from a ROS 2 parameters file (its ``safety_filter: ros__parameters`` block)."""
+def _method_entries(method: str, cfg: dict, entries, key: str) -> list:
+    """The library entries a method uses: all of them, or the named backup (and nominal) policies."""
+    use = methods.POLICY_USE[method]
+    if use == "library":
+        return entries
+    if not isinstance(entries, list):
+        raise ConfigError(f"{key}: must be a non-empty list of policies")
+    names = [e.get("name") for e in entries if isinstance(e, dict)]
+    wanted = [("backup_policy", _typed(cfg, "backup_policy", str, ""))]
+    if use == "backup+nominal":
+        wanted.append(("nominal_policy", _typed(cfg, "nominal_policy", str, "nominal")))
+    out = []
+    for k, name in wanted:
+        if not name:
+            raise ConfigError(f"{k}: method '{method}' needs the name of a policy of {key} (one of {names})")
+        if name not in names:
+            raise ConfigError(f"{k}: no policy named '{name}' in {key} (policies: {names})")
+        entry = dict(entries[names.index(name)])
+        if "count" in entry:
+            raise ConfigError(f"{k}: policy '{name}' is a family ('count'); name a single policy")
+        out.append(entry)
+    if len(out) == 2 and out[0]["name"] == out[1]["name"]:
+        raise ConfigError(f"nominal_policy: must differ from backup_policy ('{out[0]['name']}')")
+    return out
+
+
+def load_filter(path, node_name: str = "safety_filter", overrides=None):
+    """Build a filter (any method) from a ROS 2 parameters file (its ``safety_filter: ros__parameters``
+    block). ``overrides`` replace keys; an override of None removes the key."""
     path = Path(path)
     params = dict(node_parameters(load_yaml(path, key=str(path)), node_name, str(path)))
-    params.update(overrides or {})
+    for k, v in (overrides or {}).items():
+        if v is None:
+            params.pop(k, None)
+        else:
+            params[k] = v
     return build_filter(params, base_dir=path.parent, extra_keys=NODE_ONLY_KEYS)
 
 

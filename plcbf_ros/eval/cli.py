@@ -15,9 +15,16 @@ def main(argv=None) -> int:
     hw.add_argument("--workers", type=int, default=1)
     hw.add_argument("--vref", type=float, default=10.0, help="MPCC target speed and initial speed [m/s]")
     hw.add_argument("--methods", nargs="*", default=None,
-                    help="subset, e.g. PL-CBF PCBF:stop (default: PL-CBF and PCBF stop/left/right)")
+                    help="rows to run, by method (pl_cbf, pcbf, mps, gatekeeper, backup_cbf) or display name, "
+                         "optionally :fallback, e.g. mps gatekeeper:stop PL-CBF (default: all 13 rows of Table I)")
     hw.add_argument("--planner", choices=("mpcc", "lane_keep"), default="mpcc")
-    hw.add_argument("--sweep-vref", action="store_true", help="compute the v_ref^max column instead")
+    hw.add_argument("--steps", type=int, default=280, help="steps per trial (0.05 s each; 280 = the paper's 14 s)")
+    hw.add_argument("--sweep-vref", action="store_true",
+                    help="compute the closed-loop v_ref^max column instead (bisection on 0.25 m/s, every layout "
+                         "must pass the full closed loop; writes vref_max.json)")
+    hw.add_argument("--vref-offline", action="store_true",
+                    help="compute the paper's offline v_ref^max instead (worst-case clearance of each fallback "
+                         "from the friction transition; writes vref_max_offline.json)")
     hw.add_argument("--plot", action="store_true", help="also draw the Fig. 2-like plot")
     hw.add_argument("--plot-trial", type=int, default=0)
     qd = sub.add_parser("quadrotor", help="Table II: warehouse quadrotor")
@@ -28,7 +35,14 @@ def main(argv=None) -> int:
     qd.add_argument("--workers", type=int, default=1)
     qd.add_argument("--policies", default="4,8,16,32,64", help="comma-separated P (headings; |Pi| = P + 1)")
     qd.add_argument("--stop-variant", default="", help="P values also run with stop added (|Pi| = P + 2)")
-    qd.add_argument("--no-retrace", action="store_true", help="skip the PCBF retrace row")
+    qd.add_argument("--baselines", default="mps,gatekeeper,backup_cbf,pcbf,mi_mpc",
+                    help="comma-separated baseline methods (retrace fallback; MI-MPC over P headings + nominal); "
+                         "'' for none")
+    qd.add_argument("--mi-mpc-policies", type=int, default=64, help="P of the MI-MPC row (the paper: 64)")
+    qd.add_argument("--mi-mpc-trials", type=int, default=None,
+                    help="run the MI-MPC row on the first N trials only (it is ~100x slower per step)")
+    qd.add_argument("--methods", nargs="*", default=None,
+                    help="subset of the rows, by method or display name with optional :fallback, e.g. mps PL-CBF:P=64")
     qd.add_argument("--steps", type=int, default=350, help="steps per trial (0.05 s each)")
     qd.add_argument("--sensing-range", type=float, default=13.0,
                     help="dynamic obstacles reach the filter within this surface distance [m] (inf: all, as the "

@@ -1,4 +1,4 @@
-"""Table I of the paper (highway with black ice): PL-CBF vs single-fallback PCBF, no ROS transport.
+"""Table I of the paper (highway with black ice): PL-CBF vs the single-fallback baselines, no ROS transport.
 
 Each trial samples one obstacle layout (scenarios.highway.sample_layout, seeded); every method
 runs the same layouts with the same simulator, MPCC nominal planner and filter functions that the
@@ -10,10 +10,13 @@ in the input box are counted separately (``qp_fallback``): the certified policy'
 applied there (Alg. 1 fallback; the research code does the same and does not count it), so the
 certificate is kept. ``any_fallback`` counts trials with either kind of step.
 
-Methods (the ``method`` strings of results.json):
-  PL-CBF  with Pi = {stop, left, right, nominal}  (config/highway_library.yaml)
-  PCBF    with a single fallback (``fallback`` = stop | left | right): the same machinery, a
-          one-policy library (paper Sec. II-B).
+Methods (the ``method`` strings of results.json; plcbf_ros.methods by name):
+  PL-CBF      with Pi = {stop, left, right, nominal}  (config/highway_library.yaml)
+  MPS, gatekeeper, Backup CBF, PCBF
+              each with a single fallback (``fallback`` = stop | left | right) picked from the same
+              library by ``backup_policy``; gatekeeper's nominal phase is the library's ``nominal``
+              (the MPCC plan). The paper gives MPS and gatekeeper with lane changes Fail counts but no
+              v_ref^max ("not applicable backups" for binary nominal/backup switching); we run all 13 rows.
 """
 from __future__ import annotations
 
@@ -27,7 +30,15 @@ import numpy as np
 
 from .pool import run_jobs
 
-METHODS = (("PL-CBF", "library"), ("PCBF", "stop"), ("PCBF", "left"), ("PCBF", "right"))
+FALLBACKS = ("stop", "left", "right")
+METHODS = tuple((m, fb) for m in ("MPS", "gatekeeper", "Backup CBF", "PCBF") for fb in FALLBACKS) + (("PL-CBF", "library"),)
+# Paper Table I: (fail / 50 at 10 m/s, v_ref^max [m/s] or None for N/A, ms per step on an Apple M4)
+PAPER = {"MPS:stop": (40, 2.50, 2.612), "MPS:left": (36, None, 2.612), "MPS:right": (43, None, 2.612),
+         "gatekeeper:stop": (40, 2.75, 4.143), "gatekeeper:left": (36, None, 4.143),
+         "gatekeeper:right": (46, None, 4.143), "Backup CBF:stop": (30, 2.75, 24.789),
+         "Backup CBF:left": (14, 5.00, 24.789), "Backup CBF:right": (16, 5.00, 24.789),
+         "PCBF:stop": (40, 2.75, 5.286), "PCBF:left": (18, 4.50, 5.286), "PCBF:right": (11, 5.00, 5.286),
+         "PL-CBF:library": (0, 10.00, 7.522)}
 EPISODE_STEPS = 280            # 14 s at dt = 0.05
 
 
@@ -46,17 +57,15 @@ class TrialResult:
     final_x: float
 
 
-def _filter_for(fallback: str, config_dir: Path):
-    from ..core.config import load_filter, load_library_entries, resolve_path
+def _filter_for(method: str, fallback: str, config_dir: Path):
+    """The filter of one table row (method display name, fallback policy name or 'library')."""
+    from ..core.config import load_filter
+    from .methods import overrides
 
     cfg = config_dir / "highway.yaml"
     if fallback == "library":
-        return load_filter(cfg)
-    entries = load_library_entries(resolve_path("highway_library.yaml", config_dir))
-    chosen = [e for e in entries if e["name"] == fallback]
-    if not chosen:
-        raise ValueError(f"fallback: no policy named '{fallback}' in highway_library.yaml")
-    return load_filter(cfg, overrides={"library": chosen})
+        return load_filter(cfg, overrides={"method": "pl_cbf"} if method == "PL-CBF" else overrides(method, fallback))
+    return load_filter(cfg, overrides=overrides(method, fallback))
 
 
 def _planner(v_ref: float, kind: str):
@@ -81,20 +90,22 @@ def _init_worker(config_dir: str, planner: str):
 
 
 def run_trial(job) -> TrialResult:
-    """One (method, fallback, trial, seed, v_ref) job in this process (filters cached per process)."""
+    """One (method, fallback, trial, seed, v_ref[, steps]) job in this process (filters cached per process)."""
     from ..core.status import Status
     from ..scenarios.closed_loop import run_episode
     from ..scenarios.highway import HighwayWorld, sample_layout
 
-    method, fallback, trial, seed, v_ref = job
+    method, fallback, trial, seed, v_ref, *rest = job
+    steps = rest[0] if rest else EPISODE_STEPS
     filters = _WORKER["filters"]
-    if fallback not in filters:
-        filters[fallback] = _filter_for(fallback, Path(_WORKER["config_dir"]))
-    filt = filters[fallback]
+    if (method, fallback) not in filters:
+        filters[(method, fallback)] = _filter_for(method, fallback, Path(_WORKER["config_dir"]))
+    filt = filters[(method, fallback)]
+    filt.reset()                       # methods with a commitment (gatekeeper) start each episode afresh
     layout = sample_layout(np.random.default_rng([seed, trial]))
     world = HighwayWorld(obstacles=layout, v0=v_ref)
     _set_v_ref(filt, v_ref)
-    ep = run_episode(world, _planner(v_ref, _WORKER["planner"]), filt, steps=EPISODE_STEPS, stop_on_collision=True)
+    ep = run_episode(world, _planner(v_ref, _WORKER["planner"]), filt, steps=steps, stop_on_collision=True)
     lost, qp_fb = count_fallbacks(ep.H, ep.status)
     return TrialResult(method, fallback, trial, v_ref, ep.failure, lost, qp_fb,
                        int(len(ep.u)), [float(v) for v in ep.filter_ms[1:]], float(np.min(ep.clearance)),
@@ -132,9 +143,9 @@ def _set_v_ref(filt, v_ref: float):
 
 
 def _parallel(jobs, config_dir, planner, workers, progress):
-    # sorted by fallback so each worker reuses its compiled filters
+    # sorted by row so each worker reuses its compiled filters
     return run_jobs(run_trial, jobs, _init_worker, (config_dir, planner), workers, progress,
-                    sort_key=lambda j: (j[1], j[2]))
+                    sort_key=lambda j: (j[0], j[1], j[2]))
 
 
 def summarize(results: list, methods=METHODS) -> list:
@@ -163,19 +174,30 @@ def summarize(results: list, methods=METHODS) -> list:
     return rows
 
 
-def table_markdown(rows, vmax=None) -> str:
+def table_markdown(rows, vmax=None, vmax_offline=None) -> str:
+    """Table I: our figures and the paper's (Apple M4 times) side by side."""
     lines = ["| Algorithm | Fallback | Fail (collision / off-road / loss of control) | Infeasible trials "
-             "(certificate lost) | QP-fallback trials (steps) | v_ref^max [m/s] | Time p50 / mean [ms] |",
-             "|---|---|---|---|---|---|---|"]
+             "(certificate lost) | QP-fallback trials (steps) | v_ref^max closed loop / offline [m/s] | "
+             "Time p50 / mean [ms] | paper: Fail, v_ref^max, ms |",
+             "|---|---|---|---|---|---|---|---|"]
+
+    def speed(table, key):
+        if not table or key not in table:
+            return "-"
+        return f"{table[key]:.2f}" if table[key] is not None else "< 0.25"
+
     for r in rows:
         fb = "Pi" if r["fallback"] == "library" else f"pi_{r['fallback']}"
         key = f"{r['method']}:{r['fallback']}"
-        v = "" if not vmax or key not in vmax else (f"{vmax[key]:.2f}" if vmax[key] is not None else "< 0.25")
         pct = 100.0 * r["failures"] / r["trials"]
+        paper = PAPER.get(key)
+        ptxt = "" if paper is None else (f"{paper[0]}/50, {'N/A' if paper[1] is None else f'{paper[1]:.2f}'}, "
+                                         f"{paper[2]:.1f}")
         lines.append(f"| {r['method']} | {fb} | {r['failures']}/{r['trials']} ({pct:.1f}%) = {r['collisions']} / "
                      f"{r['off_road']} / {r['loss_of_control']} | {r['infeasible']}/{r['trials']} | "
-                     f"{r['qp_fallback']}/{r['trials']} ({r['qp_fallback_steps']}/{r['steps']}) | {v} | "
-                     f"{r['ms_p50']:.3f} / {r['ms_mean']:.3f} |")
+                     f"{r['qp_fallback']}/{r['trials']} ({r['qp_fallback_steps']}/{r['steps']}) | "
+                     f"{speed(vmax, key)} / {speed(vmax_offline, key)} | "
+                     f"{r['ms_p50']:.3f} / {r['ms_mean']:.3f} | {ptxt} |")
     return "\n".join(lines) + "\n"
 
 
@@ -217,8 +239,9 @@ def main_highway(args) -> int:
     config_dir = str(resolve_path("highway.yaml", key="config").parent)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    methods = [m for m in METHODS if args.methods is None or f"{m[0]}:{m[1]}" in args.methods
-               or m[0] in args.methods]
+    from .methods import select
+
+    methods = select(METHODS, args.methods)
     done = {"n": 0}
     t0 = time.time()
 
@@ -228,6 +251,15 @@ def main_highway(args) -> int:
         print(f"\r  [{done['n']:4d}/{done['total']}] {r.method}:{r.fallback} trial {r.trial:3d} v_ref {r.v_ref:5.2f} "
               f"-> {tag:<16s} ({time.time() - t0:6.1f} s)", end="", flush=True)
 
+    if getattr(args, "vref_offline", False):
+        from ..scenarios.highway import sample_layout
+        from .vref_offline import offline_table
+
+        layouts = [sample_layout(np.random.default_rng([args.seed, t])) for t in range(args.trials)]
+        vmax = offline_table(methods, Path(config_dir), layouts)
+        (out / "vref_max_offline.json").write_text(json.dumps(vmax, indent=2))
+        print(json.dumps(vmax))
+        return 0
     if args.sweep_vref:
         done["total"] = "?"
         vmax = sweep_vref(methods, args.trials, args.seed, config_dir, args.planner, args.workers, progress)
@@ -235,17 +267,19 @@ def main_highway(args) -> int:
         (out / "vref_max.json").write_text(json.dumps(vmax, indent=2))
         print(json.dumps(vmax))
         return 0
-    jobs = [(m, fb, t, args.seed, args.vref) for (m, fb) in methods for t in range(args.trials)]
+    jobs = [(m, fb, t, args.seed, args.vref, args.steps) for (m, fb) in methods for t in range(args.trials)]
     done["total"] = len(jobs)
     results = _parallel(jobs, config_dir, args.planner, args.workers, progress)
     print()
     rows = summarize(results, methods)
     vmax_path = out / "vref_max.json"
     vmax = json.loads(vmax_path.read_text()) if vmax_path.exists() else None
+    off_path = out / "vref_max_offline.json"
+    vmax_off = json.loads(off_path.read_text()) if off_path.exists() else None
     (out / "results.json").write_text(json.dumps(rows, indent=2))
     (out / "trials.json").write_text(json.dumps([dataclasses.asdict(r) | {"ms": None} for r in results], indent=1))
     md = (f"Highway with black ice, {args.trials} trials at v_ref = {args.vref} m/s (seed {args.seed}, "
-          f"planner {args.planner}, sensing range 30 m)\n\n" + table_markdown(rows, vmax))
+          f"planner {args.planner}, sensing range 30 m)\n\n" + table_markdown(rows, vmax, vmax_off))
     (out / "results.md").write_text(md)
     print(md)
     if args.plot:

@@ -10,13 +10,16 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-COLORS = {"PL-CBF:library": "tab:green", "PCBF:stop": "tab:red", "PCBF:left": "tab:orange", "PCBF:right": "tab:purple"}
+# Fig. 2 of the paper: the four single-fallback baselines with the left lane change, and PL-CBF
+FIG2 = (("MPS", "left"), ("gatekeeper", "left"), ("Backup CBF", "left"), ("PCBF", "left"), ("PL-CBF", "library"))
+COLORS = {"PL-CBF:library": "tab:green", "MPS:left": "tab:red", "gatekeeper:left": "tab:brown",
+          "Backup CBF:left": "tab:purple", "PCBF:left": "tab:orange"}
 
 
 def plot_trial(path, config_dir, seed: int, trial: int, v_ref: float, planner: str, x_snapshot: float = 60.0):
     from ..scenarios.closed_loop import run_episode
     from ..scenarios.highway import LANES, ROAD_HALF_WIDTH, HighwayWorld, sample_layout
-    from .highway_eval import METHODS, _filter_for, _planner, _set_v_ref
+    from .highway_eval import _filter_for, _planner, _set_v_ref
 
     layout = sample_layout(np.random.default_rng([seed, trial]))
     fig, ax = plt.subplots(figsize=(14, 3.4))
@@ -29,8 +32,9 @@ def plot_trial(path, config_dir, seed: int, trial: int, v_ref: float, planner: s
     for ob in layout:
         ax.add_patch(plt.Circle((ob[0], ob[1]), ob[6], color="0.3"))
     snap = {}
-    for method, fallback in METHODS:
-        filt = _filter_for(fallback, Path(config_dir))
+    for method, fallback in FIG2:
+        filt = _filter_for(method, fallback, Path(config_dir))
+        filt.reset()
         _set_v_ref(filt, v_ref)
         world = HighwayWorld(obstacles=layout, v0=v_ref)
         best = {"d": np.inf}

@@ -1,4 +1,4 @@
-"""Table II of the paper (warehouse quadrotor): PL-CBF with P headings vs single-fallback PCBF (retrace).
+"""Table II of the paper (warehouse quadrotor): PL-CBF with P headings vs the baselines.
 
 Each trial samples the 45 dynamic obstacles of one warehouse (scenarios.quadrotor, seeded by
 [seed, trial]); every method runs the same trials with the same world, the waypoint nominal planner
@@ -13,6 +13,10 @@ Methods (``method:fallback`` strings of results.json):
   PL-CBF:P=<n>       P headings + the waypoint nominal (|Pi| = P + 1, the paper's rows)
   PL-CBF+stop:P=<n>  P headings + stop + nominal (|Pi| = P + 2, the research code's library)
   PCBF:retrace       the single retrace fallback (paper Sec. II-B: the same machinery, one policy)
+  MPS:retrace, gatekeeper:retrace, Backup CBF:retrace
+                     the switching and Backup CBF baselines with the same retrace fallback
+                     (config/quadrotor_baseline_library.yaml; gatekeeper's nominal phase: the waypoint nominal)
+  MI-MPC:P=<n>       mixed-integer MPC choosing one of the P headings + nominal (the paper: P = 64)
 """
 from __future__ import annotations
 
@@ -26,11 +30,14 @@ import numpy as np
 from .pool import run_jobs
 
 # Paper Table II (collision or infeasible / 100; ms per step on an Apple M4)
-PAPER = {"MPS": (77, 5.605), "gatekeeper": (68, 32.257), "Backup CBF": (74, 96.621), "PCBF:retrace": (79, 15.474),
+PAPER = {"MPS:retrace": (77, 5.605), "gatekeeper:retrace": (68, 32.257), "Backup CBF:retrace": (74, 96.621),
+         "PCBF:retrace": (79, 15.474),
          "MI-MPC:P=64": (73, 688.230), "PL-CBF:P=4": (8, 15.043), "PL-CBF:P=8": (6, 15.503),
          "PL-CBF:P=16": (5, 16.989), "PL-CBF:P=32": (3, 19.886), "PL-CBF:P=64": (0, 27.986)}
 LIBRARIES = {"PL-CBF": "quadrotor_library.yaml", "PL-CBF+stop": "quadrotor_library_stop.yaml",
-             "PCBF": "quadrotor_retrace_library.yaml"}
+             "MI-MPC": "quadrotor_library.yaml"}
+BASELINE_LIBRARY = "quadrotor_baseline_library.yaml"      # retrace + the waypoint nominal
+BASELINES = ("mps", "gatekeeper", "backup_cbf", "pcbf", "mi_mpc")
 
 
 @dataclasses.dataclass
@@ -52,21 +59,36 @@ class TrialResult:
     first_lost_step: int           # first step without a certified policy (-1: none)
 
 
-def methods_for(policies, stop_variant, retrace: bool = True) -> list:
-    out = [("PL-CBF", f"P={p}") for p in policies]
+def methods_for(policies, stop_variant, baselines=("pcbf",), mi_mpc_policies: int = 64) -> list:
+    """Table rows: the baselines (in the paper's order), then PL-CBF with each P (and the +stop variant)."""
+    from .methods import DISPLAY
+
+    unknown = [b for b in baselines if b not in BASELINES]
+    if unknown:
+        raise SystemExit(f"--baselines: unknown {unknown} (known: {list(BASELINES)})")
+    out = [(DISPLAY[b], f"P={mi_mpc_policies}" if b == "mi_mpc" else "retrace") for b in BASELINES if b in baselines]
+    out += [("PL-CBF", f"P={p}") for p in policies]
     out += [("PL-CBF+stop", f"P={p}") for p in stop_variant]
-    if retrace:
-        out.append(("PCBF", "retrace"))
     return out
 
 
 def filter_for(method: str, fallback: str, config_dir: Path):
+    """The filter of one table row (quadrotor.yaml with the row's method, library and P)."""
     from ..core.config import load_filter
+    from .methods import method_key, overrides
 
-    overrides = {"library_file": LIBRARIES[method]}
+    key = method_key(method)
+    if key in ("pl_cbf", "mi_mpc"):
+        ov = {"method": key, "library_file": LIBRARIES[method]}
+        if key == "mi_mpc":
+            ov["verify_step"] = None            # PL-CBF's exact step check; MI-MPC has its own formulation
+    else:
+        ov = overrides(method, fallback) | {"library_file": BASELINE_LIBRARY}
+        if key != "pcbf":
+            ov["verify_step"] = None            # PL-CBF/PCBF only (methods.PL_CBF_ONLY_KEYS)
     if fallback.startswith("P="):
-        overrides["library_count"] = int(fallback[2:])
-    return load_filter(config_dir / "quadrotor.yaml", overrides=overrides)
+        ov["library_count"] = int(fallback[2:])
+    return load_filter(config_dir / "quadrotor.yaml", overrides=ov)
 
 
 _WORKER: dict = {}
@@ -93,6 +115,7 @@ def run_trial(job) -> TrialResult:
         filters.clear()                       # one compiled filter per process at a time (memory)
         filters[key] = filter_for(method, fallback, Path(_WORKER["config_dir"]))
     filt = filters[key]
+    filt.reset()                       # methods with a commitment (gatekeeper) start each episode afresh
     world = WarehouseWorld.sampled(np.random.default_rng([seed, trial]), sensing_range=sensing)
     planner = WaypointPlanner(waypoints=world.waypoints)
     stats = {"max_sensed": 0, "dropped_steps": 0, "nearest_dropped": np.inf}
@@ -180,10 +203,14 @@ def main_quadrotor(args) -> int:
     for p in policies + stop_variant:
         if p < 1:
             raise SystemExit(f"--policies: every P must be >= 1, got {p}")
-    methods = methods_for(policies, stop_variant, retrace=not args.no_retrace)
+    from .methods import select
+
+    baselines = [b for b in str(args.baselines).split(",") if b]
+    methods = select(methods_for(policies, stop_variant, baselines, int(args.mi_mpc_policies)), args.methods)
     first = int(getattr(args, "first_trial", 0))
+    mi_trials = args.trials if args.mi_mpc_trials is None else min(args.trials, int(args.mi_mpc_trials))
     jobs = [(m, fb, t, args.seed, args.steps, float(args.sensing_range)) for (m, fb) in methods
-            for t in range(first, first + args.trials)]
+            for t in range(first, first + (mi_trials if m == "MI-MPC" else args.trials))]
     done = {"n": 0, "total": len(jobs)}
     t0 = time.time()
 

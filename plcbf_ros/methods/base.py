@@ -262,13 +262,15 @@ class HostFilter:
         path_arr, path_len = self._path_arrays(path)
         return (self.params, x, self._normalise_snapshot(snapshot), u_nom, plan_arr, plan_len, path_arr, path_len)
 
-    def _call_packed(self, jitted, pure, args):
-        """Run ``jitted(*args)`` (which returns _pack(pure(*args))) and unpack its leaves on the host."""
+    def _call_packed(self, jitted, pure, args, leaves: bool = False):
+        """Run ``jitted(*args)`` (which returns _pack(pure(*args))) and unpack on the host: (u, FilterInfo),
+        or with leaves=True the list of output leaves (methods that return more, e.g. their state)."""
         if self._layout is None:
             shapes = jax.eval_shape(pure, *args)
             self._layout = _layout_of(jax.tree_util.tree_leaves(shapes))
         # One device-to-host copy of one flat buffer (13 separate leaves cost ~0.2 ms here).
-        return _unpack(np.asarray(jitted(*args)), self._layout)
+        flat = np.asarray(jitted(*args))
+        return _unpack_leaves(flat, self._layout) if leaves else _unpack(flat, self._layout)
 
     def timed_step(self, x, snapshot, u_nom, plan=None, path=None):
         """step() plus its wall time in ms (blocking until the result is ready)."""
@@ -296,14 +298,19 @@ def _layout_of(leaves):
     return layout
 
 
-def _unpack(flat: np.ndarray, layout):
-    """Inverse of _pack on the host: (u, FilterInfo) of NumPy arrays with their original dtypes.
+def _unpack_leaves(flat: np.ndarray, layout) -> list:
+    """Inverse of _pack on the host: the output leaves as NumPy arrays with their original dtypes.
 
     The slices are precomputed (_layout_of): this runs on every step, and per-leaf shape
     arithmetic cost ~0.15 ms of Python here.
     """
-    leaves = [flat[a:b].reshape(shape) if dtype is None else flat[a:b].reshape(shape).astype(dtype)
-              for a, b, shape, dtype in layout]
+    return [flat[a:b].reshape(shape) if dtype is None else flat[a:b].reshape(shape).astype(dtype)
+            for a, b, shape, dtype in layout]
+
+
+def _unpack(flat: np.ndarray, layout):
+    """(u, FilterInfo) of NumPy arrays from a _pack'ed (u, FilterInfo)."""
+    leaves = _unpack_leaves(flat, layout)
     return leaves[0], FilterInfo(*leaves[1:])
 
 

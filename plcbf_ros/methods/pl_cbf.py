@@ -1,4 +1,4 @@
-"""The PL-CBF safety filter (paper Alg. 1) as one jitted step, plus the same-interface baselines.
+"""The PL-CBF safety filter (paper Alg. 1) as one jitted step; PCBF is the same with one policy.
 
     step(x, snapshot, u_nom[, plan, path]) -> (u, FilterInfo)
 

@@ -43,6 +43,8 @@ class ControlAffineModel:
         obstacles and half-planes act on these.
       project: applied after every integration step to keep states in their physical range
         (e.g. saturated actuator states); identity by default.
+      velocity_indices: indices of the velocity states (speed-based terminal sets of backup_cbf; the
+        vehicle's single speed state V, the planar or 3-D velocity of the others); () if none.
       linear: optional (A, B) NumPy matrices when the model is linear, x' = A x + B u (f = A x,
         g = B); enables the exact zero-order-hold integrator ('exact').
     """
@@ -56,6 +58,7 @@ class ControlAffineModel:
     u_max: tuple
     position_indices: tuple
     project: Callable = _identity_projection
+    velocity_indices: tuple = ()
     linear: tuple | None = dataclasses.field(default=None, compare=False, repr=False)
 
     @property

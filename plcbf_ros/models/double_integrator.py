@@ -27,6 +27,7 @@ def double_integrator(a_max: float = 0.5) -> ControlAffineModel:
         u_min=(-a_max, -a_max),
         u_max=(a_max, a_max),
         position_indices=(0, 1),
+        velocity_indices=(2, 3),
     )
 
 

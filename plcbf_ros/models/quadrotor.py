@@ -103,5 +103,6 @@ def quadrotor(**params) -> ControlAffineModel:
         u_min=(-p.u_max,) * 4,
         u_max=(p.u_max,) * 4,
         position_indices=(IX, IY),
+        velocity_indices=(IVX, IVY, IVZ),
         linear=(A, B),
     )

@@ -144,6 +144,7 @@ def vehicle(p: VehicleParams | None = None, **overrides) -> ControlAffineModel:
         u_min=(-p.delta_rate_max, -p.tau_rate_max),
         u_max=(p.delta_rate_max, p.tau_rate_max),
         position_indices=(0, 1),
+        velocity_indices=(5,),
         project=project,
     )
     return model

@@ -48,6 +48,10 @@ _REASON_STATUS = {"bad_names": Status.BAD_NAMES, "bad_size": Status.BAD_SIZE, "b
                   "bad_cloud": Status.BAD_CLOUD, "non_finite": None}
 
 
+METHOD_TITLES = {"pl_cbf": "PL-CBF", "pcbf": "PCBF", "mps": "MPS", "gatekeeper": "gatekeeper",
+                 "backup_cbf": "Backup CBF", "mi_mpc": "MI-MPC"}
+
+
 class SafetyFilterNode(Node):
     def __init__(self, **kwargs):
         super().__init__("safety_filter", automatically_declare_parameters_from_overrides=True, **kwargs)
@@ -93,6 +97,7 @@ class SafetyFilterNode(Node):
                     conv.rollout_markers(pos, 0, list(self.filter.policy_names), "map", None),
                     conv.path_from_positions(pos[0], "map", None), JointState(), PointCloud2(), Float64()):
             deserialize_message(serialize_message(msg), type(msg))
+        self.filter.reset()          # the warm-up steps must not leave a commitment behind (gatekeeper)
         q = {k: qos_by_name(self.cfg[f"{k}_qos"], f"{k}_qos") for k in ("state", "obstacles", "friction", "nominal")}
         perception = [
             self.create_subscription(JointState, self.cfg["state_topic"], self._on_state, q["state"]),
@@ -267,7 +272,8 @@ class SafetyFilterNode(Node):
     def _diagnostics(self, status: Status, detail: str, d, u=None, latency=None) -> DiagnosticArray:
         from .. import runtime as rt
 
-        values = {"status_code": int(status), "reason": status.reason}
+        values = {"status_code": int(status), "reason": status.reason,
+                  "method": getattr(self.filter, "method", "pl_cbf")}
         if d is not None and d.info is not None:
             info = d.info
             sel = int(info.selected)
@@ -291,7 +297,7 @@ class SafetyFilterNode(Node):
             values["nominal"] = [float(v) for v in d.u_nom]
         msg = DiagnosticArray()
         msg.header.stamp = self.get_clock().now().to_msg()
-        msg.status = [conv.diagnostic_status(f"{self.get_name()}: PL-CBF safety filter", self.get_fully_qualified_name(),
+        msg.status = [conv.diagnostic_status(f"{self.get_name()}: {METHOD_TITLES.get(values['method'], values['method'])} safety filter", self.get_fully_qualified_name(),
                                              rt.level_of(status), detail, values)]
         return msg
 

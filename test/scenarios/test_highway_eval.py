@@ -6,7 +6,8 @@ import pytest
 
 from plcbf_ros.eval import cli
 
-EXPECTED = [("PL-CBF", "library"), ("PCBF", "stop"), ("PCBF", "left"), ("PCBF", "right")]
+EXPECTED = [(m, fb) for m in ("MPS", "gatekeeper", "Backup CBF", "PCBF") for fb in ("stop", "left", "right")] + \
+    [("PL-CBF", "library")]
 KEYS = {"method", "fallback", "trials", "failures", "infeasible", "ms_p50", "ms_mean"}
 
 
@@ -32,14 +33,14 @@ def test_results_json_rows(eval_out):
         assert 0 <= r["infeasible_steps"] + r["qp_fallback_steps"] <= r["steps"]
         assert r["ms_p50"] > 0 and r["ms_mean"] > 0
     # seed 0 trial 0 (obstacles in the centre and right lanes on the ice): the library passes
-    assert rows[0]["failures"] == 0
+    assert rows[-1]["method"] == "PL-CBF" and rows[-1]["failures"] == 0
 
 
 def test_results_md_table(eval_out):
     out, _, _ = eval_out
     md = (out / "results.md").read_text()
     table = [ln for ln in md.splitlines() if ln.startswith("| ") and not ln.startswith("| Algorithm")]
-    assert len(table) == 4, md
+    assert len(table) == len(EXPECTED), md
     for line, (method, fb) in zip(table, EXPECTED):
         cells = [c.strip() for c in line.strip("|").split("|")]
         assert cells[0] == method
@@ -50,7 +51,7 @@ def test_results_md_table(eval_out):
 def test_trials_json_records(eval_out):
     out, _, _ = eval_out
     trials = json.loads((out / "trials.json").read_text())
-    assert len(trials) == 4
+    assert len(trials) == len(EXPECTED)
     assert sorted((t["method"], t["fallback"]) for t in trials) == sorted(EXPECTED)
     rows = {(r["method"], r["fallback"]): r for r in json.loads((out / "results.json").read_text())}
     for t in trials:

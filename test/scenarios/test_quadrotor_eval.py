@@ -10,12 +10,13 @@ from plcbf_ros.eval.quadrotor_eval import PAPER, methods_for, summarize, TrialRe
 def test_eval_one_short_trial(tmp_path):
     out = tmp_path / "t2"
     assert main(["quadrotor", "--trials", "1", "--steps", "12", "--policies", "4", "--stop-variant", "4",
-                 "--out", str(out)]) == 0
+                 "--baselines", "mps,gatekeeper,pcbf", "--out", str(out)]) == 0
     rows = json.loads((out / "results.json").read_text())
     trials = json.loads((out / "trials.json").read_text())
-    assert [(r["method"], r["fallback"]) for r in rows] == [("PL-CBF", "P=4"), ("PL-CBF+stop", "P=4"),
-                                                            ("PCBF", "retrace")]
-    assert [r["policies"] for r in rows] == [5, 6, None]
+    assert [(r["method"], r["fallback"]) for r in rows] == [("MPS", "retrace"), ("gatekeeper", "retrace"),
+                                                            ("PCBF", "retrace"), ("PL-CBF", "P=4"),
+                                                            ("PL-CBF+stop", "P=4")]
+    assert [r["policies"] for r in rows] == [None, None, None, 5, 6]
     for r in rows:
         t = [tr for tr in trials if tr["method"] == r["method"] and tr["fallback"] == r["fallback"]]
         assert len(t) == 1 and r["trials"] == 1
@@ -40,7 +41,7 @@ def _trial(method, fallback, trial, failure, lost):
 def test_summary_counts_collisions_and_lost_certificates_separately():
     res = [_trial("PL-CBF", "P=8", 0, None, 0), _trial("PL-CBF", "P=8", 1, None, 4),
            _trial("PL-CBF", "P=8", 2, "collision", 0), _trial("PL-CBF", "P=8", 3, "collision", 7)]
-    (row,) = summarize(res, methods_for([8], [], retrace=False))
+    (row,) = summarize(res, methods_for([8], [], baselines=()))
     assert (row["collisions"], row["infeasible"], row["fail_or_infeasible"]) == (2, 2, 3)
     assert row["infeasible_steps"] == 11 and row["failed_trials"] == [2, 3]
     assert row["ms_p50"] == 2.0 and row["policies"] == 9

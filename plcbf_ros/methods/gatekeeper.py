@@ -1,0 +1,104 @@
+"""gatekeeper (Agrawal, Chen, Panagou, T-RO 2024) on the common step interface.
+
+Every control step is an event. The candidates follow the nominal for a switching time of s steps
+and the backup after (switching.candidate_values), s in {K D, (K - 1) D, ..., D} (D =
+``switch_steps``, K = ``candidates``), searched downward: the first candidate whose value over its
+nominal phase plus a full backup horizon is positive is committed and the nominal command applied.
+If none is safe, the previous commitment is kept: the nominal while its nominal phase lasts
+(``remaining`` > 0 steps), then the backup policy. The nominal phase is predicted with the library's
+``nominal_policy`` (the planner's model: the MPCC plan on the highway, waypoint tracking on the
+quadrotor).
+
+The commitment is explicit state, ``GatekeeperState(remaining)`` (steps of nominal left in the
+committed trajectory), an input and an output of the pure step, so replay and batching are
+deterministic; GatekeeperFilter keeps it between calls for convenience (``state``, ``reset()``).
+
+FilterInfo (one policy row, the backup): H is the value of the trajectory applied (the committed
+candidate, or the previous commitment re-evaluated with today's snapshot); status NO_SAFE_POLICY
+when that is <= 0.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .base import FilterParams, FilterSpec, HostFilter, _pack
+from .switching import candidate_values, prepare, single_fallback_info
+
+
+class GatekeeperState(NamedTuple):
+    """remaining: () int32, nominal steps left in the committed trajectory (0: backup, or no commitment)."""
+
+    remaining: jnp.ndarray
+
+
+def initial_state() -> GatekeeperState:
+    return GatekeeperState(jnp.zeros((), jnp.int32))
+
+
+def pure_step(spec: FilterSpec, params: FilterParams, switch_steps: int, candidates: int, state: GatekeeperState,
+              x, snapshot, u_nom, plan, plan_len, path=None, path_len=None):
+    """One gatekeeper step: (u, FilterInfo, new state)."""
+    x, snap, env, ctx, u_clean, bad, x_ok, nom_ok = prepare(spec, params, x, snapshot, u_nom, plan, plan_len, path,
+                                                            path_len)
+    max_s = switch_steps * candidates
+    remaining = jnp.clip(state.remaining, 0, max_s)
+    search = switch_steps * jnp.arange(candidates, 0, -1)                 # K D, ..., D (downward)
+    switch = jnp.concatenate([jnp.zeros(1, jnp.int32), remaining[None].astype(jnp.int32), search.astype(jnp.int32)])
+    cand = candidate_values(spec, params, x, snap, env, ctx, switch, max_s, nominal_index=1)
+    H_search = cand.H[2:]
+    safe = (H_search > 0) & nom_ok
+    found = jnp.any(safe)
+    first = jnp.argmax(safe)                                              # the latest safe switching time
+    keep_nominal = nom_ok & (remaining > 0)                               # the previous commitment, continued
+    use_nominal = found | keep_nominal
+    u_backup = cand.u0[0]
+    u = jnp.where(use_nominal, ctx.u_nom, u_backup)
+    row = jnp.where(found, 2 + first, 1)
+    H = cand.H[row]
+    new_remaining = jnp.where(found, search[first] - 1, jnp.where(keep_nominal, remaining - 1, 0))
+    new_remaining = jnp.where(bad | ~nom_ok, 0, new_remaining).astype(jnp.int32)
+    u_nom_eff = jnp.where(nom_ok, u_clean, u_backup)
+    rollouts = cand.rollouts[row][None, : spec.horizon_steps + 1]
+    u, info = single_fallback_info(params, u, H, u_backup, u_nom_eff, use_nominal, bad, x_ok, nom_ok, rollouts,
+                                   spec.model.n)
+    return u, info, GatekeeperState(new_remaining)
+
+
+class GatekeeperFilter(HostFilter):
+    """gatekeeper with ``backup_policy`` and ``nominal_policy`` (library rows 0 and 1)."""
+
+    method = "gatekeeper"
+
+    def __init__(self, spec: FilterSpec, params: FilterParams, switch_steps: int = 5, candidates: int = 12):
+        if len(spec.library) != 2:
+            raise ValueError(f"nominal_policy: gatekeeper takes a backup and a nominal policy, got {len(spec.library)}")
+        if switch_steps < 1:
+            raise ValueError(f"gatekeeper_switch_steps: must be >= 1, got {switch_steps}")
+        if candidates < 1:
+            raise ValueError(f"gatekeeper_candidates: must be >= 1, got {candidates}")
+        self._init_host(spec, params)
+        self.switch_steps, self.candidates = int(switch_steps), int(candidates)
+        self._fn = lambda st, *a: pure_step(spec, a[0], self.switch_steps, self.candidates, st, *a[1:])
+        self._pure = jax.jit(lambda st, *a: _pack(self._fn(st, *a)))
+        self.state = initial_state()
+
+    def reset(self) -> None:
+        """Forget the commitment (start of an episode, or after the inputs went stale)."""
+        self.state = initial_state()
+
+    def step_with_state(self, state: GatekeeperState, x, snapshot, u_nom, plan=None, path=None):
+        """The pure step: (u, FilterInfo, new state); ``self.state`` is not touched."""
+        args = (GatekeeperState(np.int32(state.remaining)),) + self._inputs(x, snapshot, u_nom, plan, path)
+        leaves = self._call_packed(self._pure, self._fn, args, leaves=True)
+        from .base import FilterInfo
+
+        return leaves[0], FilterInfo(*leaves[1:-1]), GatekeeperState(np.int32(leaves[-1]))
+
+    def step(self, x, snapshot, u_nom, plan=None, path=None):
+        """Filter one nominal command with the held commitment. Returns (u (m,), FilterInfo)."""
+        u, info, self.state = self.step_with_state(self.state, x, snapshot, u_nom, plan, path)
+        return u, info
