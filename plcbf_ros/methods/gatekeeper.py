@@ -81,6 +81,7 @@ class GatekeeperFilter(HostFilter):
         if candidates < 1:
             raise ValueError(f"gatekeeper_candidates: must be >= 1, got {candidates}")
         self._init_host(spec, params)
+        self.policy_names = spec.library.names[:1]      # one FilterInfo row: the backup
         self.switch_steps, self.candidates = int(switch_steps), int(candidates)
         self._fn = lambda st, *a: pure_step(spec, a[0], self.switch_steps, self.candidates, st, *a[1:])
         self._pure = jax.jit(lambda st, *a: _pack(self._fn(st, *a)))
