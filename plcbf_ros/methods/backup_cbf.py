@@ -61,7 +61,10 @@ fraction of the input box under that row alone (volume.admissible_fraction; 0 wh
 bound of the fraction admissible under all rows; selected 0; u_policy (1, m) = pi_b(x); rollouts
 (1, N + 1, n) or (1, N + 1, d) (spec.rollout_output): the backup rollout from x; verify_scale 1.
 
-Cost: one jitted call (rollout, forward tangents, rows) -> one host QP -> a NumPy finalize.
+Cost: one jitted call (rollout, forward tangents, rows) -> one host QP -> a NumPy finalize. Measured
+(timed_step, median of 200 warm steps, float64, a shared 2-core CPU at load ~2, so +-40 % between runs):
+highway with the brake backup (61 rows) 0.6-1.05 ms per step (QP ~0.1-0.2 ms of it; PCBF stop 0.42 ms in
+the same runs); quadrotor with retrace (81 rows, 28 obstacle slots) 0.78-0.97 ms (PCBF retrace 0.74-0.80 ms).
 """
 from __future__ import annotations
 
@@ -82,6 +85,8 @@ DEFAULT_SOLVER = "daqp"
 # Accept a QP solution that violates a unit-normalised row or the box by at most this (plus a
 # relative part of |b|): an exact active-set solution is ~1e-15 off; anything worse is a failure.
 FEAS_TOL = 1e-7
+# tight tolerances for the iterative solvers a user may pick (their defaults leave rows violated ~1e-3)
+_SOLVER_OPTIONS = {"osqp": dict(eps_abs=1e-9, eps_rel=1e-9, polishing=True, max_iter=20000)}
 
 
 class Analysis(NamedTuple):
@@ -99,6 +104,14 @@ class Analysis(NamedTuple):
     status: jnp.ndarray       # () status before the QP
     bad_input: jnp.ndarray    # () state or snapshot non-finite
     rollouts: jnp.ndarray     # (1, N + 1, n or d)
+
+
+class HostBox(NamedTuple):
+    """NumPy copies of the params the host QP and finalize read (u_min, u_max, fallback_u)."""
+
+    u_min: np.ndarray
+    u_max: np.ndarray
+    fallback_u: np.ndarray
 
 
 def sample_indices(steps: int, stride: int) -> np.ndarray:
@@ -198,42 +211,44 @@ def analyze(spec: FilterSpec, terminal_speed: float, stride: int, params: Filter
 
 
 def solve_rows(u_nom, a, b, lo, hi, solver: str = DEFAULT_SOLVER):
-    """argmin ||u - u_nom||^2 s.t. a u >= b (rows), lo <= u <= hi; None when infeasible or failed."""
+    """argmin ||u - u_nom||^2 s.t. a u >= b (rows), lo <= u <= hi; None when infeasible or failed.
+
+    Rows are scaled to unit normals first; a row with a ~ 0 reads 0 >= b: dropped when b <= 0, the QP
+    is infeasible when b > 0. The returned solution is checked against every row and the box."""
     import qpsolvers
 
-    u_nom, a, b = np.asarray(u_nom, float), np.asarray(a, float), np.asarray(b, float)
-    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
-    if not (np.all(np.isfinite(a)) and np.all(np.isfinite(b)) and np.all(np.isfinite(u_nom))):
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    if not (np.isfinite(a).all() and np.isfinite(b).all()):
         return None
-    norms = np.linalg.norm(a, axis=1)
-    scale = np.max(np.abs(np.concatenate([lo, hi]))) + 1.0
-    flat = norms <= 1e-12 * (1.0 + np.abs(b) / scale)        # a ~ 0: the row reads 0 >= b
-    if np.any(flat & (b > 0)):
-        return None
-    keep = ~flat
-    an = a[keep] / norms[keep, None]
-    bn = b[keep] / norms[keep]
+    norms = np.sqrt(np.einsum("ij,ij->i", a, a))
+    flat = norms <= 1e-12
+    if flat.any():
+        if (b[flat] > 1e-12).any():
+            return None
+        a, b, norms = a[~flat], b[~flat], norms[~flat]
+    an = a / norms[:, None]
+    bn = b / norms
     m = len(u_nom)
-    kwargs = dict(eps_abs=1e-9, eps_rel=1e-9, polishing=True, max_iter=20000) if solver == "osqp" else {}
+    kwargs = _SOLVER_OPTIONS.get(solver, {})
     try:
-        sol = qpsolvers.solve_qp(np.eye(m), -u_nom, G=-an if len(bn) else None, h=-bn if len(bn) else None,
-                                 lb=lo, ub=hi, solver=solver, **kwargs)
+        sol = qpsolvers.solve_qp(np.eye(m), -np.asarray(u_nom, float), G=-an if len(bn) else None,
+                                 h=-bn if len(bn) else None, lb=lo, ub=hi, solver=solver, **kwargs)
     except Exception:  # a solver error is an infeasible QP here, never raised
         return None
     if sol is None:
         return None
     sol = np.asarray(sol, float).reshape(m)
-    if not np.all(np.isfinite(sol)):
+    if not np.isfinite(sol).all():
         return None
-    tol = FEAS_TOL * (1.0 + np.abs(bn))
-    if np.any(an @ sol < bn - tol) or np.any(sol < lo - FEAS_TOL * (1 + np.abs(lo))) or \
-            np.any(sol > hi + FEAS_TOL * (1 + np.abs(hi))):
+    if (an @ sol < bn - FEAS_TOL * (1.0 + np.abs(bn))).any() or (sol < lo - FEAS_TOL * (1.0 + np.abs(lo))).any() \
+            or (sol > hi + FEAS_TOL * (1.0 + np.abs(hi))).any():
         return None
     return sol
 
 
 def finalize(params, an, u_qp, feasible: bool, n: int):
-    """Fault rules on the QP's result (NumPy): (u (m,), FilterInfo of NumPy arrays)."""
+    """Fault rules on the QP's result (NumPy; params: anything with u_min, u_max, fallback_u, e.g. a HostBox):
+    (u (m,), FilterInfo of NumPy arrays)."""
     lo, hi = np.asarray(params.u_min), np.asarray(params.u_max)
     u_pol = np.asarray(an.u_policy)[0]
     u = np.asarray(u_qp, float) if feasible else u_pol
@@ -311,8 +326,8 @@ class BackupCBFFilter(HostFilter):
     def params(self, value: FilterParams):
         HostFilter.params.fset(self, value)
         # host copies of what the QP and finalize read every step (no device round trip per step)
-        self._host = FilterParams(*[None] * 3, np.asarray(self._params.u_min), np.asarray(self._params.u_max),
-                                  np.asarray(self._params.fallback_u))
+        self._host = HostBox(np.asarray(self._params.u_min), np.asarray(self._params.u_max),
+                             np.asarray(self._params.fallback_u))
 
     def reset(self) -> None:
         """Backup CBF keeps no state between steps."""
