@@ -34,15 +34,21 @@ Mixed-integer program (host, ``build_milp``), variables u in U = [u_min, u_max] 
   for the vehicle it keeps the steering rate (rad/s) and the torque rate (N m/s, box 1e4 times wider)
   comparable.
 
-Solver: the MILP above with HiGHS (scipy.optimize.milp), time limit ``time_limit`` per step.
-Measured justification (2-core Xeon, this container; quadrotor, warehouse trial 0, P = 64 + nominal,
-stride 4: about 1300 active rows, 73 columns of which 65 binary): HiGHS solves the L1 MILP in
-a median of 8.1 ms (90th percentile 16 ms) over 100 closed-loop steps; the same instances with the
-quadratic objective ||u - u_nom||^2 as an MIQP with SCIP 9 (pyscipopt 5.x, installed outside the
-project only for this measurement) took a median of 56 ms (90th percentile 125 ms), and the L1
-MILP with SCIP 30 ms: HiGHS's MILP is 7x faster than the MIQP, needs no new dependency (scipy is
-already required) and is the 1-norm formulation of the cited MI-MPC literature. (Numbers refreshed
-by bench code in test/methods/test_mi_mpc.py's docstring; see the report of the commit.)
+Solver: the MILP above with HiGHS (scipy.optimize.milp's solver; its feasibility-jump heuristic off,
+HIGHS_OPTIONS), time limit ``time_limit`` per step. Measured justification (shared 2-core Xeon; the
+programs of two 400-step closed-loop warehouse trials, seeds [0, 0] and [1, 0], P = 64 headings +
+nominal, stride 4: 65 x 21 = 1365 sampled rows before the reductions, a median of 21-28 active rows and 8-12
+candidate maneuvers after them; 204 of the 755 programs change the nominal), replayed with each solver:
+                                      all programs: median   programs that change u_nom: median / p90 / max
+  HiGHS, L1 MILP (this module)             2.2-2.9 ms          6-11 ms / 23-43 ms / 59-77 ms
+  SCIP 10 (pyscipopt 6.3), L1 MILP         0.9-1.0 ms          12-53 ms / 0.35-0.49 s / 1.8-2 s (time-outs)
+  SCIP 10, MIQP sum_j w_j^2 (u_j - u_nom,j)^2   7-9 ms         198-233 ms / 0.7-1.1 s / 2 s (time-outs)
+The quadratic objective (PL-CBF's) would cost 20-30x more exactly where the filter acts, with time-outs
+at 2 s, and a new dependency (pyscipopt); the 1-norm MILP is the formulation of the cited MI-MPC
+literature and HiGHS ships with scipy.
+Step time on the same machine (closed loop, medians over the warm steps): quadrotor P = 64: JAX 3.7 ms
+(rollouts + 4 tangents), MILP build 0.5 ms, HiGHS 1.6 ms (6-9 ms on steps that change u_nom), total
+6.0 ms (p90 12-14 ms); highway (P = 4, stride 4): 1.1 + 0.4 + 1.2 = 2.7 ms.
 
 If the solver finds no feasible point, fails, or times out without an incumbent, the maneuver with the
 largest H_i is applied through its own input pi_i(x) (status QP_INFEASIBLE when some H_i > 0, else
@@ -211,20 +217,50 @@ def build_milp(h_rows, g_rows, u_policy, u_nom, lo, hi, eps) -> MILP | None:
     return MILP(cost, integrality, bounds, LinearConstraint(A, lb, ub), r, candidates)
 
 
-def solve_milp(prob: MILP, m: int, time_limit: float):
-    """(u (m,) or None, selected or None, objective, nodes, status string) from HiGHS."""
-    res = milp(prob.c, integrality=prob.integrality, bounds=prob.bounds, constraints=prob.constraints,
-               options={"time_limit": float(time_limit), "disp": False})
-    nodes = getattr(res, "mip_node_count", None)
-    label = {0: "optimal", 1: "time_limit", 2: "infeasible", 3: "unbounded"}.get(res.status, "failed")
-    x = res.x
-    if x is None or res.status not in (0, 1) or not np.all(np.isfinite(x)):
-        return None, None, np.nan, nodes, label if x is None or res.status in (2, 3) else "failed"
+# HiGHS options beyond scipy.optimize.milp's: the feasibility-jump primal heuristic (HiGHS >= 1.9, on by
+# default) costs a fixed ~6 ms per call and never helps here (one binary row sum_i z_i = 1 and a few
+# dozen big-M rows): measured on the recorded quadrotor instances, the median solve drops from 6.8 to
+# 1.4 ms and the worst from 127 to 67 ms, objectives identical.
+HIGHS_OPTIONS = {"mip_heuristic_run_feasibility_jump": False}
+
+
+def _highs(prob: MILP, options: dict):
+    """HiGHS through scipy: milp's own steps (input checks, wrapper, status conversion) so that options
+    milp does not forward reach HiGHS; any failure of these private names falls back to milp itself.
+    Returns (status 0 optimal / 1 limit / 2 infeasible / 3 unbounded / 4 other, x or None, fun, nodes)."""
+    base = {k: v for k, v in options.items() if k in ("time_limit", "disp", "presolve", "node_limit", "mip_rel_gap")}
+    extra = {k: v for k, v in options.items() if k not in base}
+    if extra:
+        try:
+            from scipy.optimize._highspy._highs_wrapper import _highs_wrapper
+            from scipy.optimize._linprog_highs import _highs_to_scipy_status_message
+            from scipy.optimize._milp import _milp_iv
+
+            c, integrality, lb, ub, indptr, indices, data, b_l, b_u, opts = _milp_iv(
+                prob.c, prob.integrality, prob.bounds, prob.constraints, base)
+            res = _highs_wrapper(c, indptr, indices, data, b_l, b_u, lb, ub, integrality, {**opts, **extra})
+            status, _ = _highs_to_scipy_status_message(res.get("status", None), res.get("message", None))
+            x = res.get("x", None)
+            return status, None if x is None else np.asarray(x, float), res.get("fun", None), res.get("mip_node_count")
+        except (ImportError, AttributeError, TypeError, ValueError, KeyError):
+            pass
+    res = milp(prob.c, integrality=prob.integrality, bounds=prob.bounds, constraints=prob.constraints, options=base)
+    return res.status, res.x, res.fun, getattr(res, "mip_node_count", None)
+
+
+def solve_milp(prob: MILP, m: int, time_limit: float, options: dict | None = None):
+    """(u (m,) or None, selected maneuver or None, objective, nodes, status label) from HiGHS."""
+    opts = dict(HIGHS_OPTIONS if options is None else options)
+    opts.update(time_limit=float(time_limit), disp=False)
+    status, x, fun, nodes = _highs(prob, opts)
+    label = {0: "optimal", 1: "time_limit", 2: "infeasible", 3: "unbounded"}.get(status, "failed")
+    if x is None or status not in (0, 1) or x.shape != prob.c.shape or not np.all(np.isfinite(x)):
+        return None, None, np.nan, nodes, label if status != 0 else "failed"
     z = x[2 * m:]
     sel = int(np.argmax(z))
     if not z[sel] > 0.5:
         return None, None, np.nan, nodes, "failed"
-    return x[:m], sel, float(res.fun), nodes, label
+    return x[:m], sel, float(fun), nodes, label
 
 
 class MIMPCFilter(HostFilter):
@@ -235,11 +271,13 @@ class MIMPCFilter(HostFilter):
         gradient and verify_step are PL-CBF's and not read here).
       stride: every stride-th sample of each maneuver's rollout (from k = 1, plus k = N + 1) is constrained.
       time_limit: MIP solver time limit per step [s].
+      highs_options: HiGHS options (None: HIGHS_OPTIONS; {} for HiGHS's defaults); time_limit is added.
     """
 
     method = "mi_mpc"
 
-    def __init__(self, spec: FilterSpec, params: FilterParams, stride: int = 4, time_limit: float = 2.0):
+    def __init__(self, spec: FilterSpec, params: FilterParams, stride: int = 4, time_limit: float = 2.0,
+                 highs_options: dict | None = None):
         if isinstance(stride, bool) or not isinstance(stride, (int, np.integer)) or stride < 1:
             raise ValueError(f"mi_mpc_stride: must be an integer >= 1, got {stride!r}")
         if not (isinstance(time_limit, (int, float, np.floating)) and np.isfinite(time_limit) and time_limit > 0):
@@ -247,6 +285,7 @@ class MIMPCFilter(HostFilter):
         self._init_host(spec, params)
         self.stride = int(stride)
         self.time_limit = float(time_limit)
+        self.highs_options = dict(HIGHS_OPTIONS if highs_options is None else highs_options)
         self.sample_indices = sample_indices(spec.horizon_steps, self.stride)
         ks = self.sample_indices
         self._pure = lambda p, x, s, u, pl, n, w, nw: analyze(spec, ks, p, x, s, u, pl, n, w, nw)
@@ -304,7 +343,7 @@ class MIMPCFilter(HostFilter):
                 else:
                     self.last_rows, self.last_candidates = prob.rows, int(np.sum(prob.candidates))
                     u_mip, sel, self.last_objective, self.last_nodes, self.last_solver_status = solve_milp(
-                        prob, m, self.time_limit)
+                        prob, m, self.time_limit, self.highs_options)
                     self.last_solve_time = time.perf_counter() - t2
             except Exception:    # a solver failure is a fallback, never raised
                 u_mip, sel, self.last_solver_status = None, None, "failed"
