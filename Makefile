@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test bench table1 table2 venv clean
+.PHONY: demo test bench table1 table1-vref table2 venv clean
 
 venv: $(STAMP)
 
@@ -36,13 +36,19 @@ bench: $(STAMP)
 	$(PY) bench/ros_latency.py
 
 table1: $(STAMP)
+	$(PY) -m plcbf_ros.eval.cli highway --trials 50 --vref-offline --out out/table1
 	$(PY) -m plcbf_ros.eval.cli highway --trials 50 --workers 2 --out out/table1 --plot
 
-# Table II: PL-CBF with P = 4..64 headings (+ the research code's +stop library at P = 64) and PCBF retrace,
-# 100 warehouse trials each, into out/table2 (results.md, results.json, trials.json, quadrotor_fig3.png).
+# The closed-loop v_ref^max column of Table I (bisection over full closed loops; ~1 h on 2 cores)
+table1-vref: $(STAMP)
+	$(PY) -m plcbf_ros.eval.cli highway --trials 50 --workers 2 --sweep-vref --out out/table1
+
+# Table II: the baselines (MPS, gatekeeper, Backup CBF, PCBF with retrace; MI-MPC over 64 headings + nominal),
+# PL-CBF with P = 4..64 headings (+ the research code's +stop library at P = 64), 100 warehouse trials each,
+# into out/table2 (results.md, results.json, trials.json, quadrotor_fig3.png).
 table2: $(STAMP)
 	$(PY) -m plcbf_ros.eval.cli quadrotor --trials 100 --workers 2 --policies 4,8,16,32,64 --stop-variant 64 \
-		--out out/table2 --plot
+		--baselines mps,gatekeeper,backup_cbf,pcbf,mi_mpc --out out/table2 --plot
 
 clean:
 	rm -rf $(VENV) build *.egg-info

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import time
 from pathlib import Path
 
@@ -40,6 +39,7 @@ PAPER = {"MPS:stop": (40, 2.50, 2.612), "MPS:left": (36, None, 2.612), "MPS:righ
          "PCBF:stop": (40, 2.75, 5.286), "PCBF:left": (18, 4.50, 5.286), "PCBF:right": (11, 5.00, 5.286),
          "PL-CBF:library": (0, 10.00, 7.522)}
 EPISODE_STEPS = 280            # 14 s at dt = 0.05
+STOP_TERMINAL_SPEED = 0.5      # m/s: Backup CBF's terminal set for pi_stop (no invariant set is known for lane changes)
 
 
 @dataclasses.dataclass
@@ -65,7 +65,11 @@ def _filter_for(method: str, fallback: str, config_dir: Path):
     cfg = config_dir / "highway.yaml"
     if fallback == "library":
         return load_filter(cfg, overrides={"method": "pl_cbf"} if method == "PL-CBF" else overrides(method, fallback))
-    return load_filter(cfg, overrides=overrides(method, fallback))
+    ov = overrides(method, fallback)
+    if ov["method"] == "backup_cbf" and fallback == "stop":
+        # braking to rest is the one backup with a known terminal set here: at rest (V <= 0.5 m/s) in its lane
+        ov["backup_cbf_terminal_speed"] = STOP_TERMINAL_SPEED
+    return load_filter(cfg, overrides=ov)
 
 
 def _planner(v_ref: float, kind: str):
