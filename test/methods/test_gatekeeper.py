@@ -7,11 +7,9 @@ The switching steps K D, ..., D are searched downward and the first positive one
 (remaining = s - 1); without one the previous commitment is continued (u_nom while remaining > 0,
 decremented), else the backup's own input pi_stop(x) is applied.
 """
-from pathlib import Path
 
 import numpy as np
 import pytest
-import yaml
 
 from plcbf_ros.precision import enable_x64
 
@@ -22,66 +20,13 @@ from plcbf_ros.core.snapshot import make_snapshot  # noqa: E402
 from plcbf_ros.core.status import Status  # noqa: E402
 from plcbf_ros.methods.gatekeeper import GatekeeperState  # noqa: E402
 
-CONFIG = Path(__file__).resolve().parents[2] / "config" / "double_integrator.yaml"
+from di_reference import A_MAX, CONFIG, DT, box, di_step, pi_stop, switched_value  # noqa: E402
 D, K = 5, 4                         # gatekeeper_switch_steps, gatekeeper_candidates
 SEARCH = [D * j for j in range(K, 0, -1)]     # 20, 15, 10, 5
 FALLBACK = [-0.2, 0.125]
 
 
-def _di_constants():
-    block = yaml.safe_load(CONFIG.read_text())["/**/safety_filter"]["ros__parameters"]
-    lib = yaml.safe_load((CONFIG.parent / block["library_file"]).read_text())["policies"]
-    stop = next(p for p in lib if p["name"] == "stop")
-    nominal = next(p for p in lib if p["name"] == "nominal")
-    assert nominal["type"] == "nominal", "the reference holds the received command as the nominal policy"
-    assert block.get("policy_hold", "zoh") == "zoh", "the reference below holds inputs over dt"
-    assert block["integrator"] in ("rk4", "euler"), "the reference below implements rk4 and euler"
-    dt = float(block["dt"])
-    return dict(dt=dt, N=int(round(float(block["horizon"]) / dt)), integrator=block["integrator"],
-                a_max=float(block["model_params"]["a_max"]), r_robot=float(block["robot_radius"]),
-                v_eps=float(stop.get("params", {}).get("v_eps", 0.1)))
-
-
-C = _di_constants()
-DT, N, A_MAX, R_ROBOT = C["dt"], C["N"], C["a_max"], C["r_robot"]
-
-
-# ------------------------------------------------------------------------ NumPy reference
-def pi_stop(x):
-    return -A_MAX * np.clip(np.asarray(x[2:4], float) / C["v_eps"], -1.0, 1.0)
-
-
-def box(u):
-    return np.clip(np.asarray(u, float), -A_MAX, A_MAX)
-
-
-def di_step(x, u):
-    def f(z):
-        return np.concatenate([z[2:4], u])
-
-    if C["integrator"] == "euler":
-        return x + DT * f(x)
-    k1 = f(x)
-    k2 = f(x + 0.5 * DT * k1)
-    k3 = f(x + 0.5 * DT * k2)
-    k4 = f(x + DT * k3)
-    return x + DT / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
-
-
-def h_ref(x, t, obstacles):
-    obstacles = np.asarray(obstacles, float).reshape(-1, 7)
-    centres = obstacles[:, 0:2] + t * obstacles[:, 3:5]
-    return float(np.min(np.linalg.norm(x[0:2] - centres, axis=1) - obstacles[:, 6] - R_ROBOT))
-
-
-def candidate_value(x0, u_nom, s, obstacles):
-    x = np.asarray(x0, float)
-    u_hold = box(u_nom)
-    hs = [h_ref(x, 0.0, obstacles)]
-    for k in range(s + N):
-        x = di_step(x, u_hold if k < s else box(pi_stop(x)))
-        hs.append(h_ref(x, (k + 1) * DT, obstacles))
-    return min(hs)
+candidate_value = switched_value
 
 
 def gatekeeper_reference(remaining, x, u_nom, obstacles):

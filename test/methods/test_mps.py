@@ -6,11 +6,9 @@ integrator) and reads its constants straight from the YAML files, not from the l
 candidate holds the (clipped) nominal command for one period and runs the backup after; its value
 is the min of h over samples 0 .. N + 1. The backup from now is valued over samples 0 .. N.
 """
-from pathlib import Path
 
 import numpy as np
 import pytest
-import yaml
 
 from plcbf_ros.precision import enable_x64
 
@@ -20,66 +18,8 @@ from plcbf_ros.core.config import ConfigError, load_filter  # noqa: E402
 from plcbf_ros.core.snapshot import make_snapshot  # noqa: E402
 from plcbf_ros.core.status import Status  # noqa: E402
 
-CONFIG = Path(__file__).resolve().parents[2] / "config" / "double_integrator.yaml"
+from di_reference import A_MAX, CONFIG, DT, box, pi_stop, switched_value  # noqa: E402
 FALLBACK = [0.25, -0.125]          # non-zero, so the non-finite-state rule is visible
-
-
-def _di_constants():
-    """dt, N, integrator, a_max, robot radius and the stop policy's v_eps, read from the YAML files."""
-    block = yaml.safe_load(CONFIG.read_text())["/**/safety_filter"]["ros__parameters"]
-    lib = yaml.safe_load((CONFIG.parent / block["library_file"]).read_text())["policies"]
-    stop = next(p for p in lib if p["name"] == "stop")
-    assert block.get("policy_hold", "zoh") == "zoh", "the reference below holds inputs over dt"
-    assert block["integrator"] in ("rk4", "euler"), "the reference below implements rk4 and euler"
-    dt = float(block["dt"])
-    return dict(dt=dt, N=int(round(float(block["horizon"]) / dt)), integrator=block["integrator"],
-                a_max=float(block["model_params"]["a_max"]), r_robot=float(block["robot_radius"]),
-                v_eps=float(stop.get("params", {}).get("v_eps", 0.1)))
-
-
-C = _di_constants()
-DT, N, A_MAX, R_ROBOT = C["dt"], C["N"], C["a_max"], C["r_robot"]
-
-
-# ------------------------------------------------------------------------ NumPy reference
-def pi_stop(x):
-    return -A_MAX * np.clip(np.asarray(x[2:4], float) / C["v_eps"], -1.0, 1.0)
-
-
-def box(u):
-    return np.clip(np.asarray(u, float), -A_MAX, A_MAX)
-
-
-def di_step(x, u):
-    """One control period of p' = v, v' = u with u held."""
-    def f(z):
-        return np.concatenate([z[2:4], u])
-
-    if C["integrator"] == "euler":
-        return x + DT * f(x)
-    k1 = f(x)
-    k2 = f(x + 0.5 * DT * k1)
-    k3 = f(x + 0.5 * DT * k2)
-    k4 = f(x + DT * k3)
-    return x + DT / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
-
-
-def h_ref(x, t, obstacles):
-    obstacles = np.asarray(obstacles, float).reshape(-1, 7)
-    centres = obstacles[:, 0:2] + t * obstacles[:, 3:5]
-    return float(np.min(np.linalg.norm(x[0:2] - centres, axis=1) - obstacles[:, 6] - R_ROBOT))
-
-
-def switched_value(x0, u_nom, s, obstacles):
-    """min_{k=0..s+N} h(x_k, k dt) of: u_nom (boxed) for steps 0..s-1, pi_stop after."""
-    x = np.asarray(x0, float)
-    u_hold = box(u_nom)
-    hs = [h_ref(x, 0.0, obstacles)]
-    for k in range(s + N):
-        u = u_hold if k < s else box(pi_stop(x))
-        x = di_step(x, u)
-        hs.append(h_ref(x, (k + 1) * DT, obstacles))
-    return min(hs)
 
 
 def mps_reference(x, u_nom, obstacles):

@@ -10,13 +10,15 @@ from plcbf_ros.eval.quadrotor_eval import PAPER, methods_for, summarize, TrialRe
 def test_eval_one_short_trial(tmp_path):
     out = tmp_path / "t2"
     assert main(["quadrotor", "--trials", "1", "--steps", "12", "--policies", "4", "--stop-variant", "4",
-                 "--baselines", "mps,gatekeeper,pcbf", "--out", str(out)]) == 0
+                 "--baselines", "mps,gatekeeper,backup_cbf,pcbf,mi_mpc", "--mi-mpc-policies", "4",
+                 "--out", str(out)]) == 0
     rows = json.loads((out / "results.json").read_text())
     trials = json.loads((out / "trials.json").read_text())
     assert [(r["method"], r["fallback"]) for r in rows] == [("MPS", "retrace"), ("gatekeeper", "retrace"),
-                                                            ("PCBF", "retrace"), ("PL-CBF", "P=4"),
+                                                            ("Backup CBF", "retrace"), ("PCBF", "retrace"),
+                                                            ("MI-MPC", "P=4"), ("PL-CBF", "P=4"),
                                                             ("PL-CBF+stop", "P=4")]
-    assert [r["policies"] for r in rows] == [None, None, None, 5, 6]
+    assert [r["policies"] for r in rows] == [None, None, None, None, 5, 5, 6]
     for r in rows:
         t = [tr for tr in trials if tr["method"] == r["method"] and tr["fallback"] == r["fallback"]]
         assert len(t) == 1 and r["trials"] == 1
