@@ -32,6 +32,8 @@ bench: $(STAMP)
 	$(PY) bench/filter_step.py --scenario double_integrator
 	$(PY) bench/filter_step.py --scenario highway
 	$(PY) bench/filter_step.py --scenario quadrotor --policies 1,5,65,257,1025 --steps 1000
+	$(PY) bench/methods_step.py --scenario highway
+	$(PY) bench/methods_step.py --scenario quadrotor
 	$(PY) bench/mpcc_step.py
 	$(PY) bench/ros_latency.py
 
