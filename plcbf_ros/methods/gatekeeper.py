@@ -4,13 +4,16 @@ Every control step is an event. The candidates follow the nominal for a switchin
 and the backup after (switching.candidate_values), s in {K D, (K - 1) D, ..., D} (D =
 ``switch_steps``, K = ``candidates``), searched downward: the first candidate whose value over its
 nominal phase plus a full backup horizon is positive is committed and the nominal command applied.
-If none is safe, the previous commitment is kept: the nominal while its nominal phase lasts
-(``remaining`` > 0 steps), then the backup policy. The nominal phase is predicted with the library's
-``nominal_policy`` (the planner's model: the MPCC plan on the highway, waypoint tracking on the
-quadrotor).
+If none is safe, the previous commitment is kept: its stored nominal-phase inputs are applied in
+order while they last (``remaining`` > 0 steps), then the backup policy. The nominal phase of a new
+candidate is predicted with the library's ``nominal_policy`` (the planner's model: the MPCC plan on
+the highway, waypoint tracking on the quadrotor); the committed trajectory is replayed as it was
+certified, not re-planned by the nominal (a re-planning nominal would leave the certified
+trajectory: on the highway the MPCC steers back into its lane in the middle of a certified lane
+change).
 
-The commitment is explicit state, ``GatekeeperState(remaining)`` (steps of nominal left in the
-committed trajectory), an input and an output of the pure step, so replay and batching are
+The commitment is explicit state, ``GatekeeperState(remaining, inputs)`` (steps of nominal phase
+left and their inputs), an input and an output of the pure step, so replay and batching are
 deterministic; GatekeeperFilter keeps it between calls for convenience (``state``, ``reset()``).
 
 FilterInfo (one policy row, the backup): H is the value of the trajectory applied (the committed
@@ -25,18 +28,25 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .base import FilterParams, FilterSpec, HostFilter, _pack
+from .base import FilterInfo, FilterParams, FilterSpec, HostFilter, _pack
 from .switching import candidate_values, prepare, single_fallback_info
 
 
 class GatekeeperState(NamedTuple):
-    """remaining: () int32, nominal steps left in the committed trajectory (0: backup, or no commitment)."""
+    """remaining: () int32, nominal-phase steps left in the committed trajectory (0: backup, or no
+    commitment); inputs: (L, m) those steps' inputs, the next one first (L = switch_steps x candidates)."""
 
     remaining: jnp.ndarray
+    inputs: jnp.ndarray
 
 
-def initial_state() -> GatekeeperState:
-    return GatekeeperState(jnp.zeros((), jnp.int32))
+def initial_state(steps: int, m: int) -> GatekeeperState:
+    return GatekeeperState(np.zeros((), np.int32), np.zeros((steps, m)))
+
+
+def _shift(seq, by: int = 1):
+    """seq[by:] padded with its last row (the next commitment step first)."""
+    return jnp.concatenate([seq[by:], jnp.repeat(seq[-1:], by, axis=0)])
 
 
 def pure_step(spec: FilterSpec, params: FilterParams, switch_steps: int, candidates: int, state: GatekeeperState,
@@ -46,26 +56,30 @@ def pure_step(spec: FilterSpec, params: FilterParams, switch_steps: int, candida
                                                             path_len)
     max_s = switch_steps * candidates
     remaining = jnp.clip(state.remaining, 0, max_s)
+    stored = state.inputs
     search = switch_steps * jnp.arange(candidates, 0, -1)                 # K D, ..., D (downward)
     switch = jnp.concatenate([jnp.zeros(1, jnp.int32), remaining[None].astype(jnp.int32), search.astype(jnp.int32)])
-    cand = candidate_values(spec, params, x, snap, env, ctx, switch, max_s, nominal_index=1)
+    C = switch.shape[0]
+    replay = jnp.arange(C) == 1                                           # row 1: the commitment, replayed
+    seq = jnp.zeros((C,) + stored.shape, stored.dtype).at[1].set(stored)
+    cand = candidate_values(spec, params, x, snap, env, ctx, switch, max_s, nominal_index=1, replay=replay, seq=seq)
     H_search = cand.H[2:]
     safe = (H_search > 0) & nom_ok
     found = jnp.any(safe)
     first = jnp.argmax(safe)                                              # the latest safe switching time
-    keep_nominal = nom_ok & (remaining > 0)                               # the previous commitment, continued
-    use_nominal = found | keep_nominal
-    u_backup = cand.u0[0]
-    u = jnp.where(use_nominal, ctx.u_nom, u_backup)
+    keep = nom_ok & ~found & (remaining > 0)                              # the previous commitment, continued
+    u_backup = cand.u0[0, 0]
+    u = jnp.where(found, ctx.u_nom, jnp.where(keep, stored[0], u_backup))
     row = jnp.where(found, 2 + first, 1)
     H = cand.H[row]
-    new_remaining = jnp.where(found, search[first] - 1, jnp.where(keep_nominal, remaining - 1, 0))
+    new_remaining = jnp.where(found, search[first] - 1, jnp.where(keep, remaining - 1, 0))
     new_remaining = jnp.where(bad | ~nom_ok, 0, new_remaining).astype(jnp.int32)
+    new_inputs = jnp.where(found, _shift(cand.u0[2 + first]), _shift(stored))
     u_nom_eff = jnp.where(nom_ok, u_clean, u_backup)
     rollouts = cand.rollouts[row][None, : spec.horizon_steps + 1]
-    u, info = single_fallback_info(params, u, H, u_backup, u_nom_eff, use_nominal, bad, x_ok, nom_ok, rollouts,
+    u, info = single_fallback_info(params, u, H, u_backup, u_nom_eff, found | keep, bad, x_ok, nom_ok, rollouts,
                                    spec.model.n)
-    return u, info, GatekeeperState(new_remaining)
+    return u, info, GatekeeperState(new_remaining, new_inputs)
 
 
 class GatekeeperFilter(HostFilter):
@@ -85,19 +99,18 @@ class GatekeeperFilter(HostFilter):
         self.switch_steps, self.candidates = int(switch_steps), int(candidates)
         self._fn = lambda st, *a: pure_step(spec, a[0], self.switch_steps, self.candidates, st, *a[1:])
         self._pure = jax.jit(lambda st, *a: _pack(self._fn(st, *a)))
-        self.state = initial_state()
+        self.state = initial_state(self.switch_steps * self.candidates, spec.model.m)
 
     def reset(self) -> None:
         """Forget the commitment (start of an episode, or after the inputs went stale)."""
-        self.state = initial_state()
+        self.state = initial_state(self.switch_steps * self.candidates, self.spec.model.m)
 
     def step_with_state(self, state: GatekeeperState, x, snapshot, u_nom, plan=None, path=None):
         """The pure step: (u, FilterInfo, new state); ``self.state`` is not touched."""
-        args = (GatekeeperState(np.int32(state.remaining)),) + self._inputs(x, snapshot, u_nom, plan, path)
+        args = (GatekeeperState(np.int32(state.remaining), np.asarray(state.inputs, np.float64)),) + \
+            self._inputs(x, snapshot, u_nom, plan, path)
         leaves = self._call_packed(self._pure, self._fn, args, leaves=True)
-        from .base import FilterInfo
-
-        return leaves[0], FilterInfo(*leaves[1:-1]), GatekeeperState(np.int32(leaves[-1]))
+        return leaves[0], FilterInfo(*leaves[1:-2]), GatekeeperState(np.int32(leaves[-2]), leaves[-1])
 
     def step(self, x, snapshot, u_nom, plan=None, path=None):
         """Filter one nominal command with the held commitment. Returns (u (m,), FilterInfo)."""

@@ -25,7 +25,7 @@ def pure_step(spec: FilterSpec, params: FilterParams, x, snapshot, u_nom, plan, 
                                                             path_len)
     cand = candidate_values(spec, params, x, snap, env, ctx, jnp.array([0, 1]), 1)
     H_backup, H_nominal = cand.H[0], cand.H[1]
-    u_backup = cand.u0[0]
+    u_backup = cand.u0[0, 0]
     use_nominal = nom_ok & (H_nominal > 0)
     u = jnp.where(use_nominal, ctx.u_nom, u_backup)
     H = jnp.where(use_nominal, H_nominal, H_backup)

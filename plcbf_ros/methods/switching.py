@@ -23,7 +23,8 @@ from .base import FilterInfo, FilterParams, FilterSpec, _all_finite, _context
 
 
 class Candidates(NamedTuple):
-    """Values of the candidates (C,), their first inputs (C, m) and rollouts (C, L + 1, n or d)."""
+    """Values of the candidates (C,), their inputs over the first L steps (C, L, m; [:, 0] is the
+    input applied now) and rollouts (C, max_switch + N + 1, n or d)."""
 
     H: jnp.ndarray
     u0: jnp.ndarray
@@ -39,14 +40,17 @@ def _tile(tree, c):
 
 
 def switched_group(group: PolicyGroup) -> PolicyGroup:
-    """A policy group whose member q runs the nominal (q['nom']) before step q['s'] and the backup
-    (q['bk']) from it, both rows of ``group``'s stacked parameters; step 0 of the nominal phase is
-    the command received (ctx.u_nom). A stateful backup (retrace) keeps its memory through."""
+    """A policy group whose member q runs a nominal phase before step q['s'] and the backup (q['bk'],
+    a row of ``group``'s stacked parameters) from it. The nominal phase is either predicted
+    (q['replay'] False: ctx.u_nom at step 0, then the nominal policy q['nom']) or replayed
+    (q['replay'] True: the stored inputs q['seq'][k], a committed trajectory). A stateful backup
+    (retrace) keeps its memory through."""
     fn = group.fn
 
     def pick(k, q, ctx, u_n, u_b):
-        u = jnp.where(k < q["s"], u_n, u_b)
-        return jnp.where((k == 0) & (q["s"] > 0), ctx.u_nom, u)
+        predicted = jnp.where((k == 0) & (q["s"] > 0), ctx.u_nom, u_n)
+        stored = q["seq"][jnp.clip(k, 0, q["seq"].shape[0] - 1)]
+        return jnp.where(k < q["s"], jnp.where(q["replay"], stored, predicted), u_b)
 
     if not group.stateful:
         def pi(x, k, q, ctx):
@@ -66,33 +70,53 @@ def switched_group(group: PolicyGroup) -> PolicyGroup:
 
 
 def candidate_values(spec: FilterSpec, params: FilterParams, x, snapshot, env, ctx, switch, max_switch: int,
-                     nominal_index: int | None = None) -> Candidates:
+                     nominal_index: int | None = None, replay=None, seq=None) -> Candidates:
     """H(s) for each switching step of ``switch`` (C,) ints in [0, max_switch] (module docstring).
 
     The backup is library policy 0; the nominal phase uses library policy ``nominal_index`` (None:
-    only the received command, so every s must be 0 or 1).
+    only the received command, so every s must be 0 or 1). replay (C,) bools / seq (C, L, m): rows
+    whose nominal phase replays stored inputs instead (gatekeeper's committed trajectory).
+    Candidates.u0 holds each row's inputs over its first max(max_switch, 1) steps, (C, L, m).
     """
     lib = spec.library
     if len(lib.groups) != 1:
         raise ValueError("switching methods take one or two policies (backup_policy, nominal_policy)")
     group, gp = lib.groups[0], params.policy_params[0]
     C = switch.shape[0]
+    L = max(max_switch, 1)
+    m = spec.model.m
     p_bk = _row(gp, 0)
     p_nom = _row(gp, 1 if nominal_index is None else nominal_index)
-    q = {"bk": _tile(p_bk, C), "nom": _tile(p_nom, C), "s": switch, "_index": jnp.arange(C)}
+    replay = jnp.zeros(C, bool) if replay is None else replay
+    seq = jnp.zeros((C, L, m), x.dtype) if seq is None else seq
+    q = {"bk": _tile(p_bk, C), "nom": _tile(p_nom, C), "s": switch, "replay": replay, "seq": seq,
+         "_index": jnp.arange(C)}
     steps = max_switch + spec.horizon_steps
     z0 = jnp.concatenate([x, jnp.zeros(1, x.dtype)])[None]
-    _, (xs, u0) = batched_values(spec.model, (switched_group(group),), (q,), z0, env, ctx, snapshot,
-                                 params.constraints, spec.dt, steps, spec.integrator, spec.unroll,
-                                 spec.policy_hold == "zoh")
+    sgroup = switched_group(group)
+    _, (xs, _) = batched_values(spec.model, (sgroup,), (q,), z0, env, ctx, snapshot, params.constraints, spec.dt,
+                                steps, spec.integrator, spec.unroll, spec.policy_hold == "zoh")
     ks = jnp.arange(steps + 1)
     h = jax.vmap(lambda xc: jax.vmap(lambda xk, k: constraints.h(xk, k * spec.dt, snapshot, params.constraints,
                                                                  spec.model.position_indices))(xc, ks))(xs)
     live = ks[None, :] <= (switch[:, None] + spec.horizon_steps)
     H = jnp.min(jnp.where(live, h, jnp.inf), axis=1)
+    # the inputs each row applied over its first L steps (its nominal phase, for a commitment)
+    if sgroup.stateful:
+        mem = jax.vmap(lambda qc: sgroup.init_state(qc, ctx))(q)
+
+        def u_at(qc, xk, k, mc):
+            return sgroup.fn(xk, k, qc, ctx, mc)[0]
+    else:
+        mem = jnp.zeros(C)
+
+        def u_at(qc, xk, k, mc):
+            return sgroup.fn(xk, k, qc, ctx)
+    U = jax.vmap(lambda qc, xc, mc: jax.vmap(lambda xk, k: u_at(qc, xk, k, mc))(xc[:L], ks[:L]))(q, xs, mem)
+    U = jnp.clip(U, ctx.u_min, ctx.u_max)
     if spec.rollout_output == "positions":
         xs = xs[:, :, jnp.asarray(spec.model.position_indices)]
-    return Candidates(H, u0, xs)
+    return Candidates(H, U, xs)
 
 
 def inputs_ok(x, snapshot, u_nom, plan, path):

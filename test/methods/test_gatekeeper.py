@@ -4,7 +4,8 @@ Reference (written from the definition, constants from the YAML files): a candid
 step s holds the boxed u_nom over step 0, follows the nominal policy (here: the received command
 held, no plan) over steps 1 .. s-1 and pi_stop after; its value is min h over samples 0 .. s + N.
 The switching steps K D, ..., D are searched downward and the first positive one is committed
-(remaining = s - 1); without one the previous commitment is continued (u_nom while remaining > 0,
+(remaining = s - 1); without one the previous commitment is continued (its stored inputs, here the
+u_nom it was made with, while remaining > 0,
 decremented), else the backup's own input pi_stop(x) is applied.
 """
 
@@ -53,8 +54,11 @@ def snap(obstacles, filt):
     return make_snapshot(np.asarray(obstacles, float).reshape(-1, 7), 1.0, filt.spec.max_obstacles)
 
 
-def st(r):
-    return GatekeeperState(np.int32(r))
+def st(r, u_nom=None):
+    """A commitment with r steps left whose stored inputs are the boxed u_nom (the DI nominal policy holds
+    the received command, so that is what a commitment made with this u_nom stores)."""
+    u = COAST if u_nom is None else u_nom
+    return GatekeeperState(np.int32(r), np.tile(box(u), (D * K, 1)))
 
 
 OBSTACLE = np.array([[0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]])
@@ -111,6 +115,20 @@ def test_none_safe_keeps_previous_commitment(gk):
     assert float(info.H[0]) == pytest.approx(candidate_value(x, COAST, 3, OBSTACLE), abs=1e-8)
     assert float(info.H[0]) == pytest.approx(0.05, abs=1e-6)
     assert int(info.status) == Status.OK
+
+
+def test_kept_commitment_replays_its_stored_inputs_not_the_live_nominal(gk):
+    """The committed trajectory is applied as certified: its stored inputs, whatever the nominal says now,
+    and its value is re-evaluated for those inputs (here braking along x for 3 steps, then pi_stop)."""
+    x = _on_axis(_px_with_backup_value(0.2))
+    stored = np.array([-0.3, 0.0])
+    assert all(candidate_value(x, COAST, s, OBSTACLE) < -0.04 for s in SEARCH)
+    u, info, new = gk.step_with_state(st(3, stored), x, snap(OBSTACLE, gk), COAST)
+    np.testing.assert_array_equal(u, stored)
+    assert int(new.remaining) == 2
+    np.testing.assert_array_equal(new.inputs[0], stored)
+    assert float(info.H[0]) == pytest.approx(candidate_value(x, stored, 3, OBSTACLE), abs=1e-8)
+    assert candidate_value(x, stored, 3, OBSTACLE) > candidate_value(x, COAST, 3, OBSTACLE) + 1e-3
 
 
 def test_none_safe_and_commitment_over_applies_backup(gk):
@@ -205,7 +223,7 @@ def test_matches_reference_on_2d_moving_obstacles(gk):
         if min(abs(v) for v in values) < 1e-6:
             continue                      # on a boundary: either answer is right
         u_ref, H_ref, r_ref = gatekeeper_reference(remaining, x, u_nom, obs)
-        u, info, new = gk.step_with_state(st(remaining), x, snap(obs, gk), u_nom)
+        u, info, new = gk.step_with_state(st(remaining, u_nom), x, snap(obs, gk), u_nom)
         committed = next((s for s in SEARCH if values[SEARCH.index(s)] > 0), None)
         outcomes.add(committed if committed is not None else ("kept" if remaining > 0 else "backup"))
         np.testing.assert_allclose(u, u_ref, atol=1e-10)
@@ -219,8 +237,8 @@ def test_same_inputs_same_outputs(gk):
     x = np.array([-4.0, 0.3, 0.9, -0.1])
     obs = np.array([[0.0, 0.0, 0.0, -0.1, 0.05, 0.0, 1.0]])
     u_nom = np.array([0.2, 0.05])
-    a = gk.step_with_state(st(4), x, snap(obs, gk), u_nom)
-    b = gk.step_with_state(st(4), x, snap(obs, gk), u_nom)
+    a = gk.step_with_state(st(4, u_nom), x, snap(obs, gk), u_nom)
+    b = gk.step_with_state(st(4, u_nom), x, snap(obs, gk), u_nom)
     np.testing.assert_array_equal(a[0], b[0])
     for la, lb in zip(a[1], b[1]):
         np.testing.assert_array_equal(np.asarray(la), np.asarray(lb))
