@@ -2,6 +2,8 @@
 #   safety_filter --ros-args --params-file config/quadrotor.yaml [-p library_count:=16]
 /**/safety_filter:    # this node in any namespace (ros2 run ... -r __ns:=/robot1)
   ros__parameters:
+    method: pl_cbf            # pl_cbf | mi_mpc with this library; pcbf | mps | gatekeeper | backup_cbf with
+                              # library_file: quadrotor_baseline_library.yaml, backup_policy: retrace (README: Methods)
     model: quadrotor          # 12 states [x y z vx vy vz phi theta psi p q r], 4 motor-force deviations
     library_file: quadrotor_library.yaml   # P headings + the waypoint nominal (|Pi| = P + 1)
     library_count: 0          # 0: the library's count (P = 64); else P headings
@@ -14,7 +16,7 @@
     barrier_margin: 0.1       # QP keeps H >= 0.1 m (sampled-data gap; certification still H > 0)
     rollout_output: positions # FilterInfo.rollouts (P, 81, 2): what markers and plots use
     obstacle_box: [2.0, 98.0, 2.0, 98.0]   # dynamic obstacles predicted to bounce off the arena walls (one mirror reflection)
-    verify_step: true         # exact rollout check of the QP input, backtracking toward the policy (filters.verify_step)
+    verify_step: true         # exact rollout check of the QP input, backtracking toward the policy (methods/pl_cbf.py, verify_step); pl_cbf / pcbf only
     robot_radius: 2.3         # m: 1.0 m airframe + 1.3 m safety margin (research code)
     max_obstacles: 28         # 16 static + 12 sensed dynamic (nearest kept beyond; at most 9 were sensed at once in Table II)
     max_path: 16              # waypoints of nominal_path kept (newest)

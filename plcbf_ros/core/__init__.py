@@ -1,4 +1,4 @@
-"""ROS-free PL-CBF core: models, constraints, policies, rollouts, volume, QP, filters, config."""
+"""What the safety-filter methods share (ROS-free): constraints, policies, rollouts, volume, QP, config."""
 from .config import ConfigError, build_filter, load_filter
 from ..methods.base import FilterInfo, FilterParams, FilterSpec, make_params
 from ..methods.pl_cbf import SafetyFilter

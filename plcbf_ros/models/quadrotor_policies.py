@@ -2,7 +2,7 @@
 nominal and retrace.
 
 Every policy commands a planar acceleration a_xy, holds the altitude and the yaw, and ends in the same
-attitude loop (the research code's gains), for the state order of core/quadrotor.py:
+attitude loop (the research code's gains), for the state order of models/quadrotor.py:
   a_xy <- a_xy * min(1, a_max / ||a_xy||)                       (xy saturation)
   a_z = kp_z (z_ref - z) - kd_z vz
   theta_des = a_x / g,  phi_des = -a_y / g,  F = m a_z

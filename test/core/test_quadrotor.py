@@ -1,6 +1,6 @@
-"""Warehouse quadrotor model and policies (plcbf_ros/core/quadrotor.py, quadrotor_policies.py, the
+"""Warehouse quadrotor model and policies (plcbf_ros/models/quadrotor.py, quadrotor_policies.py, the
 count expansion and the exact integrator) against NumPy written from the equations
-(core/quadrotor.py module docstring; shared/reference/quadrotor.md sections 1-2)."""
+(models/quadrotor.py module docstring; shared/reference/quadrotor.md sections 1-2)."""
 import copy
 import math
 from pathlib import Path

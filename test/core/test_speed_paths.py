@@ -9,7 +9,7 @@
 3. Libraries above SINGLE_GROUP_MAX with several types (one group per type, Library.order): per-policy
    H, pi(x), rollouts and the held-step condition of a 20-policy mixed quadrotor library against
    one-policy libraries and against NumPy.
-4. filters.verify_step (config/quadrotor.yaml ships it): in a sampled warehouse closed loop, the
+4. methods.pl_cbf.verify_step (config/quadrotor.yaml ships it): in a sampled warehouse closed loop, the
    applied command is the candidate u(l) = pi + l (u_qp - pi), l in BACKTRACK, that the rule picks,
    with H_next(u(l)) from a NumPy rollout and u_qp from an independent solve of the QP.
 """
@@ -256,7 +256,7 @@ def test_infinite_state_bounds_are_left_out():
 
 
 # ================================================================ NumPy quadrotor (from the equations)
-# airframe, gains and library parameters of config/quadrotor.yaml and core/quadrotor_policies.py docstrings
+# airframe, gains and library parameters of config/quadrotor.yaml and models/quadrotor_policies.py docstrings
 G, MASS, IXX, IYY, IZZ, ARM, NU, U_MAX = 9.8, 3.0, 0.5, 0.5, 0.5, 0.3, 0.1, 10.0
 QDT, QSTEPS, QROBOT_R, QALPHA, QEPS = 0.05, 80, 2.3, 6.0, 0.1
 A_MAX_XY, K_ANG, KD_ANG, KP_Z, KD_Z = 8.0, 10.0, 4.0, 4.0, 3.0

@@ -69,3 +69,14 @@ def switched_value(x0, u_nom, s, obstacles):
         x = di_step(x, u_hold if k < s else box(pi_stop(x)))
         hs.append(h_ref(x, (k + 1) * DT, obstacles))
     return min(hs)
+
+
+def random_inputs(rng, count: int = 10):
+    """(x, u_nom) pairs: random states and nominals, every other nominal with one NaN / inf / huge entry."""
+    specials = [np.nan, np.inf, -np.inf, 1e9, -1e9]
+    for i in range(count):
+        x = np.array([rng.uniform(-5, 1), rng.uniform(-2, 2), rng.uniform(-3, 3), rng.uniform(-3, 3)])
+        u_nom = rng.uniform(-5, 5, size=2)
+        if i % 2:
+            u_nom[rng.integers(2)] = specials[(i // 2) % len(specials)]
+        yield x, u_nom

@@ -21,7 +21,7 @@ from plcbf_ros.core.snapshot import make_snapshot  # noqa: E402
 from plcbf_ros.core.status import Status  # noqa: E402
 from plcbf_ros.methods.gatekeeper import GatekeeperState  # noqa: E402
 
-from di_reference import A_MAX, CONFIG, DT, box, di_step, pi_stop, switched_value  # noqa: E402
+from di_reference import A_MAX, CONFIG, DT, box, di_step, pi_stop, random_inputs, switched_value  # noqa: E402
 D, K = 5, 4                         # gatekeeper_switch_steps, gatekeeper_candidates
 SEARCH = [D * j for j in range(K, 0, -1)]     # 20, 15, 10, 5
 FALLBACK = [-0.2, 0.125]
@@ -291,12 +291,7 @@ def test_nonfinite_nominal_uses_backup_and_drops_commitment(gk):
 
 def test_command_always_in_box(gk):
     rng = np.random.default_rng(3)
-    specials = [np.nan, np.inf, -np.inf, 1e9, -1e9]
-    for i in range(10):
-        x = np.array([rng.uniform(-5, 1), rng.uniform(-2, 2), rng.uniform(-3, 3), rng.uniform(-3, 3)])
-        u_nom = rng.uniform(-5, 5, size=2)
-        if i % 2:
-            u_nom[rng.integers(2)] = specials[i // 2]
+    for x, u_nom in random_inputs(rng):
         u, _, _ = gk.step_with_state(st(int(rng.integers(0, 30))), x, snap(OBSTACLE, gk), u_nom)
         assert np.all(np.isfinite(u))
         assert np.all(u >= -A_MAX) and np.all(u <= A_MAX)

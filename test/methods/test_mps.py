@@ -18,7 +18,7 @@ from plcbf_ros.core.config import ConfigError, load_filter  # noqa: E402
 from plcbf_ros.core.snapshot import make_snapshot  # noqa: E402
 from plcbf_ros.core.status import Status  # noqa: E402
 
-from di_reference import A_MAX, CONFIG, DT, box, pi_stop, switched_value  # noqa: E402
+from di_reference import A_MAX, CONFIG, DT, box, pi_stop, random_inputs, switched_value  # noqa: E402
 FALLBACK = [0.25, -0.125]          # non-zero, so the non-finite-state rule is visible
 
 
@@ -199,12 +199,7 @@ def test_nonfinite_nominal_uses_backup_input(mps):
 
 def test_command_always_in_box(mps):
     rng = np.random.default_rng(7)
-    specials = [np.nan, np.inf, -np.inf, 1e9, -1e9]
-    for i in range(10):
-        x = np.array([rng.uniform(-5, 1), rng.uniform(-2, 2), rng.uniform(-3, 3), rng.uniform(-3, 3)])
-        u_nom = rng.uniform(-5, 5, size=2)
-        if i % 2:
-            u_nom[rng.integers(2)] = specials[i // 2]
+    for x, u_nom in random_inputs(rng):
         u, _ = mps.step(x, snap(OBSTACLE, mps), u_nom)
         assert np.all(np.isfinite(u))
         assert np.all(u >= -A_MAX) and np.all(u <= A_MAX)

@@ -1,4 +1,4 @@
-"""Highway vehicle model (plcbf_ros/core/vehicle.py): Fiala tire, friction-limited braking, straight
+"""Highway vehicle model (plcbf_ros/models/vehicle.py): Fiala tire, friction-limited braking, straight
 running, autodiff vs finite differences, low-speed behaviour, slip angles (paper eqs. 22-25)."""
 import math
 
