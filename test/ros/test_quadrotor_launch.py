@@ -67,8 +67,10 @@ def test_bag_has_path_and_commands(launched, bag_messages):
         assert counts[topic] > 0 and counts[topic] == written[topic], topic
     types = {topic: type_name for topic, type_name, _, _ in bag_messages}
     assert types["/nominal_path"] == "nav_msgs/msg/Path"
-    # the planner sends its path with every command
-    assert counts["/nominal_path"] == counts["/nominal_cmd"]
+    # the planner sends its path with (before) every command; the recorder's two subscriptions match the
+    # planner separately, so on a loaded machine the first path or two can precede the match (seen once in CI:
+    # 142 paths for 143 commands)
+    assert 0 <= counts["/nominal_cmd"] - counts["/nominal_path"] <= 2, counts
 
 
 def test_recorded_path_is_the_planners(bag_messages):
