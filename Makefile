@@ -41,9 +41,9 @@ table1: $(STAMP)
 	$(PY) -m plcbf_ros.eval.cli highway --trials 50 --vref-offline --out out/table1
 	$(PY) -m plcbf_ros.eval.cli highway --trials 50 --workers 2 --out out/table1 --plot
 
-# The closed-loop v_ref^max column of Table I (bisection over full closed loops; ~1 h on 2 cores)
+# The closed-loop v_ref^max column of Table I (bisection over full closed loops on layouts 0-9; ~35 min on 2 cores)
 table1-vref: $(STAMP)
-	$(PY) -m plcbf_ros.eval.cli highway --trials 50 --workers 2 --sweep-vref --out out/table1
+	$(PY) -m plcbf_ros.eval.cli highway --trials 10 --workers 2 --sweep-vref --out out/table1
 
 # Table II: the baselines (MPS, gatekeeper, Backup CBF, PCBF with retrace; MI-MPC over 64 headings + nominal),
 # PL-CBF with P = 4..64 headings (+ the research code's +stop library at P = 64), 100 warehouse trials each,
