@@ -143,9 +143,10 @@ def build_filter(cfg: dict, base_dir=None, extra_keys=()):
         raise ConfigError(f"{sorted(unknown)[0]}: unknown parameter (known: {sorted(FILTER_KEYS)} and the method "
                           f"keys {sorted(methods.all_method_keys())})")
     own = methods.method_keys(method)
-    for key in sorted(set(cfg) & (methods.all_method_keys() | methods.PL_CBF_ONLY_KEYS)):
-        if key in own or (key in methods.PL_CBF_ONLY_KEYS and method in ("pl_cbf", "pcbf")):
-            continue
+    for key in sorted(set(cfg) & (methods.all_method_keys() | set(methods.PL_CBF_ONLY_KEYS))):
+        if key in own or (key in methods.PL_CBF_ONLY_KEYS and (method in ("pl_cbf", "pcbf")
+                                                               or cfg[key] == methods.PL_CBF_ONLY_KEYS[key])):
+            continue      # a PL-CBF-only key at its default (-p verify_step:=false) is harmless
         raise ConfigError(f"{key}: does not apply to method '{method}' (its own keys: {sorted(own) or 'none'})")
     options = {methods.short_name(method, key): _typed(cfg, key, typ, default)
                for key, (typ, default, _) in methods.METHOD_OPTIONS[method].items()}

@@ -56,8 +56,9 @@ METHOD_OPTIONS = {
     },
 }
 
-# Keys of the common filter block that only PL-CBF's own machinery reads.
-PL_CBF_ONLY_KEYS = {"verify_step", "tangent_layout"}
+# Keys of the common filter block that only PL-CBF's own machinery reads, with their defaults (another
+# method accepts them at the default only, so `-p method:=mps -p verify_step:=false` works on a ROS command line).
+PL_CBF_ONLY_KEYS = {"verify_step": False, "tangent_layout": "auto"}
 
 # Keys naming the policies of single-fallback methods.
 POLICY_KEYS = {"backup_policy", "nominal_policy"}

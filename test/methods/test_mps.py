@@ -214,6 +214,15 @@ def test_mps_without_backup_policy_names_the_key():
 def test_verify_step_with_mps_names_the_key():
     with pytest.raises(ConfigError, match=r"^verify_step:"):
         load_filter(CONFIG, overrides={"method": "mps", "backup_policy": "stop", "verify_step": True})
+    with pytest.raises(ConfigError, match=r"^tangent_layout:"):
+        load_filter(CONFIG, overrides={"method": "mps", "backup_policy": "stop", "tangent_layout": "rows"})
+
+
+def test_pl_cbf_only_keys_at_their_defaults_are_accepted():
+    """-p verify_step:=false is how a ROS command line switches a PL-CBF params file to a baseline."""
+    f = load_filter(CONFIG, overrides={"method": "mps", "backup_policy": "stop", "verify_step": False,
+                                       "tangent_layout": "auto"})
+    assert f.method == "mps" and not f.spec.verify_step
 
 
 def test_gatekeeper_key_with_mps_names_the_key():
