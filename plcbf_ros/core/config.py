@@ -5,6 +5,7 @@ library is a separate YAML file with a ``policies:`` list. Every error names the
 """
 from __future__ import annotations
 
+import difflib
 import os
 from pathlib import Path
 
@@ -138,10 +139,14 @@ def build_filter(cfg: dict, base_dir=None, extra_keys=()):
     method = _typed(cfg, "method", str, "pl_cbf")
     if method not in methods.METHODS:
         raise ConfigError(f"method: unknown '{method}' (known: {sorted(methods.METHODS)})")
-    unknown = set(cfg) - set(FILTER_KEYS) - methods.all_method_keys() - set(extra_keys)
+    known = set(FILTER_KEYS) | methods.all_method_keys() | set(extra_keys)
+    unknown = set(cfg) - known
     if unknown:
-        raise ConfigError(f"{sorted(unknown)[0]}: unknown parameter (known: {sorted(FILTER_KEYS)} and the method "
-                          f"keys {sorted(methods.all_method_keys())})")
+        key = sorted(unknown)[0]
+        near = difflib.get_close_matches(key, sorted(known | NODE_ONLY_KEYS), n=1, cutoff=0.75)
+        hint = f"; did you mean '{near[0]}'?" if near else ""
+        raise ConfigError(f"{key}: unknown parameter{hint} (filter parameters: {sorted(FILTER_KEYS)}; method "
+                          f"parameters: {sorted(methods.all_method_keys())}; node parameters: {sorted(extra_keys)})")
     own = methods.method_keys(method)
     for key in sorted(set(cfg) & (methods.all_method_keys() | set(methods.PL_CBF_ONLY_KEYS))):
         if key in own or (key in methods.PL_CBF_ONLY_KEYS and (method in ("pl_cbf", "pcbf")

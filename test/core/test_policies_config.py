@@ -204,3 +204,16 @@ def test_snapshot_padding_and_nearest_selection():
     assert float(s.friction) == 0.4
     with pytest.raises(ValueError, match="obstacles"):
         make_snapshot(np.zeros((2, 6)))
+
+
+@pytest.mark.parametrize("typo, meant", [("nominal_timout", "nominal_timeout"), ("backup_polcy", "backup_policy"),
+                                         ("horizn", "horizon")])
+def test_unknown_parameter_suggests_the_nearest_name(typo, meant, di_config_path):
+    with pytest.raises(ConfigError, match=rf"^{typo}: unknown parameter; did you mean '{meant}'\?"):
+        load_filter(di_config_path, overrides={typo: 1.0})
+
+
+def test_unknown_parameter_far_from_every_name_has_no_suggestion(di_config_path):
+    with pytest.raises(ConfigError, match=r"^zzzz: unknown parameter \(filter parameters: ") as exc:
+        load_filter(di_config_path, overrides={"zzzz": 1.0})
+    assert "method parameters" in str(exc.value) and "gatekeeper_candidates" in str(exc.value)
