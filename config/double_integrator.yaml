@@ -9,7 +9,7 @@
     library_file: double_integrator_library.yaml
     horizon: 5.0            # s; pi_stop needs 4 s to stop from 2 m/s at 0.5 m/s^2
     dt: 0.05                # s
-    integrator: rk4         # euler | rk4
+    integrator: rk4         # euler | rk2 | rk4 (exact: linear models only)
     alpha: 1.0              # alpha(H) = alpha * H (per-policy 'alpha' in the library overrides)
     cbf_condition: sampled  # eq. 11 over one held dt (discrete-time CBF; needs alpha * dt <= 1) | continuous
     qp_backend: closed_form # closed_form | osqp | qpsolvers (with qp_solver)

@@ -186,9 +186,11 @@ def _shape_for(kind: str, model: ControlAffineModel):
             "state": (model.n,)}[kind]
 
 
-def _lookup_type(type_name: str, model: ControlAffineModel, where: str) -> PolicyType:
+def _lookup_type(type_name: str, model: ControlAffineModel, where: str, name: str = "") -> PolicyType:
     if type_name not in POLICY_TYPES:
-        raise ValueError(f"{where}.type: unknown policy type '{type_name}' (known: {sorted(POLICY_TYPES)})")
+        valid = sorted(t for t in POLICY_TYPES if resolve_policy_type(t, model.name) is not None)
+        raise ValueError(f"{where}.type: unknown policy type '{type_name}'" + (f" of policy '{name}'" if name else "")
+                         + f" (types for model '{model.name}': {valid})")
     ptype = resolve_policy_type(type_name, model.name)
     if ptype is None:
         ptype = POLICY_TYPES[type_name]
@@ -240,7 +242,7 @@ def build_library(entries, model: ControlAffineModel, default_alpha: float = 1.0
             if req not in entry:
                 raise ValueError(f"{where}.{req}: missing")
         type_name = str(entry["type"])
-        ptype = _lookup_type(type_name, model, where)
+        ptype = _lookup_type(type_name, model, where, str(entry['name']))
         ptypes[type_name] = ptype
         alpha = entry.get("alpha", default_alpha)
         try:

@@ -217,3 +217,13 @@ def test_unknown_parameter_far_from_every_name_has_no_suggestion(di_config_path)
     with pytest.raises(ConfigError, match=r"^zzzz: unknown parameter \(filter parameters: ") as exc:
         load_filter(di_config_path, overrides={"zzzz": 1.0})
     assert "method parameters" in str(exc.value) and "gatekeeper_candidates" in str(exc.value)
+
+
+def test_unknown_policy_type_names_the_policy_and_lists_only_this_models_types():
+    cfg = cfg_with(library=lib_with(2, {"name": "up", "type": "upward"}))
+    with pytest.raises(ConfigError, match=r"library\[2\]\.type: unknown policy type 'upward' of policy 'up' "
+                                          r"\(types for model 'double_integrator': \[") as exc:
+        build_filter(cfg)
+    msg = str(exc.value)
+    assert "'stop'" in msg and "'constant_input'" in msg
+    assert "'heading'" not in msg and "'lane_change'" not in msg      # quadrotor and vehicle types are not listed
