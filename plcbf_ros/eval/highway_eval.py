@@ -272,6 +272,8 @@ def main_highway(args) -> int:
         print(json.dumps(vmax))
         return 0
     jobs = [(m, fb, t, args.seed, args.vref, args.steps) for (m, fb) in methods for t in range(args.trials)]
+    print(f"plcbf-eval highway: {len(methods)} rows x {args.trials} trials = {len(jobs)} episodes, "
+          f"{args.workers} worker(s), results in {out}/", flush=True)
     done["total"] = len(jobs)
     results = _parallel(jobs, config_dir, args.planner, args.workers, progress)
     print()
@@ -286,6 +288,7 @@ def main_highway(args) -> int:
           f"planner {args.planner}, sensing range 30 m)\n\n" + table_markdown(rows, vmax, vmax_off))
     (out / "results.md").write_text(md)
     print(md)
+    print(f"wrote {out / 'results.md'}, {out / 'results.json'}, {out / 'trials.json'}")
     if args.plot:
         from .highway_plot import plot_trial
 

@@ -212,6 +212,8 @@ def main_quadrotor(args) -> int:
     jobs = [(m, fb, t, args.seed, args.steps, float(args.sensing_range)) for (m, fb) in methods
             for t in range(first, first + (mi_trials if m == "MI-MPC" else args.trials))]
     done = {"n": 0, "total": len(jobs)}
+    print(f"plcbf-eval quadrotor: {len(methods)} rows, {len(jobs)} episodes of up to {args.steps} steps, "
+          f"{args.workers} worker(s), results in {out}/", flush=True)
     t0 = time.time()
 
     def progress(r):
@@ -231,6 +233,7 @@ def main_quadrotor(args) -> int:
           f"{sensing}, workers {args.workers})\n\n" + table_markdown(rows))
     (out / "results.md").write_text(md)
     print(md)
+    print(f"wrote {out / 'results.md'}, {out / 'results.json'}, {out / 'trials.json'}")
     if args.plot and policies:
         from .quadrotor_plot import plot_fig3
 

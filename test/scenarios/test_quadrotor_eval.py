@@ -7,11 +7,15 @@ from plcbf_ros.eval.cli import main
 from plcbf_ros.eval.quadrotor_eval import PAPER, methods_for, summarize, TrialResult
 
 
-def test_eval_one_short_trial(tmp_path):
+def test_eval_one_short_trial(tmp_path, capsys):
     out = tmp_path / "t2"
     assert main(["quadrotor", "--trials", "1", "--steps", "12", "--policies", "4", "--stop-variant", "4",
                  "--baselines", "mps,gatekeeper,backup_cbf,pcbf,mi_mpc", "--mi-mpc-policies", "4",
                  "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    # the plan first (7 rows x 1 trial), the output files last
+    assert printed.startswith("plcbf-eval quadrotor: 7 rows, 7 episodes of up to 12 steps"), printed[:200]
+    assert f"wrote {out / 'results.md'}" in printed.splitlines()[-1]
     rows = json.loads((out / "results.json").read_text())
     trials = json.loads((out / "trials.json").read_text())
     assert [(r["method"], r["fallback"]) for r in rows] == [("MPS", "retrace"), ("gatekeeper", "retrace"),
