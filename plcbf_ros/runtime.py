@@ -35,6 +35,27 @@ def level_of(status: Status) -> int:
     return LEVEL_ERROR
 
 
+class StatusLog:
+    """Which status changes deserve a log line: a log states a transition, /diagnostics the state.
+
+    ``update(status)`` returns 'warn' or 'error' when the status changes to a non-OK one (the reason is
+    then logged once, not on every command or status tick while it lasts), 'recovered' when it returns
+    to OK after one, and None otherwise.
+    """
+
+    def __init__(self):
+        self.status = Status.OK
+
+    def update(self, status: Status):
+        previous, self.status = self.status, status
+        if status == previous:
+            return None
+        level = level_of(status)
+        if level == LEVEL_OK:
+            return "recovered"
+        return "warn" if level == LEVEL_WARN else "error"
+
+
 @dataclasses.dataclass
 class Decision:
     """What to publish for one nominal command."""

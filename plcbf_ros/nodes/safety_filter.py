@@ -29,7 +29,7 @@ from ..core.config import ConfigError, build_filter, NODE_ONLY_KEYS
 from ..core.status import Status
 from ..precision import configure_cpu_runtime, enable_x64
 from ..ros import conversions as conv
-from ..runtime import FALLBACK_MODES, Decision, FilterRuntime
+from ..runtime import FALLBACK_MODES, Decision, FilterRuntime, StatusLog
 from .common import (StartupError, check_realtime_priority, declare_defaults, now_s, parameters_as_dict,
                      qos_by_name, set_realtime_priority, spin_main)
 
@@ -111,6 +111,7 @@ class SafetyFilterNode(Node):
         self.lean_policy = {**{s: (1, True) for s in perception}, nominal: (2, False)}
         self.create_timer(float(self.cfg["status_period"]), self._on_timer)
         self._last_markers = -np.inf
+        self._status_log = StatusLog()
         # Last: every thread (ours and the middleware's) exists now.
         self.realtime = set_realtime_priority(self.cfg["realtime_priority"], self.get_logger())
         self._extras = []
@@ -250,10 +251,13 @@ class SafetyFilterNode(Node):
     def _publish_extras(self, d: Decision, u, latency=None):
         self.pub_diag.publish(self._diagnostics(d.status, d.detail, d, u, latency))
         throttle = float(self.cfg["warn_throttle"])
-        if d.level == 1:      # one call site per severity (rclpy requires it)
+        change = self._status_log.update(d.status)     # log transitions only; /diagnostics carries the state
+        if change == "warn":      # one call site per severity (rclpy requires it); throttled against flapping
             self.get_logger().warn(f"{d.status.reason}: {d.detail}", throttle_duration_sec=throttle)
-        elif d.level == 2:
+        elif change == "error":
             self.get_logger().error(f"{d.status.reason}: {d.detail}", throttle_duration_sec=throttle)
+        elif change == "recovered":
+            self.get_logger().info(f"recovered: {d.detail}", throttle_duration_sec=throttle)
         if d.info is not None:
             sel = int(d.info.selected)
             self.pub_sel.publish(String(data=self.filter.policy_names[sel]))

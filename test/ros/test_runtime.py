@@ -221,3 +221,14 @@ def test_invalid_fallback_mode_and_command_raise(filt):
         FilterRuntime(filt, {}, fallback_command=[0.0])
     with pytest.raises(ValueError, match="fallback_command"):
         FilterRuntime(filt, {}, fallback_command=[0.0, math.nan])
+
+
+def test_status_log_states_transitions_once():
+    """A stale nominal lasting minutes is logged once, and its recovery once (issue: 58 identical lines)."""
+    from plcbf_ros.runtime import StatusLog
+
+    log = StatusLog()
+    seq = [Status.OK, Status.STALE_NOMINAL, Status.STALE_NOMINAL, Status.STALE_NOMINAL, Status.OK, Status.OK,
+           Status.NO_SAFE_POLICY, Status.NO_SAFE_POLICY, Status.QP_INFEASIBLE, Status.STALE_STATE, Status.OK]
+    assert [log.update(s) for s in seq] == [None, "error", None, None, "recovered", None, "warn", None, "warn",
+                                            "error", "recovered"]
