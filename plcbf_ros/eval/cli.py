@@ -5,6 +5,22 @@ import argparse
 import sys
 
 
+def _slice_args(p) -> None:
+    """Options shared by safe-sets and coverage: the slice, its start grid, the disk, the HJ kernel."""
+    p.add_argument("--slice", default="vx=2,vy=0", help="the velocity slice of the start states [m/s] (default vx=2,vy=0)")
+    p.add_argument("--x-range", type=float, nargs=2, default=(-10.0, 2.0), metavar=("MIN", "MAX"),
+                   help="start positions x [m] (default -10 2)")
+    p.add_argument("--y-range", type=float, nargs=2, default=(-4.0, 4.0), metavar=("MIN", "MAX"),
+                   help="start positions y [m] (default -4 4)")
+    p.add_argument("--step", type=float, default=0.25, help="start grid spacing [m] (default 0.25; the paper draws 1 m)")
+    p.add_argument("--obstacle-radius", type=float, default=1.0, help="disk radius at the origin [m] (default 1.0, the research code's)")
+    p.add_argument("--robot-radius", type=float, default=None,
+                   help="override the params' robot_radius [m] (the disk R = obstacle + robot radius is used by the "
+                        "filter, the kernel and the collision test alike)")
+    p.add_argument("--hj-points", type=int, default=41, help="HJ grid nodes per axis of the 4-D kernel (default 41)")
+    p.add_argument("--kernel-cache", default="out/hj_kernel", help="folder of the cached 4-D kernels (default out/hj_kernel)")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="plcbf-eval", description=__doc__.splitlines()[0])
     sub = ap.add_subparsers(dest="scenario", required=True)
@@ -49,6 +65,25 @@ def main(argv=None) -> int:
                          "research code)")
     qd.add_argument("--plot", action="store_true", help="also draw the Fig. 3-like top view")
     qd.add_argument("--plot-trial", type=int, default=0, help="trial drawn by --plot (default 0)")
+    ss = sub.add_parser("safe-sets", help="Fig. 1: each filter's safe set on the double-integrator slice vs the HJ kernel")
+    ss.add_argument("--params", default="config/double_integrator.yaml",
+                    help="double-integrator parameters file (its library is PL-CBF's; default config/double_integrator.yaml)")
+    ss.add_argument("--out", default="out/safe_sets", help="output folder: fig1.md, fig1.json, fig1.png (default out/safe_sets)")
+    _slice_args(ss)
+    ss.add_argument("--traj-step", type=float, default=1.0, help="draw the closed loops of every TRAJ_STEP m (default 1, the paper's)")
+    ss.add_argument("--steps", type=int, default=240, help="closed-loop steps per start (dt from the params; default 240 = 12 s)")
+    ss.add_argument("--horizon", type=float, default=None, help="override the params' horizon [s]")
+    ss.add_argument("--methods", nargs="*", default=list(("mps", "gatekeeper", "backup_cbf", "pcbf", "pl_cbf")),
+                    help="columns (default: mps gatekeeper backup_cbf pcbf pl_cbf)")
+    cv = sub.add_parser("coverage", help="a library's certified share of the HJ viability kernel (double integrator)")
+    cv.add_argument("--params", default="config/double_integrator.yaml",
+                    help="parameters file of the filter (default config/double_integrator.yaml)")
+    cv.add_argument("--libraries", nargs="*", default=None,
+                    help="library files to compare (default: the params' own library_file), e.g. "
+                         "config/double_integrator_library.yaml config/double_integrator_library_plus.yaml")
+    cv.add_argument("--out", default="out/coverage", help="output folder: coverage.md, coverage.json, coverage.png "
+                                                          "(default out/coverage)")
+    _slice_args(cv)
     args = ap.parse_args(argv)
     from ..precision import configure_cpu_runtime, enable_x64
 
@@ -62,6 +97,14 @@ def main(argv=None) -> int:
         from .quadrotor_eval import main_quadrotor
 
         return main_quadrotor(args)
+    if args.scenario == "coverage":
+        from .coverage import main_coverage
+
+        return main_coverage(args)
+    if args.scenario == "safe-sets":
+        from .safe_sets import main_safe_sets
+
+        return main_safe_sets(args)
     return 2
 
 
