@@ -43,6 +43,7 @@ setup(
             "simulator = plcbf_ros.nodes.simulator:main",
             "nominal_planner = plcbf_ros.nodes.nominal_planner:main",
             "command_relay = plcbf_ros.nodes.relay:main",
+            "twist_adapter = plcbf_ros.nodes.twist_adapter:main",
             "plcbf-launch = plcbf_ros.eval.launch:main",
             "plcbf-eval = plcbf_ros.eval.cli:main",
             "plcbf-replay = plcbf_ros.eval.replay:main",

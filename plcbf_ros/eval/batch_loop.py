@@ -49,53 +49,79 @@ def _plan(spec, U):
     return jnp.zeros((B, spec.max_plan, m), U.dtype).at[:, 0].set(U)
 
 
-def batched_step(filt, snapshot):
-    """(initial_state(B), step) for the method object ``filt`` and a snapshot shared by the batch."""
+class PerRobot(NamedTuple):
+    """Inputs that differ per robot (a leading batch axis B): snapshot leaves (B, M, 7), (B, M), (B,);
+    path (B, max_path, d) and path_len (B,) (HostFilter._path_arrays of each robot's nominal path)."""
+
+    snapshot: object
+    path: jnp.ndarray
+    path_len: jnp.ndarray
+
+
+def batched_step(filt, snapshot=None):
+    """(initial_state(B), step) for the method object ``filt``.
+
+    With ``snapshot`` the batch shares it (and has no nominal path): ``step(state, X, U)``. Without,
+    every robot has its own: ``step(state, X, U, PerRobot(...))``. Either way it returns
+    (U (B, m), H (B, P), status (B,), state).
+    """
     method = getattr(filt, "method", "pl_cbf")
     if method not in BATCHED_METHODS:
         raise ValueError(f"method: '{method}' has no batched step (batched: {list(BATCHED_METHODS)})")
     spec, params = filt.spec, filt.params
-    snap = jax.tree_util.tree_map(jnp.asarray, snapshot)
     d = len(spec.model.position_indices)
-    path, path_len = jnp.zeros((spec.max_path, d)), jnp.asarray(0, jnp.int32)
+    shared = snapshot is not None
+    if shared:
+        snap0 = jax.tree_util.tree_map(jnp.asarray, snapshot)
+        path0, len0 = jnp.zeros((spec.max_path, d)), jnp.asarray(0, jnp.int32)
     no_plan = jnp.asarray(-1, jnp.int32)
+
+    def vmapped(fn, n_state):
+        """jit(vmap(fn(*state, x, u, plan, snap, path, path_len))) with the right axes per mode."""
+        if shared:
+            f = jax.vmap(lambda *a: fn(*a, snap0, path0, len0))
+            return jax.jit(lambda *a: f(*a[: n_state + 3]))
+        return jax.jit(jax.vmap(fn))
+
+    def extra(per):
+        return () if shared else (jax.tree_util.tree_map(jnp.asarray, per.snapshot), jnp.asarray(per.path),
+                                  jnp.asarray(per.path_len, jnp.int32))
 
     if method in ("pl_cbf", "pcbf", "mps"):
         if method != "mps" and spec.qp_backend != "closed_form":
             raise ValueError("qp_backend: the batched step needs 'closed_form'")
-        if method == "mps":
-            from ..methods.mps import pure_step
-        else:
-            from ..methods.pl_cbf import pure_step
+        from ..methods import mps, pl_cbf
 
-        def one(x, u, pl):
+        pure_step = (mps if method == "mps" else pl_cbf).pure_step
+
+        def one(x, u, pl, snap, path, path_len):
             u_f, info = pure_step(spec, params, x, snap, u, pl, no_plan, path, path_len)
             return u_f, info.H, info.status
 
-        fn = jax.jit(jax.vmap(one))
+        fn = vmapped(one, 0)
 
-        def step(state, X, U):
-            u_f, H, status = fn(X, U, _plan(spec, U))
+        def step(state, X, U, per=None):
+            u_f, H, status = fn(X, U, _plan(spec, U), *extra(per))
             return u_f, H, status, state
 
         return (lambda B: None), step
 
     if method == "gatekeeper":
-        from ..methods.gatekeeper import GatekeeperState, pure_step
+        from ..methods import gatekeeper
 
         D, K = filt.switch_steps, filt.candidates
 
-        def one_gk(st, x, u, pl):
-            u_f, info, st = pure_step(spec, params, D, K, st, x, snap, u, pl, no_plan, path, path_len)
+        def one_gk(st, x, u, pl, snap, path, path_len):
+            u_f, info, st = gatekeeper.pure_step(spec, params, D, K, st, x, snap, u, pl, no_plan, path, path_len)
             return u_f, info.H, info.status, st
 
-        fn_gk = jax.jit(jax.vmap(one_gk))
+        fn_gk = vmapped(one_gk, 1)
 
         def init(B):
-            return GatekeeperState(jnp.zeros(B, jnp.int32), jnp.zeros((B, D * K, spec.model.m)))
+            return gatekeeper.GatekeeperState(jnp.zeros(B, jnp.int32), jnp.zeros((B, D * K, spec.model.m)))
 
-        def step_gk(state, X, U):
-            return fn_gk(state, X, U, _plan(spec, U))
+        def step_gk(state, X, U, per=None):
+            return fn_gk(state, X, U, _plan(spec, U), *extra(per))
 
         return init, step_gk
 
@@ -103,14 +129,14 @@ def batched_step(filt, snapshot):
 
     ts, stride = filt.terminal_speed, filt.stride
 
-    def rows(x, u, pl):
+    def rows(x, u, pl, snap, path, path_len):
         return backup_cbf.analyze(spec, ts, stride, params, x, snap, u, pl, no_plan, path, path_len)
 
-    fn_rows = jax.jit(jax.vmap(rows))
+    fn_rows = vmapped(rows, 0)
     host = filt._host
 
-    def step_bc(state, X, U):
-        an = jax.device_get(fn_rows(X, U, _plan(spec, U)))
+    def step_bc(state, X, U, per=None):
+        an = jax.device_get(fn_rows(X, U, _plan(spec, U), *extra(per)))
         out_u, out_s = np.empty(np.shape(U)), np.empty(len(U), np.int64)
         for i in range(len(U)):
             an_i = backup_cbf.Analysis(*(leaf[i] for leaf in an))

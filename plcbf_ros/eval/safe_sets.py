@@ -233,7 +233,7 @@ def plot_fig1(path, grid: SliceGrid, results: dict, kernel_slice, radius: float,
 
     xs, ys, X = grid.states()
     fxs, fys, FV = kernel_slice
-    fig, axes = plt.subplots(len(rows), len(columns), figsize=(3.3 * len(columns), 2.6 * len(rows) + 0.9),
+    fig, axes = plt.subplots(len(rows), len(columns), figsize=(3.3 * len(columns), 3.0 * len(rows) + 1.0),
                              sharex=True, sharey=True, squeeze=False)
     every = max(int(round(traj_step / grid.step)), 1)
     ix = np.round((X[:, 0] - grid.x_range[0]) / grid.step).astype(int)

@@ -3,6 +3,7 @@
   double_integrator.py  planar double integrator (paper eq. 21) and its policies
   vehicle.py            8-state Fiala-tire vehicle (eqs. 22-25); vehicle_policies.py its policies
   quadrotor.py          linear 12-state quadrotor (Sec. VI-C); quadrotor_policies.py its policies
+  unicycle.py           kinematic unicycle of a Twist-commanded mobile base and its policies
 """
 from __future__ import annotations
 
@@ -27,7 +28,14 @@ def _double_integrator(**params):
     return double_integrator(**params)
 
 
-MODELS: dict = {"double_integrator": _double_integrator, "vehicle": _vehicle, "quadrotor": _quadrotor}
+def _unicycle(**params):
+    from .unicycle import unicycle
+
+    return unicycle(**params)
+
+
+MODELS: dict = {"double_integrator": _double_integrator, "vehicle": _vehicle, "quadrotor": _quadrotor,
+                "unicycle": _unicycle}
 
 
 def make_model(name: str, **params) -> ControlAffineModel:
