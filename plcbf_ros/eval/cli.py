@@ -28,7 +28,14 @@ def main(argv=None) -> int:
     hw.add_argument("--trials", type=int, default=50, help="layouts per row (default 50, the paper's); every row runs the same ones")
     hw.add_argument("--seed", type=int, default=0, help="layout k is sampled from default_rng([seed, k]) (default 0)")
     hw.add_argument("--out", default="out/highway_eval", help="output folder: results.md, results.json, trials.json (default out/highway_eval)")
-    hw.add_argument("--workers", type=int, default=1, help="worker processes (default 1; at most the core count is useful)")
+    hw.add_argument("--workers", type=int, default=None,
+                    help="worker processes (default 1; at most the core count is useful); with --ray the CPUs of a "
+                         "local Ray (default all cores) or the most trials in flight on a cluster")
+    hw.add_argument("--ray", action="store_true", help="run the trials as Ray tasks (a local Ray unless --ray-address)")
+    hw.add_argument("--ray-address", default=None, metavar="ADDR",
+                    help="run on an existing Ray cluster, e.g. HEAD_IP:6379 (implies --ray)")
+    hw.add_argument("--resume", action="store_true",
+                    help="keep the trials already in OUT/trials.jsonl and run only the others (same arguments)")
     hw.add_argument("--vref", type=float, default=10.0, help="MPCC target speed and initial speed [m/s]")
     hw.add_argument("--methods", nargs="*", default=None,
                     help="rows to run, by method (pl_cbf, pcbf, mps, gatekeeper, backup_cbf) or display name, "
@@ -48,7 +55,14 @@ def main(argv=None) -> int:
     qd.add_argument("--seed", type=int, default=0, help="trial k is sampled from default_rng([seed, k]) (default 0)")
     qd.add_argument("--first-trial", type=int, default=0, help="trials first .. first + trials - 1 (to split a run)")
     qd.add_argument("--out", default="out/quadrotor_eval", help="output folder: results.md, results.json, trials.json (default out/quadrotor_eval)")
-    qd.add_argument("--workers", type=int, default=1, help="worker processes (default 1; at most the core count is useful)")
+    qd.add_argument("--workers", type=int, default=None,
+                    help="worker processes (default 1; at most the core count is useful); with --ray the CPUs of a "
+                         "local Ray (default all cores) or the most trials in flight on a cluster")
+    qd.add_argument("--ray", action="store_true", help="run the trials as Ray tasks (a local Ray unless --ray-address)")
+    qd.add_argument("--ray-address", default=None, metavar="ADDR",
+                    help="run on an existing Ray cluster, e.g. HEAD_IP:6379 (implies --ray)")
+    qd.add_argument("--resume", action="store_true",
+                    help="keep the trials already in OUT/trials.jsonl and run only the others (same arguments)")
     qd.add_argument("--policies", default="4,8,16,32,64", help="comma-separated P (headings; |Pi| = P + 1)")
     qd.add_argument("--stop-variant", default="", help="P values also run with stop added (|Pi| = P + 2)")
     qd.add_argument("--baselines", default="mps,gatekeeper,backup_cbf,pcbf,mi_mpc",
@@ -63,6 +77,9 @@ def main(argv=None) -> int:
     qd.add_argument("--sensing-range", type=float, default=13.0,
                     help="dynamic obstacles reach the filter within this surface distance [m] (inf: all, as the "
                          "research code)")
+    qd.add_argument("--batched", action="store_true",
+                    help="run every row's trials as one vmapped closed loop in this process (eval/batched_mc.py; "
+                         "not MI-MPC; no stream/--resume; ms = the batch step / trials)")
     qd.add_argument("--plot", action="store_true", help="also draw the Fig. 3-like top view")
     qd.add_argument("--plot-trial", type=int, default=0, help="trial drawn by --plot (default 0)")
     ss = sub.add_parser("safe-sets", help="Fig. 1: each filter's safe set on the double-integrator slice vs the HJ kernel")

@@ -22,12 +22,12 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import time
 from pathlib import Path
 
 import numpy as np
 
-from .pool import run_jobs
+from .pool import (JobFailure, Progress, TrialStream, engine_from_args, failures_markdown, run_jobs,
+                   split_failures)
 
 FALLBACKS = ("stop", "left", "right")
 METHODS = tuple((m, fb) for m in ("MPS", "gatekeeper", "Backup CBF", "PCBF") for fb in FALLBACKS) + (("PL-CBF", "library"),)
@@ -146,18 +146,27 @@ def _set_v_ref(filt, v_ref: float):
     filt.params = params._replace(policy_params=tuple(groups))
 
 
-def _parallel(jobs, config_dir, planner, workers, progress):
-    # sorted by row so each worker reuses its compiled filters
-    return run_jobs(run_trial, jobs, _init_worker, (config_dir, planner), workers, progress,
-                    sort_key=lambda j: (j[0], j[1], j[2]))
+def _parallel(jobs, config_dir, planner, workers, progress, engine=None, stream=None):
+    # sorted by row so each worker reuses its compiled filters; results (or JobFailures) in job order
+    return run_jobs(run_trial, jobs, _init_worker, (config_dir, planner), workers or 1, progress,
+                    sort_key=lambda j: (j[0], j[1], j[2]), engine=engine, stream=stream)
 
 
-def summarize(results: list, methods=METHODS) -> list:
+def failure_record(f: JobFailure) -> dict:
+    """trials.json entry of a job that produced no result (worker died / raised on every attempt)."""
+    method, fallback, trial, seed, v_ref, *_ = f.job
+    return {"method": method, "fallback": fallback, "trial": trial, "v_ref": v_ref, "error": f.error,
+            "attempts": f.attempts}
+
+
+def summarize(results: list, methods=METHODS, failed=()) -> list:
+    """One row per method; ``failed`` (JobFailures) adds each row's ``errors`` (trials without a result)."""
     rows = []
     for method, fallback in methods:
         rs = [r for r in results if r.method == method and r.fallback == fallback]
         if not rs:
             continue
+        errors = sum(f.job[0] == method and f.job[1] == fallback for f in failed)
         ms = np.concatenate([np.asarray(r.ms) for r in rs if r.ms]) if any(r.ms for r in rs) else np.zeros(1)
         failures = [r for r in rs if r.failure is not None]
         rows.append({
@@ -174,6 +183,7 @@ def summarize(results: list, methods=METHODS) -> list:
             "off_road": sum(r.failure == "off_road" for r in failures),
             "loss_of_control": sum(r.failure == "loss_of_control" for r in failures),
             "ms_p50": float(np.percentile(ms, 50)), "ms_mean": float(np.mean(ms)), "ms_p99": float(np.percentile(ms, 99)),
+            "errors": errors,
         })
     return rows
 
@@ -205,7 +215,8 @@ def table_markdown(rows, vmax=None, vmax_offline=None) -> str:
     return "\n".join(lines) + "\n"
 
 
-def sweep_vref(methods, layouts: int, seed: int, config_dir: str, planner: str, workers: int, progress) -> dict:
+def sweep_vref(methods, layouts: int, seed: int, config_dir: str, planner: str, workers: int, progress,
+               engine=None) -> dict:
     """Largest v_ref on the 0.25 m/s grid up to 10 m/s for which every layout passes (per method).
 
     Bisection on the grid, assuming that passing is monotone in speed (checked at the end: the
@@ -219,7 +230,10 @@ def sweep_vref(methods, layouts: int, seed: int, config_dir: str, planner: str, 
         def passes(i):
             if i not in cache:
                 jobs = [(method, fallback, t, seed, grid[i]) for t in range(layouts)]
-                res = _parallel(jobs, config_dir, planner, workers, progress)
+                res, failed = split_failures(_parallel(jobs, config_dir, planner, workers, progress, engine))
+                if failed:
+                    raise SystemExit(f"--sweep-vref: {len(failed)} trial(s) failed to run at v_ref {grid[i]}: "
+                                     f"{failed[0].error}")
                 cache[i] = all(r.failure is None for r in res)      # pass = no collision, off-road, spin
             return cache[i]
 
@@ -246,14 +260,11 @@ def main_highway(args) -> int:
     from .methods import select
 
     methods = select(METHODS, args.methods)
-    done = {"n": 0}
-    t0 = time.time()
+    engine = engine_from_args(args)
 
-    def progress(r):
-        done["n"] += 1
+    def describe(r):
         tag = "ok" if r.failure is None else r.failure
-        print(f"\r  [{done['n']:4d}/{done['total']}] {r.method}:{r.fallback} trial {r.trial:3d} v_ref {r.v_ref:5.2f} "
-              f"-> {tag:<16s} ({time.time() - t0:6.1f} s)", end="", flush=True)
+        return f"{r.method}:{r.fallback} trial {r.trial:3d} v_ref {r.v_ref:5.2f} -> {tag}"
 
     if getattr(args, "vref_offline", False):
         from ..scenarios.highway import sample_layout
@@ -265,27 +276,35 @@ def main_highway(args) -> int:
         print(json.dumps(vmax))
         return 0
     if args.sweep_vref:
-        done["total"] = "?"
-        vmax = sweep_vref(methods, args.trials, args.seed, config_dir, args.planner, args.workers, progress)
-        print()
+        progress = Progress(None, describe)
+        vmax = sweep_vref(methods, args.trials, args.seed, config_dir, args.planner, args.workers, progress, engine)
+        progress.close()
         (out / "vref_max.json").write_text(json.dumps(vmax, indent=2))
         print(json.dumps(vmax))
         return 0
     jobs = [(m, fb, t, args.seed, args.vref, args.steps) for (m, fb) in methods for t in range(args.trials)]
+    where = engine.describe() if engine is not None else f"{args.workers or 1} worker(s)"
     print(f"plcbf-eval highway: {len(methods)} rows x {args.trials} trials = {len(jobs)} episodes, "
-          f"{args.workers} worker(s), results in {out}/", flush=True)
-    done["total"] = len(jobs)
-    results = _parallel(jobs, config_dir, args.planner, args.workers, progress)
-    print()
-    rows = summarize(results, methods)
+          f"{where}, results in {out}/", flush=True)
+    progress = Progress(len(jobs), describe)
+    stream = TrialStream(out / "trials.jsonl", TrialResult, resume=getattr(args, "resume", False))
+    try:
+        results, failed = split_failures(_parallel(jobs, config_dir, args.planner, args.workers, progress,
+                                                   engine, stream))
+    finally:
+        stream.close()
+        progress.close()
+    rows = summarize(results, methods, failed)
     vmax_path = out / "vref_max.json"
     vmax = json.loads(vmax_path.read_text()) if vmax_path.exists() else None
     off_path = out / "vref_max_offline.json"
     vmax_off = json.loads(off_path.read_text()) if off_path.exists() else None
     (out / "results.json").write_text(json.dumps(rows, indent=2))
-    (out / "trials.json").write_text(json.dumps([dataclasses.asdict(r) | {"ms": None} for r in results], indent=1))
+    (out / "trials.json").write_text(json.dumps([dataclasses.asdict(r) | {"ms": None} for r in results] +
+                                                [failure_record(f) for f in failed], indent=1))
     md = (f"Highway with black ice, {args.trials} trials at v_ref = {args.vref} m/s (seed {args.seed}, "
-          f"planner {args.planner}, sensing range 30 m)\n\n" + table_markdown(rows, vmax, vmax_off))
+          f"planner {args.planner}, sensing range 30 m)\n\n" + table_markdown(rows, vmax, vmax_off)
+          + failures_markdown(failed))
     (out / "results.md").write_text(md)
     print(md)
     print(f"wrote {out / 'results.md'}, {out / 'results.json'}, {out / 'trials.json'}")

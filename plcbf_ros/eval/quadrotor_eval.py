@@ -22,12 +22,12 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import time
 from pathlib import Path
 
 import numpy as np
 
-from .pool import run_jobs
+from .pool import (JobFailure, Progress, TrialStream, engine_from_args, failures_markdown, run_jobs,
+                   split_failures)
 
 # Paper Table II (collision or infeasible / 100; ms per step on an Apple M4)
 PAPER = {"MPS:retrace": (77, 5.605), "gatekeeper:retrace": (68, 32.257), "Backup CBF:retrace": (74, 96.621),
@@ -141,18 +141,26 @@ def run_trial(job) -> TrialResult:
                        int(lost_steps[0]) if len(lost_steps) else -1)
 
 
-def _parallel(jobs, config_dir, workers, progress):
-    # sorted by method so each worker reuses its compiled filter
-    return run_jobs(run_trial, jobs, _init_worker, (config_dir,), workers, progress,
-                    sort_key=lambda j: (j[0], j[1], j[2]))
+def _parallel(jobs, config_dir, workers, progress, engine=None, stream=None):
+    # sorted by method so each worker reuses its compiled filter; results (or JobFailures) in job order
+    return run_jobs(run_trial, jobs, _init_worker, (config_dir,), workers or 1, progress,
+                    sort_key=lambda j: (j[0], j[1], j[2]), engine=engine, stream=stream)
 
 
-def summarize(results: list, methods) -> list:
+def failure_record(f: JobFailure) -> dict:
+    """trials.json entry of a job that produced no result (worker died / raised on every attempt)."""
+    method, fallback, trial, *_ = f.job
+    return {"method": method, "fallback": fallback, "trial": trial, "error": f.error, "attempts": f.attempts}
+
+
+def summarize(results: list, methods, failed=()) -> list:
+    """One row per method; ``failed`` (JobFailures) adds each row's ``errors`` (trials without a result)."""
     rows = []
     for method, fallback in methods:
         rs = sorted((r for r in results if r.method == method and r.fallback == fallback), key=lambda r: r.trial)
         if not rs:
             continue
+        errors = sum(f.job[0] == method and f.job[1] == fallback for f in failed)
         ms = np.concatenate([np.asarray(r.ms) for r in rs if r.ms]) if any(r.ms for r in rs) else np.zeros(1)
         rows.append({
             "method": method, "fallback": fallback, "trials": len(rs),
@@ -172,6 +180,7 @@ def summarize(results: list, methods) -> list:
             "nearest_dropped_m": float(min(r.nearest_dropped for r in rs)),
             "failed_trials": [r.trial for r in rs if r.failure is not None],
             "ms_p50": float(np.percentile(ms, 50)), "ms_mean": float(np.mean(ms)), "ms_p99": float(np.percentile(ms, 99)),
+            "errors": errors,
         })
     return rows
 
@@ -190,6 +199,29 @@ def table_markdown(rows) -> str:
                      f"{r['qp_fallback']}/{n} | {'' if paper is None else f'{paper[0]}/100'} | "
                      f"{r['ms_p50']:.3f} / {r['ms_mean']:.3f} | {'' if paper is None else f'{paper[1]:.3f}'} |")
     return "\n".join(lines) + "\n"
+
+
+def _batched(methods, jobs, config_dir) -> list:
+    """Every row's trials in one vmapped closed loop per row (eval/batched_mc.py), in this process."""
+    import time as _time
+
+    from .batch_loop import BATCHED_METHODS
+    from .batched_mc import run_row
+    from .methods import method_key
+
+    out = []
+    for m, fb in methods:
+        if method_key(m) not in BATCHED_METHODS:
+            raise SystemExit(f"--batched: row {m}:{fb} has no batched step (batched: {list(BATCHED_METHODS)}); "
+                             "leave it out with --methods or --baselines")
+        trials = [j[2] for j in jobs if (j[0], j[1]) == (m, fb)]
+        seed, steps, sensing = next(j[3:] for j in jobs if (j[0], j[1]) == (m, fb))
+        t0 = _time.perf_counter()
+        rs = run_row(m, fb, trials, seed, steps, sensing, config_dir)
+        print(f"  {m}:{fb}: {len(rs)} trials batched in {_time.perf_counter() - t0:.1f} s, "
+              f"{sum(r.failure is not None for r in rs)} failed", flush=True)
+        out += rs
+    return out
 
 
 def main_quadrotor(args) -> int:
@@ -211,26 +243,34 @@ def main_quadrotor(args) -> int:
     mi_trials = args.trials if args.mi_mpc_trials is None else min(args.trials, int(args.mi_mpc_trials))
     jobs = [(m, fb, t, args.seed, args.steps, float(args.sensing_range)) for (m, fb) in methods
             for t in range(first, first + (mi_trials if m == "MI-MPC" else args.trials))]
-    done = {"n": 0, "total": len(jobs)}
+    engine = engine_from_args(args)
+    where = engine.describe() if engine is not None else f"{args.workers or 1} worker(s)"
     print(f"plcbf-eval quadrotor: {len(methods)} rows, {len(jobs)} episodes of up to {args.steps} steps, "
-          f"{args.workers} worker(s), results in {out}/", flush=True)
-    t0 = time.time()
+          f"{where}, results in {out}/", flush=True)
 
-    def progress(r):
-        done["n"] += 1
+    def describe(r):
         tag = "ok" if r.failure is None else r.failure
-        print(f"\r  [{done['n']:4d}/{done['total']}] {r.method}:{r.fallback} trial {r.trial:3d} -> {tag:<10s} "
-              f"lost {r.infeasible_steps:3d} ({time.time() - t0:7.1f} s)", end="", flush=True)
+        return f"{r.method}:{r.fallback} trial {r.trial:3d} -> {tag} lost {r.infeasible_steps:3d}"
 
-    results = _parallel(jobs, config_dir, args.workers, progress)
-    print()
-    rows = summarize(results, methods)
+    if getattr(args, "batched", False):
+        results, failed = _batched(methods, jobs, config_dir), []
+    else:
+        progress = Progress(len(jobs), describe)
+        stream = TrialStream(out / "trials.jsonl", TrialResult, resume=getattr(args, "resume", False))
+        try:
+            results, failed = split_failures(_parallel(jobs, config_dir, args.workers, progress, engine, stream))
+        finally:
+            stream.close()
+            progress.close()
+    rows = summarize(results, methods, failed)
     (out / "results.json").write_text(json.dumps(rows, indent=2))
-    (out / "trials.json").write_text(json.dumps([dataclasses.asdict(r) | {"ms": None} for r in results], indent=1))
+    (out / "trials.json").write_text(json.dumps([dataclasses.asdict(r) | {"ms": None} for r in results] +
+                                                [failure_record(f) for f in failed], indent=1))
     sensing = "none (every obstacle known, as the research code)" if not np.isfinite(args.sensing_range) else \
         f"{args.sensing_range:g} m enforced"
     md = (f"Warehouse quadrotor, {args.trials} trials ({first}..{first + args.trials - 1}, seed {args.seed}, {args.steps} steps of 0.05 s, sensing range "
-          f"{sensing}, workers {args.workers})\n\n" + table_markdown(rows))
+          f"{sensing}, {f'workers {args.workers or 1}' if engine is None else engine.describe()})\n\n"
+          + table_markdown(rows) + failures_markdown(failed))
     (out / "results.md").write_text(md)
     print(md)
     print(f"wrote {out / 'results.md'}, {out / 'results.json'}, {out / 'trials.json'}")
