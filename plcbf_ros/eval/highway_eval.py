@@ -95,7 +95,6 @@ def _init_worker(config_dir: str, planner: str):
 
 def run_trial(job) -> TrialResult:
     """One (method, fallback, trial, seed, v_ref[, steps]) job in this process (filters cached per process)."""
-    from ..core.status import Status
     from ..scenarios.closed_loop import run_episode
     from ..scenarios.highway import HighwayWorld, sample_layout
 
