@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test bench table1 table1-vref table2 venv clean
+.PHONY: demo test bench table1 table1-vref table2 fig1 hj-study venv clean
 
 venv: $(STAMP)
 
@@ -12,7 +12,7 @@ $(STAMP): requirements.txt setup.py setup.cfg package.xml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -r requirements.txt
-	$(PY) -m pip install --quiet --no-deps -e .
+	$(PY) -m pip install -qq --no-deps -e . 2>/dev/null || $(PY) -m pip install --quiet --no-deps -e .
 	@touch $(STAMP)
 
 SCENARIO ?= highway
@@ -51,6 +51,18 @@ table1-vref: $(STAMP)
 table2: $(STAMP)
 	$(PY) -m plcbf_ros.eval.cli quadrotor --trials 100 --workers 2 --policies 4,8,16,32,64 --stop-variant 64 \
 		--baselines mps,gatekeeper,backup_cbf,pcbf,mi_mpc --out out/table2 --plot
+
+# Fig. 1: every filter's closed loops from the double-integrator slice (vx, vy) = (2, 0) against the HJ
+# viability kernel, and the library coverage (the paper's library vs + brake-and-swerve), into docs/
+# (fig1.*, coverage.*, the kernel slice they share). The 4-D kernel is computed once into out/hj_kernel.
+fig1: $(STAMP)
+	$(PY) -m plcbf_ros.eval.cli safe-sets --out docs
+	$(PY) -m plcbf_ros.eval.cli coverage --out docs \
+		--libraries config/double_integrator_library.yaml config/double_integrator_library_plus.yaml
+
+# The HJ kernel's grid-refinement study (docs/hj_grid_study.md; 51^4 takes ~10 min, 61^4 ~25 min)
+hj-study: $(STAMP)
+	$(PY) -m plcbf_ros.eval.hj_kernel --out docs
 
 clean:
 	rm -rf $(VENV) build *.egg-info

@@ -26,6 +26,9 @@ FALLBACK_MODES = ("safest_policy", "command")
 
 LEVEL_OK, LEVEL_WARN, LEVEL_ERROR = 0, 1, 2
 
+#: ||u - u_nom|| above which a command counts as changed (``intervening``; the launcher's interventions).
+INTERVENTION_TOL = 1e-9
+
 
 def level_of(status: Status) -> int:
     if status == Status.OK:
@@ -68,10 +71,38 @@ class Decision:
     u_nom: Optional[np.ndarray] = None
     obstacles_dropped: int = 0   # obstacles beyond max_obstacles left out of the snapshot (nearest kept)
     path_points: int = 0         # waypoints of the nominal path handed to the filter (0: none or stale)
+    fallback: bool = False       # the runtime's fallback for an input problem (no QP decided this command)
+    policy: Optional[int] = None  # on a fallback: the policy whose control is u (None: fallback_command)
 
     @property
     def level(self) -> int:
         return level_of(self.status)
+
+
+def decision_values(d: Decision, u, policy_names) -> dict:
+    """What /diagnostics reports about the command ``u`` published for Decision ``d``.
+
+    ``selected_policy``: the certified backup whose constraint the QP used (a filter step), or on a
+    fallback the policy whose control was published ('fallback_command': the fixed command).
+    ``intervening``: whether ``u`` differs from the nominal (True when there is no usable nominal).
+    ``qp_feasible`` and ``verify_scale`` are 'n/a' on a fallback: no QP decided that command.
+    """
+    info = d.info
+    if d.fallback:
+        selected = "fallback_command" if d.policy is None else policy_names[int(d.policy)]
+    elif info is not None:
+        selected = policy_names[int(info.selected)]
+    else:                        # internal error before any step: the fixed command
+        selected = "fallback_command"
+    norm = None if d.u_nom is None else float(np.linalg.norm(np.asarray(u, float) - d.u_nom))
+    values = {"selected_policy": selected,
+              "intervening": norm is None or norm > INTERVENTION_TOL,
+              "intervention_norm": "n/a" if norm is None else norm,
+              "fallback": bool(d.fallback)}
+    step = info is not None and not d.fallback
+    values["qp_feasible"] = bool(info.qp_feasible) if step else "n/a"
+    values["verify_scale"] = float(info.verify_scale) if step else "n/a"
+    return values
 
 
 @dataclasses.dataclass
@@ -208,7 +239,7 @@ class FilterRuntime:
         if it is fresh (the waypoint policies follow it, as in the normal step).
         """
         u = self.fallback_command
-        info, ms = None, 0.0
+        info, ms, policy = None, 0.0, None
         reset = getattr(self.filter, "reset", None)
         if reset is not None:
             reset()          # a fallback breaks any commitment (gatekeeper's trajectory is no longer followed)
@@ -227,14 +258,16 @@ class FilterRuntime:
                 else:
                     _, info = self.filter.step(x, snap, self.fallback_command, None, path)
                 ms = (time.perf_counter() - t0) * 1e3
-                cand = np.asarray(info.u_policy)[int(np.argmax(info.H))]
+                best = int(np.argmax(info.H))
+                cand = np.asarray(info.u_policy)[best]
                 if np.all(np.isfinite(cand)):
-                    u = cand
+                    u, policy = cand, best
             except Exception as exc:  # never let the fallback itself fail
                 detail = f"{detail}; safest-policy fallback failed ({exc!r}), fixed command used"
                 info = None
         return Decision(self._finite(u), status, detail, info, ms, u_nom, dropped,
-                        0 if path is None or info is None else min(len(path), self.filter.spec.max_path))
+                        0 if path is None or info is None else min(len(path), self.filter.spec.max_path),
+                        fallback=True, policy=policy)
 
     def _finite(self, u):
         u = np.asarray(u, float).reshape(-1)

@@ -185,6 +185,8 @@ def build_filter(cfg: dict, base_dir=None, extra_keys=()):
         entries, key = load_library_entries(lib_path), f"library_file({lib_path.name}).policies"
     else:
         raise ConfigError("library_file: missing (or give 'library' inline)")
+    if _typed(cfg, "unroll", int, 1) < 1:
+        raise ConfigError(f"unroll: must be an integer >= 1 (lax.scan unroll factor), got {cfg['unroll']!r}")
     count = _typed(cfg, "library_count", int, 0)
     if count:
         entries = override_count(entries, count, key)
@@ -278,5 +280,5 @@ NODE_ONLY_KEYS = {
     "state_topic", "obstacles_topic", "friction_topic", "nominal_topic", "plan_topic", "path_topic", "cmd_topic",
     "state_qos", "obstacles_qos", "friction_qos", "nominal_qos", "state_timeout", "obstacles_timeout",
     "friction_timeout", "nominal_timeout", "fallback_mode", "rollout_marker_period", "status_period",
-    "frame_id", "use_sim_time", "warn_throttle", "filter", "executor", "realtime_priority",
+    "frame_id", "use_sim_time", "warn_throttle", "filter", "executor", "realtime_priority", "config_dir",
 }

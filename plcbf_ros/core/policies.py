@@ -352,4 +352,4 @@ def _dispatcher(type_list, ptypes):
 
 
 # Scenario policy modules register themselves on import.
-from ..models import double_integrator, quadrotor_policies, vehicle_policies  # noqa: E402,F401
+from ..models import double_integrator, quadrotor_policies, unicycle, vehicle_policies  # noqa: E402,F401

@@ -42,9 +42,10 @@ def main(argv=None) -> int:
     print(f"  nominal alone : collided={a['collided']} after {a['steps_to_collision']} steps "
           f"(min clearance {a['min_clearance_m']} m)")
     print(f"  with PL-CBF   : collided={f['collided']} min clearance {f['min_clearance_m']:.3f} m, "
-          f"goal reached={f['goal_reached']} at {f['final_position']}, interventions {f['interventions']}/{f['steps']}, "
+          f"goal_reached={f['goal_reached']} at {f['final_position']}, intervening on {f['interventions']}/{f['steps']} "
+          f"commands, "
           f"filter p50 {f['filter_ms_p50']:.3f} ms p99 {f['filter_ms_p99']:.3f} ms")
-    print(f"  policy use    : {f['selected_counts']}")
+    print(f"  selected_policy counts: {f['selected_counts']}")
     print(json.dumps(res))
     return 0 if not f["collided"] else 1
 

@@ -18,6 +18,9 @@ from pathlib import Path
 
 import numpy as np
 
+from .launch_report import Progress, progress_line, status_counts, summary_lines
+from .replay import RUN_METADATA, run_metadata
+
 NODE_MODULES = {"simulator": "plcbf_ros.nodes.simulator", "nominal_planner": "plcbf_ros.nodes.nominal_planner",
                 "safety_filter": "plcbf_ros.nodes.safety_filter"}
 
@@ -37,22 +40,53 @@ def _start(name, args, env, out: Path):
     return proc, log
 
 
+# The filter first, while its inputs still flow: stopping the planner (or the simulator) first made the
+# filter log a stale nominal (ERROR) in its last moments, a false alarm at the end of every demo.
+STOP_ORDER = ("safety_filter", "nominal_planner", "simulator")
+
+
 def _stop(procs, timeout=8.0):
-    for p, _ in procs.values():
+    """SIGINT each process in STOP_ORDER and wait for it before the next (SIGKILL after ``timeout``)."""
+    for name in sorted(procs, key=lambda n: STOP_ORDER.index(n) if n in STOP_ORDER else len(STOP_ORDER)):
+        p, log = procs[name]
         if p.poll() is None:
             try:
                 os.killpg(p.pid, signal.SIGINT)
             except ProcessLookupError:
                 pass
-    deadline = time.monotonic() + timeout
-    for p, log in procs.values():
         try:
-            p.wait(max(0.1, deadline - time.monotonic()))
+            p.wait(timeout)
         except subprocess.TimeoutExpired:
             os.killpg(p.pid, signal.SIGKILL)
             p.wait()
         log.close()
     return {n: p.returncode for n, (p, _) in procs.items()}
+
+
+def filter_args(params: Path) -> list:
+    """The safety_filter's --ros-args: the params file, and its folder as config_dir (rclpy does not tell a
+    node its params file, so file names in it are resolved from there first), unless the file sets one."""
+    from ..core.config import load_yaml, node_parameters
+
+    args = ["--params-file", str(params)]
+    try:
+        own = "config_dir" in node_parameters(load_yaml(params), "safety_filter", str(params))
+    except ValueError:        # the node reports a broken file itself
+        own = False
+    return args if own else args + ["-p", f"config_dir:={params.resolve().parent}"]
+
+
+def _input_box(params: Path):
+    """(input names, lower, upper) of the params file's model, for the plot; None if it cannot be built."""
+    try:
+        from ..core.config import load_yaml, node_parameters
+        from ..models import make_model
+
+        block = node_parameters(load_yaml(params), "safety_filter", str(params))
+        model = make_model(block["model"], **(block.get("model_params") or {}))
+        return list(model.input_names), np.asarray(model.u_min, float), np.asarray(model.u_max, float)
+    except Exception:
+        return None
 
 
 def _diag_values(msg) -> dict:
@@ -70,6 +104,8 @@ def run(scenario: str, out: Path, duration: float, params_file=None, rate_factor
 
     sc = get_scenario(scenario)
     out.mkdir(parents=True, exist_ok=True)
+    sim_path = out / "sim_summary.json"
+    sim_path.unlink(missing_ok=True)          # a previous run's summary must not end this one
     params = resolve_path(params_file or sc.filter_config, key="--params")
     env = isolated_env(domain_id)
     os.environ.update({k: env[k] for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")})
@@ -89,9 +125,15 @@ def run(scenario: str, out: Path, duration: float, params_file=None, rate_factor
 
     def on_message(topic, decode):
         if topic == "/state":
-            traj.append(np.asarray(decode().position, float))
+            x = np.asarray(decode().position, float)
+            # Before the first command the simulator republishes its initial state every tick (time stands
+            # still): keep one, so that traj[k] is the state at k dt.
+            if not traj or rec.received["/cmd"] > 0 or not np.array_equal(x, traj[-1]):
+                traj.append(x)
         elif topic == "/diagnostics":
             v = _diag_values(decode())
+            if "cmd" in v:        # when it was answered: the simulated time of the newest state (the plot's x)
+                v["_t"] = max(0, len(traj) - 1) * world.dt
             if "solve_time_ms" in v or "status_code" in v:
                 diags.append(v)
         elif topic.endswith("selected_policy"):
@@ -102,12 +144,20 @@ def run(scenario: str, out: Path, duration: float, params_file=None, rate_factor
               "/diagnostics": DiagnosticArray, "/safety_filter/selected_policy": String,
               "/simulator/clearance": Float64}
     rec = Recorder(out / "run.mcap", topics, on_message=on_message)
+    try:       # what plcbf-replay needs to rebuild this filter (eval/replay.py)
+        rec.bag.add_metadata(RUN_METADATA, run_metadata(scenario, params, seed))
+    except Exception as exc:  # noqa: BLE001 - the node reports bad parameters itself
+        rec.bag.add_metadata(RUN_METADATA, {"scenario": scenario, "params_file": str(params),
+                                            "error": f"parameters not recorded: {exc}"})
+    progress = Progress()
     procs = {}
     interrupted = False
     failure = None
     t_start = time.monotonic()
     try:
-        procs["safety_filter"] = _start("safety_filter", ["--params-file", str(params)], env, out)
+        if not quiet:
+            print("  starting safety_filter: imports, then the JIT compile of its filter step (a few to 20 s)")
+        procs["safety_filter"] = _start("safety_filter", filter_args(params), env, out)
         ready_by = time.monotonic() + 90.0     # imports + JIT warm-up; ready once it reports status
         while rec.received["/diagnostics"] == 0:
             rclpy.spin_once(rec, timeout_sec=0.1)
@@ -119,7 +169,7 @@ def run(scenario: str, out: Path, duration: float, params_file=None, rate_factor
         procs["simulator"] = _start("simulator", ["-p", f"scenario:={scenario}", "-p", f"max_steps:={steps_cap}",
                                                   "-p", f"layout_seed:={int(seed)}",
                                                   "-p", f"rate_factor:={float(rate_factor)}",
-                                                  "-p", f"summary_path:={out / 'sim_summary.json'}"], env, out)
+                                                  "-p", f"summary_path:={sim_path}"], env, out)
         ready_by = time.monotonic() + 60.0
         while rec.received["/state"] == 0:
             rclpy.spin_once(rec, timeout_sec=0.05)
@@ -129,7 +179,8 @@ def run(scenario: str, out: Path, duration: float, params_file=None, rate_factor
                                                               "-p", f"layout_seed:={int(seed)}"], env, out)
         wall_limit = 60.0 + 2.0 * duration / rate_factor
         last_print = 0.0
-        while procs["simulator"][0].poll() is None:
+        # The episode is over when the simulator has written its summary (it exits a little later).
+        while procs["simulator"][0].poll() is None and not sim_path.exists():
             rclpy.spin_once(rec, timeout_sec=0.05)
             now = time.monotonic() - t_start
             dead = [n for n in ("safety_filter", "nominal_planner") if procs[n][0].poll() is not None]
@@ -140,18 +191,20 @@ def run(scenario: str, out: Path, duration: float, params_file=None, rate_factor
                 raise RuntimeError(f"episode did not finish within {wall_limit:.0f} s")
             if not quiet and now - last_print >= 1.0:
                 last_print = now
-                steps = max(0, len(traj) - 1)
-                sel = selected[-1] if selected else "-"
-                print(f"\r  [{scenario}] {now:5.1f} s wall | state msgs {len(traj):5d} | cmd {rec.received['/cmd']:5d}"
-                      f" | policy {sel:<10s}", end="", flush=True)
-        end = time.monotonic() + 0.5          # drain what is still in flight
-        while time.monotonic() < end:
-            rclpy.spin_once(rec, timeout_sec=0.05)
+                progress.show(progress_line(scenario, now, len(traj), rec.received["/cmd"],
+                                            next((d for d in reversed(diags) if "cmd" in d), None)))
+        # Drain what is in flight (the last state's nominal and its answer): at least 0.1 s, at most 0.25 s
+        # (a longer wait lets the filter's nominal_timeout expire before it is stopped).
+        start = time.monotonic()
+        while time.monotonic() - start < 0.25 and (time.monotonic() - start < 0.1
+                                                   or rec.received["/cmd"] < rec.received["/nominal_cmd"]):
+            rclpy.spin_once(rec, timeout_sec=0.02)
     except KeyboardInterrupt:
         interrupted = True
     except RuntimeError as exc:
         failure = str(exc)
-        print(f"\n  error: {failure}", file=sys.stderr)
+        progress.end()
+        print(f"  error: {failure}", file=sys.stderr)
     finally:
         codes = _stop(procs) if procs else {}
         for _ in range(10):
@@ -161,12 +214,10 @@ def run(scenario: str, out: Path, duration: float, params_file=None, rate_factor
         missed, startup_unanswered = rec.missed, rec.startup_unanswered
         rec.destroy_node()
         rclpy.try_shutdown()
-    if not quiet:
-        print()
-    sim_path = out / "sim_summary.json"
+    progress.end()
     sim = json.loads(sim_path.read_text()) if sim_path.exists() else {}
     solve = [float(d["solve_time_ms"]) for d in diags if "solve_time_ms" in d]
-    interv = [float(d["intervention_norm"]) for d in diags if d.get("intervention_norm", "n/a") != "n/a"]
+    commands = [d for d in diags if "cmd" in d]
     node_lat = [float(d["node_latency_ms"]) for d in diags if d.get("node_latency_ms", "n/a") != "n/a"]
     codes_seen = sorted({int(d["status_code"]) for d in diags if "status_code" in d})
     dropped = [int(d["obstacles_dropped"]) for d in diags if "obstacles_dropped" in d]
@@ -174,9 +225,10 @@ def run(scenario: str, out: Path, duration: float, params_file=None, rate_factor
         "scenario": scenario,
         "collided": bool(sim.get("collided", True)),
         "min_clearance_m": sim.get("min_clearance_m"),
-        "goal_reached": sim.get("goal_reached"),
+        "goal_reached": sim.get("goal_reached") if hasattr(world, "goal") else None,    # None: no goal
         "steps": sim.get("steps", 0),
-        "interventions": int(sum(v > 1e-9 for v in interv)),
+        "commands": len(commands),
+        "interventions": int(sum(d.get("intervening") == "True" for d in commands)),
         "filter_ms_p50": float(np.percentile(solve[1:], 50)) if len(solve) > 1 else None,
         "filter_ms_p99": float(np.percentile(solve[1:], 99)) if len(solve) > 1 else None,
         "node_latency_ms_p50": float(np.percentile(node_lat[1:], 50)) if len(node_lat) > 1 else None,
@@ -186,6 +238,7 @@ def run(scenario: str, out: Path, duration: float, params_file=None, rate_factor
         "missed_commands": int(missed),
         "startup_unanswered_nominals": int(startup_unanswered),
         "status_codes_seen": codes_seen,
+        "status_counts": status_counts(diags),
         "obstacles_dropped_max": max(dropped) if dropped else 0,
         "messages_received": received,
         "messages_written": written,
@@ -200,8 +253,10 @@ def run(scenario: str, out: Path, duration: float, params_file=None, rate_factor
     try:
         from .plots import plot_run
 
-        plot_run(out / "run.png", world, np.array(traj) if traj else np.zeros((0, 4)), diags, selected,
-                 steps=sim.get("steps"))
+        states = np.array(traj) if traj else np.zeros((0, len(world.state_names)))
+        clearance = [world.clearance(x, k * world.dt) for k, x in enumerate(states)]     # the true one
+        plot_run(out / "run.png", world, states, diags, selected, steps=sim.get("steps"), clearance=clearance,
+                 input_box=_input_box(params))
         summary["plot"] = str(out / "run.png")
         (out / "summary.json").write_text(json.dumps(summary, indent=2))
     except Exception as exc:  # a plot failure must not lose the run
@@ -229,10 +284,8 @@ def main(argv=None) -> int:
     if s["error"]:
         print(f"  FAILED: {s['error']}")
         return 1
-    print(f"  collided={s['collided']} goal_reached={s['goal_reached']} steps={s['steps']} "
-          f"min_clearance={s['min_clearance_m']:.3f} m interventions={s['interventions']} "
-          f"filter p50/p99 {s['filter_ms_p50']:.3f}/{s['filter_ms_p99']:.3f} ms "
-          f"e2e p99 {s['e2e_ms_p99']:.3f} ms missed={s['missed_commands']}")
+    for line in summary_lines(s):
+        print(line)
     print(f"  outputs: {out}/summary.json, {out}/run.mcap, {out}/run.png (node logs: {out}/*.log)")
     return 0 if not s["collided"] and not s["interrupted"] else 1
 

@@ -134,6 +134,7 @@ def spin_main(make_node, args=None, executor="single") -> int:
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except StartupError as exc:
+        # The one report of a start-up error (the node does not log it itself).
         print(f"[{exc.node_name}] startup failed: {exc}", file=sys.stderr, flush=True)
         code = 2
     finally:

@@ -11,8 +11,11 @@ nothing about obstacles: the safety filter sits between it and the robot.
 """
 from __future__ import annotations
 
+import copy
 import sys
+import time
 
+import numpy as np
 from rclpy.node import Node
 from nav_msgs.msg import Path
 from sensor_msgs.msg import JointState
@@ -36,12 +39,25 @@ class NominalPlannerNode(Node):
         self.world = sc.world(int(self.get_parameter("layout_seed").value))
         self.planner = sc.planner(self.world)
         self.mu = 1.0
+        self._warm_up()
         self.pub = self.create_publisher(Float64MultiArray, "nominal_cmd", 10)
         self.pub_plan = self.create_publisher(Float64MultiArray, "nominal_plan", 10)
         self.pub_path = self.create_publisher(Path, "nominal_path", 10)
         self.frame_id = str(self.get_parameter("frame_id").value)
         self.create_subscription(JointState, "state", self._on_state, 10)
         self.create_subscription(Float64, "friction", self._on_friction, 10)
+
+    def _warm_up(self):
+        """JIT-compile the planner before anything is subscribed, on a copy at the initial state (the planner
+        itself keeps no trace of it): otherwise its first command comes seconds late and the filter sees a
+        stale nominal right after the first one."""
+        t0 = time.perf_counter()
+        self.get_logger().info("compiling the planner (JIT warm-up at the initial state)")
+        try:
+            copy.deepcopy(self.planner).command(np.asarray(self.world.x0, float), 0.0, self.mu)
+        except Exception as exc:  # noqa: BLE001 - a warm-up failure only costs the first command's latency
+            self.get_logger().warn(f"planner warm-up failed ({exc!r}); the first command will compile it")
+        self.get_logger().info(f"planner ready (compiled in {time.perf_counter() - t0:.1f} s)")
 
     def _on_friction(self, msg):
         if msg.data > 0 and msg.data == msg.data:

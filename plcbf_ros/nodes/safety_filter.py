@@ -13,6 +13,7 @@ All timing uses the node clock (use_sim_time works; nothing is published before 
 from __future__ import annotations
 
 import gc
+import os
 import sys
 import time
 
@@ -29,7 +30,7 @@ from ..core.config import ConfigError, build_filter, NODE_ONLY_KEYS
 from ..core.status import Status
 from ..precision import configure_cpu_runtime, enable_x64
 from ..ros import conversions as conv
-from ..runtime import FALLBACK_MODES, Decision, FilterRuntime, StatusLog
+from ..runtime import FALLBACK_MODES, Decision, FilterRuntime, StatusLog, decision_values
 from .common import (StartupError, check_realtime_priority, declare_defaults, now_s, parameters_as_dict,
                      qos_by_name, set_realtime_priority, spin_main)
 
@@ -40,6 +41,7 @@ NODE_DEFAULTS = {
     "state_timeout": 0.5, "obstacles_timeout": 0.0, "friction_timeout": 0.0, "nominal_timeout": 0.5,
     "fallback_mode": "safest_policy", "rollout_marker_period": 0.2, "status_period": 0.5,
     "frame_id": "map", "warn_throttle": 2.0, "executor": "lean", "realtime_priority": 0,
+    "config_dir": "",      # folder that relative file parameters (library_file) are resolved from first
 }
 
 EXECUTORS = ("lean", "single")     # lean: nodes/lean_spin.py; single: rclpy's SingleThreadedExecutor
@@ -61,7 +63,8 @@ class SafetyFilterNode(Node):
         try:
             self._validate_node_params()
             core_cfg = {k: v for k, v in params.items() if k not in NODE_DEFAULTS and k not in NODE_ONLY_KEYS}
-            self.filter = build_filter(core_cfg)
+            # rclpy does not tell a node its params file: plcbf-launch passes that file's folder as config_dir.
+            self.filter = build_filter(core_cfg, base_dir=self.cfg["config_dir"] or None, extra_keys=NODE_ONLY_KEYS)
             timeouts = {k: float(self.cfg[f"{k}_timeout"]) for k in ("state", "obstacles", "friction", "nominal")}
             fb = params.get("fallback_command")
             self.runtime = FilterRuntime(self.filter, timeouts, self.cfg["fallback_mode"], fb)
@@ -71,11 +74,12 @@ class SafetyFilterNode(Node):
                 name = self.get_name()
                 msg += (f" (no filter parameters reached node '{self.get_fully_qualified_name()}': a --params-file "
                         f"block must be keyed '/**/{name}' (any namespace) or by this fully qualified name)")
-            self.get_logger().fatal(f"invalid parameter: {msg}")
             raise StartupError(self.get_name(), msg) from None
         model = self.filter.spec.model
         self.state_names = list(model.state_names)
         # JIT warm-up before anything is subscribed: the first real command is not late.
+        t_jit = time.perf_counter()
+        self.get_logger().info(f"compiling the filter step (JIT warm-up, {len(self.filter.policy_names)} policies)")
         self.filter.step(np.zeros(model.n), self.filter.empty_snapshot(), np.zeros(model.m))
         self.runtime.fallback(Status.NO_STATE, "warm-up")
         # Everything allocated so far (JAX, compiled functions) is long-lived: keep the cyclic GC
@@ -119,7 +123,8 @@ class SafetyFilterNode(Node):
         self.get_logger().info(
             f"ready: model '{model.name}', {len(self.filter.policy_names)} policies {list(self.filter.policy_names)}, "
             f"horizon {self.filter.spec.horizon_steps} x {self.filter.spec.dt} s, QP '{self.filter.spec.qp_backend}', "
-            f"{self.cfg['executor']} loop{', SCHED_FIFO %d' % self.cfg['realtime_priority'] if self.realtime else ''}")
+            f"{self.cfg['executor']} loop{', SCHED_FIFO %d' % self.cfg['realtime_priority'] if self.realtime else ''}"
+            f" (compiled in {time.perf_counter() - t_jit:.1f} s)")
 
     def _validate_node_params(self):
         for k in NODE_DEFAULTS:
@@ -130,6 +135,9 @@ class SafetyFilterNode(Node):
             if isinstance(v, bool) or not isinstance(v, (int, float)) or v < 0:
                 raise ConfigError(f"{k}_timeout: must be a number >= 0 (0 disables), got {v!r}")
             qos_by_name(self.cfg[f"{k}_qos"], f"{k}_qos")
+        cdir = self.cfg["config_dir"]
+        if not isinstance(cdir, str) or (cdir and not os.path.isdir(os.path.expanduser(cdir))):
+            raise ConfigError(f"config_dir: must be an existing folder or '' (none), got {cdir!r}")
         if self.cfg["executor"] not in EXECUTORS:
             raise ConfigError(f"executor: unknown '{self.cfg['executor']}' (known: {list(EXECUTORS)})")
         check_realtime_priority(self.cfg["realtime_priority"])
@@ -204,7 +212,8 @@ class SafetyFilterNode(Node):
         try:
             d = self.runtime.on_nominal(u_nom, t)
         except Exception as exc:  # last line of defence: never die, never publish NaN
-            d = Decision(self.runtime.fallback_command.copy(), Status.INTERNAL_ERROR, f"runtime raised {exc!r}")
+            d = Decision(self.runtime.fallback_command.copy(), Status.INTERNAL_ERROR, f"runtime raised {exc!r}",
+                         fallback=True)
         self._publish(d, t_in)
 
     def _on_timer(self):
@@ -249,7 +258,8 @@ class SafetyFilterNode(Node):
             self.get_logger().error(f"diagnostics/visualisation failed: {exc!r}", throttle_duration_sec=2.0)
 
     def _publish_extras(self, d: Decision, u, latency=None):
-        self.pub_diag.publish(self._diagnostics(d.status, d.detail, d, u, latency))
+        what = decision_values(d, u, self.filter.policy_names)
+        self.pub_diag.publish(self._diagnostics(d.status, d.detail, d, u, latency, what))
         throttle = float(self.cfg["warn_throttle"])
         change = self._status_log.update(d.status)     # log transitions only; /diagnostics carries the state
         if change == "warn":      # one call site per severity (rclpy requires it); throttled against flapping
@@ -258,9 +268,9 @@ class SafetyFilterNode(Node):
             self.get_logger().error(f"{d.status.reason}: {d.detail}", throttle_duration_sec=throttle)
         elif change == "recovered":
             self.get_logger().info(f"recovered: {d.detail}", throttle_duration_sec=throttle)
+        self.pub_sel.publish(String(data=what["selected_policy"]))
         if d.info is not None:
-            sel = int(d.info.selected)
-            self.pub_sel.publish(String(data=self.filter.policy_names[sel]))
+            sel = int(d.policy) if d.fallback and d.policy is not None else int(d.info.selected)
             t = now_s(self)
             # Rate-limited, and only built when someone listens (65 quadrotor rollouts: ~15 ms of Python).
             if t - self._last_markers >= float(self.cfg["rollout_marker_period"]) and (
@@ -273,23 +283,19 @@ class SafetyFilterNode(Node):
                                                                   self.cfg["frame_id"], stamp))
                     self.pub_path.publish(conv.path_from_positions(pos[sel], self.cfg["frame_id"], stamp))
 
-    def _diagnostics(self, status: Status, detail: str, d, u=None, latency=None) -> DiagnosticArray:
+    def _diagnostics(self, status: Status, detail: str, d, u=None, latency=None, what=None) -> DiagnosticArray:
         from .. import runtime as rt
 
         values = {"status_code": int(status), "reason": status.reason,
                   "method": getattr(self.filter, "method", "pl_cbf")}
+        values.update(what or {})       # selected_policy, intervening, ... (runtime.decision_values)
         if d is not None and d.info is not None:
             info = d.info
-            sel = int(info.selected)
             values.update({
-                "selected_policy": self.filter.policy_names[sel],
                 "obstacles_dropped": int(d.obstacles_dropped),
                 "path_points": int(d.path_points),
-                "intervention_norm": float(np.linalg.norm(u - d.u_nom)) if d.u_nom is not None else "n/a",
                 "solve_time_ms": float(d.solve_ms),
                 "node_latency_ms": "n/a" if latency is None else float(latency),
-                "qp_feasible": bool(info.qp_feasible),
-                "verify_scale": float(info.verify_scale),
                 "no_safe_policy": not bool(np.any(info.safe)),
             })
             for name, h, v in zip(self.filter.policy_names, np.asarray(info.H), np.asarray(info.volume)):

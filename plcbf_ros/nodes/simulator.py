@@ -50,6 +50,10 @@ class SimulatorNode(Node):
         self.started = False
         self.collided = False
         self.min_clearance = self.world.clearance(self.x, 0.0)
+        # JIT warm-up (the highway's RK4 step): compiled on the first real step it stalled the episode for
+        # ~0.6 s right after the first command, and the filter saw a stale nominal. The result is discarded.
+        self.world.step(self.x, np.zeros(len(self.world.input_names)))
+        self.world.brake(self.x)
         self.brake_steps = 0
         self.done = Future()
         self.pub_state = self.create_publisher(JointState, "state", qos_by_name("reliable", "state_qos"))

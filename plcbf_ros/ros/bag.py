@@ -339,6 +339,15 @@ def read_bag(path, topics: Optional[Iterable[str]] = None
             raise _corrupt(path, err) from err
 
 
+def read_metadata(path) -> Dict[str, Dict[str, str]]:
+    """The file's MCAP metadata records: {name: {key: value}} (the last record of a name wins)."""
+    with _open(path) as stream:
+        try:
+            return {m.name: dict(m.metadata) for m in make_reader(stream, validate_crcs=True).iter_metadata()}
+        except Exception as err:
+            raise _corrupt(path, err) from err
+
+
 def topic_counts(path) -> Dict[str, int]:
     """Messages per topic, from the file's statistics (or by scanning if absent)."""
     with _open(path) as stream:

@@ -329,7 +329,11 @@ def obstacles_from_cloud(msg: PointCloud2) -> np.ndarray:
 
     Fields may be FLOAT32 or FLOAT64, in any order, mixed with extra fields,
     either endianness, and rows may be padded (row_step > width*point_step).
+    A cloud of width x height = 0 points is "no obstacles", whatever its fields
+    (a default ``PointCloud2()`` included).
     """
+    if int(msg.width) * int(msg.height) == 0:
+        return np.zeros((0, len(OBSTACLE_FIELDS)))
     by_name = {}
     repeated = set()
     for f in msg.fields:
@@ -360,8 +364,6 @@ def obstacles_from_cloud(msg: PointCloud2) -> np.ndarray:
         formats.append(endian + code)
         offsets.append(int(f.offset))
     width, height = int(msg.width), int(msg.height)
-    if width * height == 0:
-        return np.zeros((0, len(OBSTACLE_FIELDS)))
     if row_step < width * point_step:
         raise MessageError("bad_cloud", f"row_step {row_step} < width {width} x point_step "
                                         f"{point_step}")

@@ -242,6 +242,18 @@ def test_cloud_empty():
     assert cv.obstacles_from_cloud(msg).shape == (0, 7)
 
 
+@pytest.mark.parametrize("cloud", [
+    PointCloud2(),                                                         # the default: no fields at all
+    PointCloud2(height=1, width=0, fields=[PointField(name="x", offset=0, datatype=PointField.UINT8, count=1)],
+                point_step=1),                                             # fields of another layout
+    PointCloud2(height=0, width=3, point_step=28, row_step=84),            # 0 rows x 3
+], ids=["default", "other_fields", "zero_height"])
+def test_cloud_without_points_is_no_obstacles_whatever_its_fields(cloud):
+    again = deserialize_message(serialize_message(cloud), PointCloud2)
+    out = cv.obstacles_from_cloud(again)
+    assert out.shape == (0, 7) and out.dtype == np.float64
+
+
 def test_cloud_missing_fields_named():
     layout = [("x", 0, PointField.FLOAT32), ("y", 4, PointField.FLOAT32),
               ("z", 8, PointField.FLOAT32), ("vx", 12, PointField.FLOAT32),

@@ -227,8 +227,14 @@ def test_stale_state_gives_fallback_and_error(harness, di_shipped):
     cmd, diag = harness.nominal(U_NOM)
     assert _level(diag) == 2
     assert "state" in diag.message and "old" in diag.message
-    assert _values(diag)["status_code"] == "10"
+    v = _values(diag)
+    assert v["status_code"] == "10"
     np.testing.assert_allclose(cmd, _safest(di_shipped, X_NEAR), rtol=0, atol=1e-12)
+    # The diagnostics describe the fallback that was published, not the last QP ('stop' at X_NEAR: brake).
+    np.testing.assert_allclose(cmd, [-0.5, 0.0], rtol=0, atol=1e-12)
+    assert v["selected_policy"] == "stop" and v["fallback"] == "True"
+    assert v["qp_feasible"] == "n/a" and v["intervening"] == "True"
+    assert float(v["intervention_norm"]) == pytest.approx(float(np.linalg.norm(cmd - U_NOM)), abs=1e-12)
     # recovery
     harness.send_state()
     cmd, diag = harness.nominal(U_NOM)
@@ -277,6 +283,21 @@ def test_cloud_without_radius(harness):
     assert _values(diag)["status_code"] == "22"
     harness.send_obstacles()
     assert _values(harness.nominal(U_NOM)[1])["status_code"] == "0"
+
+
+def test_default_point_cloud_means_no_obstacles(harness, di_shipped):
+    """A default PointCloud2() (0 points, no fields) is an empty obstacle list, not a bad cloud."""
+    harness.good_inputs()
+    harness.send_obstacles_msg(PointCloud2(), expect_fault=False)
+    assert harness.runtime.inputs["obstacles"].value.shape == (0, 7)
+    cmd, diag = harness.nominal(U_NOM)
+    v = _values(diag)
+    assert v["status_code"] == "0" and _level(diag) == 0
+    u_free, info = _reference(di_shipped, X_NEAR, U_NOM, obstacles=np.zeros((0, 7)))
+    np.testing.assert_allclose(cmd, u_free, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(cmd, U_NOM, rtol=0, atol=1e-12)        # nothing to avoid: unchanged
+    assert v["intervening"] == "False" and v["fallback"] == "False"
+    harness.send_obstacles()
 
 
 def test_nan_nominal_gives_finite_cmd(harness, di_shipped):

@@ -120,3 +120,32 @@ def test_bag_replays_through_the_core_filter(launched):
     res = replay(launched["out"] / "run.mcap", REPO / "config" / "double_integrator.yaml", tol=1e-9)
     assert res["compared"] >= 100, res
     assert res["match_fraction"] >= 0.95, res
+
+
+def test_bag_replays_with_the_parameters_it_records(launched, capsys):
+    """`plcbf-replay run.mcap` with no --params: the bag records the run's parameters."""
+    from plcbf_ros.eval.replay import main
+
+    assert main([str(launched["out"] / "run.mcap")]) == 0
+    out = capsys.readouterr().out
+    assert "recorded in the bag (scenario double_integrator" in out
+    res = json.loads(out.strip().splitlines()[-1])
+    assert res["compared"] >= 100 and res["match_fraction"] >= 0.95, res
+
+
+def test_diagnostics_say_whether_the_command_was_changed(bag_messages):
+    diags = [{kv.key: kv.value for kv in st.values} for topic, _, _, msg in bag_messages if topic == "/diagnostics"
+             for st in msg.status]
+    answered = [d for d in diags if "nominal" in d and "cmd" in d]
+    assert answered
+    for d in answered:
+        changed = max(abs(float(a) - float(b)) for a, b in zip(d["cmd"].split(","), d["nominal"].split(",")))
+        assert d["intervening"] == str(changed > 1e-9), d
+    assert {d["intervening"] for d in answered} == {"True", "False"}
+
+
+def test_filter_log_has_no_error_from_the_shutdown(launched):
+    """The launcher stops the filter first: no stale-nominal ERROR once the planner is gone."""
+    log = (launched["out"] / "safety_filter.log").read_text()
+    assert "ready:" in log
+    assert "[ERROR]" not in log, log[-2000:]

@@ -9,7 +9,7 @@ import pytest
 
 from plcbf_ros.core.snapshot import make_snapshot
 from plcbf_ros.core.status import Status
-from plcbf_ros.runtime import LEVEL_ERROR, LEVEL_OK, FilterRuntime
+from plcbf_ros.runtime import LEVEL_ERROR, LEVEL_OK, FilterRuntime, decision_values
 
 OBSTACLE = np.array([[0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]])
 # Heading at the obstacle: the filter intervenes (status OK, 'stop' has the largest H_T).
@@ -232,3 +232,52 @@ def test_status_log_states_transitions_once():
            Status.NO_SAFE_POLICY, Status.NO_SAFE_POLICY, Status.QP_INFEASIBLE, Status.STALE_STATE, Status.OK]
     assert [log.update(s) for s in seq] == [None, "error", None, None, "recovered", None, "warn", None, "warn",
                                             "error", "recovered"]
+
+
+# ------------------------------------------ what /diagnostics says about the published command
+
+def test_diagnostics_of_a_fallback_describe_the_fallback_not_the_last_qp(filt):
+    rt = _fed(filt, t=10.0)
+    ok = rt.on_nominal(U_NOM, 10.01)                      # a QP step first: 'last QP' values exist
+    d = rt.on_nominal(U_NOM, 10.6)                        # stale state: the safest policy's control
+    v = decision_values(d, d.u, filt.policy_names)
+    _, info = _ref(filt, X_NEAR, np.zeros(2))             # independent: argmax H_T at the last good state
+    safest = filt.policy_names[int(np.argmax(info.H))]
+    assert safest == "stop" and np.allclose(d.u, [-0.5, 0.0])
+    assert d.fallback and v["fallback"] is True
+    assert v["selected_policy"] == "stop"
+    assert v["qp_feasible"] == "n/a" and v["verify_scale"] == "n/a"
+    assert v["intervention_norm"] == pytest.approx(float(np.linalg.norm(np.array([-0.5, 0.0]) - U_NOM)))
+    assert v["intervening"] is True
+    assert decision_values(ok, ok.u, filt.policy_names)["qp_feasible"] is True
+
+
+def test_diagnostics_of_a_fixed_fallback_command(filt):
+    rt = _fed(filt, t=10.0, fallback_mode="command", fallback_command=[0.5, 0.0])
+    d = rt.on_nominal(U_NOM, 10.6)
+    v = decision_values(d, d.u, filt.policy_names)
+    assert v["selected_policy"] == "fallback_command"
+    assert v["intervening"] is False and v["intervention_norm"] == 0.0   # the fixed command equals this nominal
+
+
+def test_intervening_is_whether_the_command_differs_from_the_nominal(filt):
+    rt = _fed(filt, t=10.0)
+    near = rt.on_nominal(U_NOM, 10.01)                    # heading at the obstacle: changed
+    v = decision_values(near, near.u, filt.policy_names)
+    assert np.linalg.norm(near.u - U_NOM) > 0.1 and v["intervening"] is True and v["fallback"] is False
+    assert v["selected_policy"] == filt.policy_names[int(near.info.selected)]
+    rt.on_state(np.array([-5.0, 4.0, 0.0, 0.0]), 10.02)   # far off the obstacle's line, at rest
+    far = rt.on_nominal(np.array([0.1, 0.0]), 10.03)
+    v = decision_values(far, far.u, filt.policy_names)
+    assert far.status == Status.OK and np.array_equal(far.u, [0.1, 0.0])
+    assert v["intervening"] is False and v["intervention_norm"] == 0.0
+
+
+def test_stale_nominal_fallback_has_no_nominal_and_intervenes(filt):
+    rt = _fed(filt, t=10.0)
+    rt.on_nominal(U_NOM, 10.0)
+    rt.on_state(X_NEAR, 10.55)
+    d, status, _ = rt.periodic(10.6)
+    v = decision_values(d, d.u, filt.policy_names)
+    assert status == Status.STALE_NOMINAL and d.u_nom is None
+    assert v["intervening"] is True and v["intervention_norm"] == "n/a" and v["selected_policy"] == "stop"
