@@ -23,6 +23,11 @@ from .core.snapshot import make_snapshot
 from .core.status import Status
 
 FALLBACK_MODES = ("safest_policy", "command")
+# 'filter': cmd = the filtered command; 'shadow': everything is computed and reported (Decision.shadow_u),
+# but cmd carries the nominal (how a team evaluates a filter on a robot before trusting it);
+# 'pass_through': no filtering, cmd = the nominal. Input faults and a stale nominal still give the
+# fallback in every mode (a NaN or missing command is never forwarded).
+MODES = ("filter", "shadow", "pass_through")
 
 LEVEL_OK, LEVEL_WARN, LEVEL_ERROR = 0, 1, 2
 
@@ -73,6 +78,10 @@ class Decision:
     path_points: int = 0         # waypoints of the nominal path handed to the filter (0: none or stale)
     fallback: bool = False       # the runtime's fallback for an input problem (no QP decided this command)
     policy: Optional[int] = None  # on a fallback: the policy whose control is u (None: fallback_command)
+    mode: str = "filter"         # MODES: what u is (shadow / pass_through: the nominal)
+    shadow_u: Optional[np.ndarray] = None   # shadow mode: the filtered command that was NOT applied
+    state_age: Optional[float] = None       # s, age of the state message at the decision (None: unstamped)
+    predicted: bool = False      # the state was advanced by state_age before filtering (predict_state_to_now)
 
     @property
     def level(self) -> int:
@@ -90,6 +99,8 @@ def decision_values(d: Decision, u, policy_names) -> dict:
     info = d.info
     if d.fallback:
         selected = "fallback_command" if d.policy is None else policy_names[int(d.policy)]
+    elif d.mode == "pass_through":
+        selected = "n/a"             # nothing was filtered
     elif info is not None:
         selected = policy_names[int(info.selected)]
     else:                        # internal error before any step: the fixed command
@@ -102,7 +113,19 @@ def decision_values(d: Decision, u, policy_names) -> dict:
     step = info is not None and not d.fallback
     values["qp_feasible"] = bool(info.qp_feasible) if step else "n/a"
     values["verify_scale"] = float(info.verify_scale) if step else "n/a"
+    values["mode"] = d.mode
+    if d.shadow_u is not None:       # shadow: what the filter would have done, and whether it would intervene
+        values["shadow_cmd"] = [float(v) for v in d.shadow_u]
+        values["shadow_intervening"] = d.u_nom is None or bool(
+            np.linalg.norm(np.asarray(d.shadow_u) - d.u_nom) > INTERVENTION_TOL)
+    values["state_age_s"] = "n/a" if d.state_age is None else float(d.state_age)
+    values["state_predicted"] = bool(d.predicted)
     return values
+
+
+def mode_level(mode: str, status: Status) -> int:
+    """Diagnostics level: the status's, raised to WARN while the node is not filtering."""
+    return max(level_of(status), LEVEL_WARN if mode != "filter" else LEVEL_OK)
 
 
 @dataclasses.dataclass
@@ -128,7 +151,10 @@ class FilterRuntime:
     """
 
     def __init__(self, safety_filter, timeouts: dict, fallback_mode: str = "safest_policy",
-                 fallback_command=None, default_friction: float = 1.0):
+                 fallback_command=None, default_friction: float = 1.0, mode: str = "filter",
+                 predict_state: bool = False):
+        if mode not in MODES:
+            raise ValueError(f"mode: unknown '{mode}' (known: {list(MODES)})")
         if fallback_mode not in FALLBACK_MODES:
             raise ValueError(f"fallback_mode: unknown '{fallback_mode}' (known: {list(FALLBACK_MODES)})")
         for k, v in timeouts.items():
@@ -150,6 +176,15 @@ class FilterRuntime:
         self.obstacles_dropped = 0      # of the last snapshot built
         self.last_nominal_stamp: Optional[float] = None
         self.last_decision: Optional[Decision] = None
+        self.mode = mode
+        self.state_stamp: Optional[float] = None    # header stamp of the last good state (None: unstamped)
+        self.predictor = None
+        if predict_state:
+            from .core.predict import make_predictor
+
+            self.predictor = make_predictor(safety_filter.spec.model)
+            x0 = np.zeros(safety_filter.spec.model.n)
+            self.predictor(x0, np.zeros(self.m), 0.0, 1.0)       # compile now, not on the first command
 
     # ----------------------------------------------------------------------------- inputs
     def _good(self, key, value, t):
@@ -160,8 +195,29 @@ class FilterRuntime:
         inp = self.inputs[key]
         inp.fault, inp.detail = status, detail
 
-    def on_state(self, x, t: float):
+    def on_state(self, x, t: float, stamp: Optional[float] = None):
+        """A good state received at node time t; ``stamp``: its header time on the same clock (None or
+        <= 0: unstamped, its age is unknown)."""
         self._good("state", np.asarray(x, float), t)
+        self.state_stamp = None if stamp is None or stamp <= 0 else float(stamp)
+
+    def state_age(self, t: float) -> Optional[float]:
+        return None if self.state_stamp is None else t - self.state_stamp
+
+    def _state_now(self, t: float):
+        """(state to filter, its age, predicted?): with predict_state the state advanced by its age
+        (clipped to [0, state_timeout]) under the last command published (core/predict.py)."""
+        x, age = self.inputs["state"].value, self.state_age(t)
+        if self.predictor is None or age is None or self.last_decision is None:
+            return x, age, False
+        bound = self.timeouts["state"] if self.timeouts["state"] > 0 else np.inf
+        a = float(np.clip(age, 0.0, bound))
+        if a == 0.0:
+            return x, age, False
+        mu = self.inputs["friction"].value
+        xp = np.asarray(self.predictor(x, np.asarray(self.last_decision.u, float), a,
+                                       self.default_friction if mu is None else mu))
+        return (xp, age, True) if np.all(np.isfinite(xp)) else (x, age, False)
 
     def on_obstacles(self, obstacles, t: float):
         self._good("obstacles", np.asarray(obstacles, float).reshape(-1, 7), t)
@@ -276,11 +332,18 @@ class FilterRuntime:
         return u
 
     def on_nominal(self, u_nom, t: float) -> Decision:
-        """Filter one nominal command received at time t. ``u_nom`` may be None (unusable message)."""
+        """One nominal command received at time t (``u_nom`` None: unusable message), in the current mode."""
         self.last_nominal_stamp = t
         problem = self.input_problem(t)
         if problem is not None:
             d = self.fallback(*problem, u_nom=u_nom, t=t)
+        elif self.mode == "pass_through":
+            if u_nom is None:
+                d = self.fallback(Status.NONFINITE_NOMINAL, "pass-through: nominal command unusable", t=t)
+            else:
+                u = np.asarray(u_nom, float)
+                d = Decision(self._finite(u), Status.OK, "pass-through: not filtering", None, 0.0, u,
+                             state_age=self.state_age(t))
         else:
             bad_nominal = u_nom is None
             u_in = np.full(self.m, np.nan) if bad_nominal else np.asarray(u_nom, float)
@@ -288,7 +351,8 @@ class FilterRuntime:
             try:
                 t0 = time.perf_counter()
                 snap = self._snapshot()
-                u, info = self.filter.step(self.inputs["state"].value, snap, u_in, self._plan(t), path)
+                x, age, predicted = self._state_now(t)
+                u, info = self.filter.step(x, snap, u_in, self._plan(t), path)
                 ms = (time.perf_counter() - t0) * 1e3
                 status = Status(int(info.status))
                 detail = status.reason
@@ -297,9 +361,13 @@ class FilterRuntime:
                 elif bad_nominal:
                     detail = "nominal command unusable (size or non-finite); selected policy's control applied"
                 d = Decision(self._finite(u), status, detail, info, ms, None if bad_nominal else u_in,
-                             self.obstacles_dropped, 0 if path is None else min(len(path), self.filter.spec.max_path))
+                             self.obstacles_dropped, 0 if path is None else min(len(path), self.filter.spec.max_path),
+                             state_age=age, predicted=predicted)
+                if self.mode == "shadow" and not bad_nominal:
+                    d.shadow_u, d.u = d.u, self._finite(u_in)
             except Exception as exc:
                 d = self.fallback(Status.INTERNAL_ERROR, f"filter step raised {exc!r}", u_nom, t)
+        d.mode = self.mode
         self.last_decision = d
         return d
 

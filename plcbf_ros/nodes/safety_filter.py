@@ -7,7 +7,11 @@ Subscribes (relative names, so the node runs under a namespace):
   oldest first, current target last; the waypoint and retrace policies follow it).
 Publishes: cmd (std_msgs/Float64MultiArray), /diagnostics (diagnostic_msgs/DiagnosticArray),
   ~/selected_policy (std_msgs/String), ~/rollouts (visualization_msgs/MarkerArray, rate-limited),
-  ~/selected_rollout (nav_msgs/Path).
+  ~/selected_rollout (nav_msgs/Path), ~/shadow_cmd (Float64MultiArray, mode 'shadow' only: the filtered
+  command that was not applied).
+Service: ~/enable (std_srvs/SetBool): false = pass the nominal through unfiltered, true = back to ``mode``.
+Parameters that change at run time (``ros2 param set``, validated like at start-up, rejected with the
+reason otherwise): LIVE_KEYS below; anything that changes the compiled step's shapes is refused.
 All timing uses the node clock (use_sim_time works; nothing is published before the first /clock).
 """
 from __future__ import annotations
@@ -23,14 +27,16 @@ from nav_msgs.msg import Path
 from rclpy.node import Node
 from rclpy.serialization import deserialize_message, serialize_message
 from sensor_msgs.msg import JointState, PointCloud2
+from rcl_interfaces.msg import SetParametersResult
 from std_msgs.msg import Float64, Float64MultiArray, String
+from std_srvs.srv import SetBool
 from visualization_msgs.msg import MarkerArray
 
 from ..core.config import ConfigError, build_filter, NODE_ONLY_KEYS
 from ..core.status import Status
 from ..precision import configure_cpu_runtime, enable_x64
 from ..ros import conversions as conv
-from ..runtime import FALLBACK_MODES, Decision, FilterRuntime, StatusLog, decision_values
+from ..runtime import FALLBACK_MODES, MODES, Decision, FilterRuntime, StatusLog, decision_values
 from .common import (StartupError, check_realtime_priority, declare_defaults, now_s, parameters_as_dict,
                      qos_by_name, set_realtime_priority, spin_main)
 
@@ -42,12 +48,29 @@ NODE_DEFAULTS = {
     "fallback_mode": "safest_policy", "rollout_marker_period": 0.2, "status_period": 0.5,
     "frame_id": "map", "warn_throttle": 2.0, "executor": "lean", "realtime_priority": 0,
     "config_dir": "",      # folder that relative file parameters (library_file) are resolved from first
+    "mode": "filter",      # filter | shadow | pass_through (runtime.MODES)
+    "predict_state_to_now": False,   # advance the state by its header age before filtering (core/predict.py)
 }
+
+# Parameters accepted by ``ros2 param set`` while running: filter values swapped into the compiled step
+# (same shapes, no recompilation) and node settings.
+LIVE_FILTER_KEYS = ("alpha", "robot_radius", "barrier_margin")
+LIVE_NODE_KEYS = ("state_timeout", "obstacles_timeout", "friction_timeout", "nominal_timeout", "mode",
+                  "warn_throttle", "rollout_marker_period")
+LIVE_KEYS = LIVE_FILTER_KEYS + LIVE_NODE_KEYS
 
 EXECUTORS = ("lean", "single")     # lean: nodes/lean_spin.py; single: rclpy's SingleThreadedExecutor
 
 _REASON_STATUS = {"bad_names": Status.BAD_NAMES, "bad_size": Status.BAD_SIZE, "bad_layout": Status.BAD_SIZE,
                   "bad_cloud": Status.BAD_CLOUD, "non_finite": None}
+
+
+def jax_shapes(tree) -> list:
+    """(shape, dtype) of every leaf of a parameter tree (what a compiled step depends on)."""
+    import jax
+
+    return [(np.shape(v), np.asarray(v).dtype) for v in jax.tree_util.tree_leaves(tree)] + \
+        [jax.tree_util.tree_structure(tree)]
 
 
 METHOD_TITLES = {"pl_cbf": "PL-CBF", "pcbf": "PCBF", "mps": "MPS", "gatekeeper": "gatekeeper",
@@ -63,11 +86,13 @@ class SafetyFilterNode(Node):
         try:
             self._validate_node_params()
             core_cfg = {k: v for k, v in params.items() if k not in NODE_DEFAULTS and k not in NODE_ONLY_KEYS}
+            self._core_cfg = core_cfg
             # rclpy does not tell a node its params file: plcbf-launch passes that file's folder as config_dir.
             self.filter = build_filter(core_cfg, base_dir=self.cfg["config_dir"] or None, extra_keys=NODE_ONLY_KEYS)
             timeouts = {k: float(self.cfg[f"{k}_timeout"]) for k in ("state", "obstacles", "friction", "nominal")}
             fb = params.get("fallback_command")
-            self.runtime = FilterRuntime(self.filter, timeouts, self.cfg["fallback_mode"], fb)
+            self.runtime = FilterRuntime(self.filter, timeouts, self.cfg["fallback_mode"], fb, mode=self.cfg["mode"],
+                                         predict_state=self.cfg["predict_state_to_now"])
         except (ConfigError, ValueError) as exc:
             msg = str(exc)
             if all(k in NODE_DEFAULTS for k in params):     # nothing from a params file at all
@@ -93,6 +118,9 @@ class SafetyFilterNode(Node):
         self.pub_sel = self.create_publisher(String, "~/selected_policy", 10)
         self.pub_markers = self.create_publisher(MarkerArray, "~/rollouts", 1)
         self.pub_path = self.create_publisher(Path, "~/selected_rollout", 1)
+        self.pub_shadow = self.create_publisher(Float64MultiArray, "~/shadow_cmd", 10)
+        self.create_service(SetBool, "~/enable", self._on_enable)
+        self.add_on_set_parameters_callback(self._on_set_parameters)
         # Load every input and output type's C type support now (rclpy does it lazily at the first publish:
         # a one-off ~0.3 s stall that delayed the first real commands).
         sample = self.filter.step(np.zeros(model.n), self.filter.empty_snapshot(), np.zeros(model.m))[1]
@@ -141,12 +169,64 @@ class SafetyFilterNode(Node):
         if self.cfg["executor"] not in EXECUTORS:
             raise ConfigError(f"executor: unknown '{self.cfg['executor']}' (known: {list(EXECUTORS)})")
         check_realtime_priority(self.cfg["realtime_priority"])
+        if self.cfg["mode"] not in MODES:
+            raise ConfigError(f"mode: unknown '{self.cfg['mode']}' (known: {list(MODES)})")
+        if not isinstance(self.cfg["predict_state_to_now"], bool):
+            raise ConfigError(f"predict_state_to_now: must be true or false, got {self.cfg['predict_state_to_now']!r}")
         if self.cfg["fallback_mode"] not in FALLBACK_MODES:
             raise ConfigError(f"fallback_mode: unknown '{self.cfg['fallback_mode']}' (known: {list(FALLBACK_MODES)})")
         for k in ("rollout_marker_period", "status_period", "warn_throttle"):
             v = self.cfg[k]
             if isinstance(v, bool) or not isinstance(v, (int, float)) or v <= 0:
                 raise ConfigError(f"{k}: must be a number > 0, got {v!r}")
+
+    # ------------------------------------------------------------------ mode and live parameters
+    def _set_mode(self, mode: str, why: str) -> None:
+        if mode != self.runtime.mode:
+            note = "" if mode == "filter" else ": commands are NOT filtered" if mode == "pass_through" else \
+                ": cmd carries the nominal, ~/shadow_cmd the filtered command"
+            self.get_logger().warn(f"mode {self.runtime.mode} -> {mode} ({why}){note}")
+            self.runtime.mode = mode
+
+    def _on_enable(self, request, response):
+        """~/enable: false passes the nominal through unfiltered, true returns to the ``mode`` parameter."""
+        self._set_mode(self.cfg["mode"] if request.data else "pass_through", "~/enable")
+        response.success = True
+        response.message = f"mode {self.runtime.mode}"
+        return response
+
+    def _on_set_parameters(self, changes):
+        """Validate a run-time parameter change like at start-up; apply it or reject it with the reason."""
+        new = {p.name: p.value for p in changes}
+        refused = [k for k in new if k not in LIVE_KEYS]
+        if refused:
+            return SetParametersResult(successful=False, reason=(
+                f"{refused[0]}: cannot change while running (only {list(LIVE_KEYS)} can: the others change the "
+                "compiled step's structure or the topics); restart the node with the new value"))
+        cfg = dict(self.cfg, **{k: v for k, v in new.items() if k in LIVE_NODE_KEYS})
+        saved, self.cfg = self.cfg, cfg
+        try:
+            self._validate_node_params()
+            params = None
+            if any(k in LIVE_FILTER_KEYS for k in new):
+                candidate = dict(self._core_cfg, **{k: v for k, v in new.items() if k in LIVE_FILTER_KEYS})
+                params = build_filter(candidate, base_dir=self.cfg["config_dir"] or None,
+                                      extra_keys=NODE_ONLY_KEYS).params
+                old_leaves = jax_shapes(self.filter.params)
+                if jax_shapes(params) != old_leaves:
+                    raise ConfigError(f"{sorted(new)[0]}: the new value changes the step's array shapes")
+        except (ConfigError, ValueError) as exc:
+            self.cfg = saved
+            return SetParametersResult(successful=False, reason=str(exc))
+        if params is not None:
+            self.filter.params = params
+            self._core_cfg.update({k: v for k, v in new.items() if k in LIVE_FILTER_KEYS})
+        for key in ("state", "obstacles", "friction", "nominal"):
+            self.runtime.timeouts[key] = float(self.cfg[f"{key}_timeout"])
+        if "mode" in new:
+            self._set_mode(self.cfg["mode"], "parameter 'mode'")
+        self.get_logger().info(f"parameters changed: {new}")
+        return SetParametersResult(successful=True)
 
     # ------------------------------------------------------------------------------ inputs
     def _time(self):
@@ -162,8 +242,9 @@ class SafetyFilterNode(Node):
         t = self._time()
         if t is None:
             return
+        stamp = msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec
         try:
-            self.runtime.on_state(conv.state_from_joint_state(msg, self.state_names), t)
+            self.runtime.on_state(conv.state_from_joint_state(msg, self.state_names), t, stamp)
         except conv.MessageError as exc:
             self._input_error("state", exc, Status.NONFINITE_STATE)
 
@@ -238,6 +319,8 @@ class SafetyFilterNode(Node):
             u = self.runtime.fallback_command.copy()
         self.pub_cmd.publish(conv.command_to_msg(u, self._cmd_msg))
         latency = None if t_in is None else (time.perf_counter() - t_in) * 1e3
+        if d.shadow_u is not None:
+            self.pub_shadow.publish(conv.command_to_msg(d.shadow_u))
         if self.defer_extras:
             self._extras.append((d, u, latency))
         else:
@@ -308,7 +391,7 @@ class SafetyFilterNode(Node):
         msg = DiagnosticArray()
         msg.header.stamp = self.get_clock().now().to_msg()
         msg.status = [conv.diagnostic_status(f"{self.get_name()}: {METHOD_TITLES.get(values['method'], values['method'])} safety filter", self.get_fully_qualified_name(),
-                                             rt.level_of(status), detail, values)]
+                                             rt.mode_level(self.runtime.mode, status), detail, values)]
         return msg
 
 
