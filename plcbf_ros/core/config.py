@@ -281,5 +281,6 @@ NODE_ONLY_KEYS = {
     "state_qos", "obstacles_qos", "friction_qos", "nominal_qos", "state_timeout", "obstacles_timeout",
     "friction_timeout", "nominal_timeout", "fallback_mode", "rollout_marker_period", "status_period",
     "frame_id", "use_sim_time", "warn_throttle", "filter", "executor", "realtime_priority", "config_dir",
-    "mode", "predict_state_to_now",
+    "mode", "predict_state_to_now", "obstacles_durability", "lifecycle",
+    "sensing_range",
 }

@@ -6,16 +6,27 @@ import sys
 
 import rclpy
 from rclpy.executors import ExternalShutdownException
-from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 QOS_NAMES = ("reliable", "best_effort")
+DURABILITY_NAMES = ("volatile", "transient_local")
 
 
-def qos_by_name(name: str, key: str, depth: int = 10) -> QoSProfile:
+def qos_by_name(name: str, key: str, depth: int = 10, durability: str = "volatile",
+                durability_key: str = "durability") -> QoSProfile:
+    """KEEP_LAST ``depth`` with reliability ``name``; ``transient_local`` (late joiners get the last
+    ``depth`` messages) needs ``reliable`` and a transient_local publisher (DDS matches a
+    transient_local subscription only with one)."""
     if name not in QOS_NAMES:
         raise ValueError(f"{key}: unknown QoS '{name}' (known: {list(QOS_NAMES)})")
+    if durability not in DURABILITY_NAMES:
+        raise ValueError(f"{durability_key}: unknown durability '{durability}' (known: {list(DURABILITY_NAMES)})")
+    if durability == "transient_local" and name != "reliable":
+        raise ValueError(f"{durability_key}: transient_local needs {key} reliable (got {name!r}): "
+                         "the stored messages are only guaranteed to reach a reliable reader")
     rel = ReliabilityPolicy.RELIABLE if name == "reliable" else ReliabilityPolicy.BEST_EFFORT
-    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth, reliability=rel)
+    dur = DurabilityPolicy.VOLATILE if durability == "volatile" else DurabilityPolicy.TRANSIENT_LOCAL
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth, reliability=rel, durability=dur)
 
 
 def declare_defaults(node, defaults: dict) -> None:

@@ -6,10 +6,14 @@ Subscribes (relative names, so the node runs under a namespace):
   (std_msgs/Float64MultiArray), nominal_path (nav_msgs/Path: the nominal planner's waypoints,
   oldest first, current target last; the waypoint and retrace policies follow it).
 Publishes: cmd (std_msgs/Float64MultiArray), /diagnostics (diagnostic_msgs/DiagnosticArray),
-  ~/selected_policy (std_msgs/String), ~/rollouts (visualization_msgs/MarkerArray, rate-limited),
-  ~/selected_rollout (nav_msgs/Path), ~/shadow_cmd (Float64MultiArray, mode 'shadow' only: the filtered
-  command that was not applied).
+  ~/selected_policy (std_msgs/String), ~/rollouts (visualization_msgs/MarkerArray, rate-limited, in
+  ``frame_id``; with ``sensing_range`` > 0 also the sensing disk), ~/selected_rollout (nav_msgs/Path),
+  ~/shadow_cmd (Float64MultiArray, mode 'shadow' only: the filtered command that was not applied).
+QoS: KEEP_LAST 10, reliable (``<input>_qos: best_effort`` for SensorDataQoS publishers: a reliable
+  reader does not match them), volatile (``obstacles_durability: transient_local`` for a map published once).
 Service: ~/enable (std_srvs/SetBool): false = pass the nominal through unfiltered, true = back to ``mode``.
+``lifecycle: true``: a managed node instead (safety_filter_lifecycle.py), configured and activated by a
+lifecycle manager; both share SafetyFilterBody.
 Parameters that change at run time (``ros2 param set``, validated like at start-up, rejected with the
 reason otherwise): LIVE_KEYS below; anything that changes the compiled step's shapes is refused.
 All timing uses the node clock (use_sim_time works; nothing is published before the first /clock).
@@ -50,13 +54,16 @@ NODE_DEFAULTS = {
     "config_dir": "",      # folder that relative file parameters (library_file) are resolved from first
     "mode": "filter",      # filter | shadow | pass_through (runtime.MODES)
     "predict_state_to_now": False,   # advance the state by its header age before filtering (core/predict.py)
+    "obstacles_durability": "volatile",   # volatile | transient_local (a static map published once)
+    "sensing_range": 0.0,  # m: > 0 adds the sensing disk (around the rollouts' start) to ~/rollouts
+    "lifecycle": False,    # true: a managed node (safety_filter_lifecycle.py), read by main() only
 }
 
 # Parameters accepted by ``ros2 param set`` while running: filter values swapped into the compiled step
 # (same shapes, no recompilation) and node settings.
 LIVE_FILTER_KEYS = ("alpha", "robot_radius", "barrier_margin")
 LIVE_NODE_KEYS = ("state_timeout", "obstacles_timeout", "friction_timeout", "nominal_timeout", "mode",
-                  "warn_throttle", "rollout_marker_period")
+                  "warn_throttle", "rollout_marker_period", "sensing_range")
 LIVE_KEYS = LIVE_FILTER_KEYS + LIVE_NODE_KEYS
 
 EXECUTORS = ("lean", "single")     # lean: nodes/lean_spin.py; single: rclpy's SingleThreadedExecutor
@@ -77,22 +84,37 @@ METHOD_TITLES = {"pl_cbf": "PL-CBF", "pcbf": "PCBF", "mps": "MPS", "gatekeeper":
                  "backup_cbf": "Backup CBF", "mi_mpc": "MI-MPC"}
 
 
-class SafetyFilterNode(Node):
-    def __init__(self, **kwargs):
-        super().__init__("safety_filter", automatically_declare_parameters_from_overrides=True, **kwargs)
+class SafetyFilterBody:
+    """Everything of the safety_filter node but its start-up order (a mixin for an rclpy Node).
+
+    ``_load`` reads and validates the parameters, builds the filter and JIT-compiles it; ``_open``
+    creates the publishers (with ``create_publisher``: plain or lifecycle ones), the ~/enable service,
+    the subscriptions and the status timer; ``_close`` destroys them and releases the filter.
+    SafetyFilterNode runs all three in ``__init__``, the managed node (safety_filter_lifecycle.py) in its
+    configure / cleanup transitions.
+    """
+
+    def _declare(self):
         declare_defaults(self, NODE_DEFAULTS)
+        self.filter = self.runtime = None
+        self.active = True             # the managed node answers nominal commands only while active
+        self.defer_extras = False      # set by main() when the lean loop spins the node
+        self._extras, self._owned = [], []
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+
+    def _load(self):
+        """Parameters -> validated filter, runtime, JIT warm-up; StartupError naming the key otherwise."""
         params = parameters_as_dict(self)
         self.cfg = {k: params[k] for k in NODE_DEFAULTS}
         try:
             self._validate_node_params()
             core_cfg = {k: v for k, v in params.items() if k not in NODE_DEFAULTS and k not in NODE_ONLY_KEYS}
-            self._core_cfg = core_cfg
             # rclpy does not tell a node its params file: plcbf-launch passes that file's folder as config_dir.
-            self.filter = build_filter(core_cfg, base_dir=self.cfg["config_dir"] or None, extra_keys=NODE_ONLY_KEYS)
+            filt = build_filter(core_cfg, base_dir=self.cfg["config_dir"] or None, extra_keys=NODE_ONLY_KEYS)
             timeouts = {k: float(self.cfg[f"{k}_timeout"]) for k in ("state", "obstacles", "friction", "nominal")}
             fb = params.get("fallback_command")
-            self.runtime = FilterRuntime(self.filter, timeouts, self.cfg["fallback_mode"], fb, mode=self.cfg["mode"],
-                                         predict_state=self.cfg["predict_state_to_now"])
+            runtime = FilterRuntime(filt, timeouts, self.cfg["fallback_mode"], fb, mode=self.cfg["mode"],
+                                    predict_state=self.cfg["predict_state_to_now"])
         except (ConfigError, ValueError) as exc:
             msg = str(exc)
             if all(k in NODE_DEFAULTS for k in params):     # nothing from a params file at all
@@ -100,27 +122,14 @@ class SafetyFilterNode(Node):
                 msg += (f" (no filter parameters reached node '{self.get_fully_qualified_name()}': a --params-file "
                         f"block must be keyed '/**/{name}' (any namespace) or by this fully qualified name)")
             raise StartupError(self.get_name(), msg) from None
+        self._core_cfg, self.filter, self.runtime = core_cfg, filt, runtime
         model = self.filter.spec.model
         self.state_names = list(model.state_names)
         # JIT warm-up before anything is subscribed: the first real command is not late.
-        t_jit = time.perf_counter()
+        self._t_jit = time.perf_counter()
         self.get_logger().info(f"compiling the filter step (JIT warm-up, {len(self.filter.policy_names)} policies)")
         self.filter.step(np.zeros(model.n), self.filter.empty_snapshot(), np.zeros(model.m))
         self.runtime.fallback(Status.NO_STATE, "warm-up")
-        # Everything allocated so far (JAX, compiled functions) is long-lived: keep the cyclic GC
-        # from re-scanning it on every full collection (those scans were the step-time spikes).
-        gc.collect()
-        gc.freeze()
-
-        self.pub_cmd = self.create_publisher(Float64MultiArray, self.cfg["cmd_topic"], 10)
-        self._cmd_msg = conv.command_to_msg(np.zeros(model.m))     # refilled for every command
-        self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
-        self.pub_sel = self.create_publisher(String, "~/selected_policy", 10)
-        self.pub_markers = self.create_publisher(MarkerArray, "~/rollouts", 1)
-        self.pub_path = self.create_publisher(Path, "~/selected_rollout", 1)
-        self.pub_shadow = self.create_publisher(Float64MultiArray, "~/shadow_cmd", 10)
-        self.create_service(SetBool, "~/enable", self._on_enable)
-        self.add_on_set_parameters_callback(self._on_set_parameters)
         # Load every input and output type's C type support now (rclpy does it lazily at the first publish:
         # a one-off ~0.3 s stall that delayed the first real commands).
         sample = self.filter.step(np.zeros(model.n), self.filter.empty_snapshot(), np.zeros(model.m))[1]
@@ -130,7 +139,23 @@ class SafetyFilterNode(Node):
                     conv.path_from_positions(pos[0], "map", None), JointState(), PointCloud2(), Float64()):
             deserialize_message(serialize_message(msg), type(msg))
         self.filter.reset()          # the warm-up steps must not leave a commitment behind (gatekeeper)
+        # Everything allocated so far (JAX, compiled functions) is long-lived: keep the cyclic GC
+        # from re-scanning it on every full collection (those scans were the step-time spikes).
+        gc.collect()
+        gc.freeze()
+
+    def _open(self, create_publisher):
+        """Publishers (from ``create_publisher``), ~/enable, subscriptions, status timer, then RT priority."""
+        pubs = [create_publisher(Float64MultiArray, self.cfg["cmd_topic"], 10),
+                self.create_publisher(DiagnosticArray, "/diagnostics", 10),    # also says 'inactive'
+                create_publisher(String, "~/selected_policy", 10), create_publisher(MarkerArray, "~/rollouts", 1),
+                create_publisher(Path, "~/selected_rollout", 1),
+                create_publisher(Float64MultiArray, "~/shadow_cmd", 10)]
+        self.pub_cmd, self.pub_diag, self.pub_sel, self.pub_markers, self.pub_path, self.pub_shadow = pubs
+        self._cmd_msg = conv.command_to_msg(np.zeros(self.filter.m))     # refilled for every command
         q = {k: qos_by_name(self.cfg[f"{k}_qos"], f"{k}_qos") for k in ("state", "obstacles", "friction", "nominal")}
+        q["obstacles"] = qos_by_name(self.cfg["obstacles_qos"], "obstacles_qos",
+                                     durability=self.cfg["obstacles_durability"], durability_key="obstacles_durability")
         perception = [
             self.create_subscription(JointState, self.cfg["state_topic"], self._on_state, q["state"]),
             self.create_subscription(PointCloud2, self.cfg["obstacles_topic"], self._on_obstacles, q["obstacles"]),
@@ -141,18 +166,34 @@ class SafetyFilterNode(Node):
         # For the lean spin loop (nodes/lean_spin.py): inputs first and only their newest message,
         # then every nominal command in order.
         self.lean_policy = {**{s: (1, True) for s in perception}, nominal: (2, False)}
-        self.create_timer(float(self.cfg["status_period"]), self._on_timer)
+        self._owned = [(self._destroy_publisher, p) for p in pubs] + \
+            [(self.destroy_subscription, s) for s in perception + [nominal]] + [
+            (self.destroy_service, self.create_service(SetBool, "~/enable", self._on_enable)),
+            (self.destroy_timer, self.create_timer(float(self.cfg["status_period"]), self._on_timer))]
         self._last_markers = -np.inf
         self._status_log = StatusLog()
+        self._extras = []
         # Last: every thread (ours and the middleware's) exists now.
         self.realtime = set_realtime_priority(self.cfg["realtime_priority"], self.get_logger())
-        self._extras = []
-        self.defer_extras = False      # set by main() when the lean loop spins the node
+        model = self.filter.spec.model
+        loop = "single (managed node)" if getattr(self, "managed", False) else self.cfg["executor"]
         self.get_logger().info(
             f"ready: model '{model.name}', {len(self.filter.policy_names)} policies {list(self.filter.policy_names)}, "
             f"horizon {self.filter.spec.horizon_steps} x {self.filter.spec.dt} s, QP '{self.filter.spec.qp_backend}', "
-            f"{self.cfg['executor']} loop{', SCHED_FIFO %d' % self.cfg['realtime_priority'] if self.realtime else ''}"
-            f" (compiled in {time.perf_counter() - t_jit:.1f} s)")
+            f"{loop} loop{', SCHED_FIFO %d' % self.cfg['realtime_priority'] if self.realtime else ''}"
+            f" (compiled in {time.perf_counter() - self._t_jit:.1f} s)")
+
+    def _destroy_publisher(self, pub):
+        self.destroy_publisher(pub)
+
+    def _close(self):
+        """Destroy what ``_open`` created and release the filter (the node keeps its parameters)."""
+        for destroy, entity in reversed(self._owned):
+            destroy(entity)
+        self._owned, self._extras, self.lean_policy = [], [], {}
+        self.filter = self.runtime = None
+        gc.unfreeze()
+        gc.collect()
 
     def _validate_node_params(self):
         for k in NODE_DEFAULTS:
@@ -163,6 +204,8 @@ class SafetyFilterNode(Node):
             if isinstance(v, bool) or not isinstance(v, (int, float)) or v < 0:
                 raise ConfigError(f"{k}_timeout: must be a number >= 0 (0 disables), got {v!r}")
             qos_by_name(self.cfg[f"{k}_qos"], f"{k}_qos")
+        qos_by_name(self.cfg["obstacles_qos"], "obstacles_qos", durability=self.cfg["obstacles_durability"],
+                    durability_key="obstacles_durability")
         cdir = self.cfg["config_dir"]
         if not isinstance(cdir, str) or (cdir and not os.path.isdir(os.path.expanduser(cdir))):
             raise ConfigError(f"config_dir: must be an existing folder or '' (none), got {cdir!r}")
@@ -171,6 +214,11 @@ class SafetyFilterNode(Node):
         check_realtime_priority(self.cfg["realtime_priority"])
         if self.cfg["mode"] not in MODES:
             raise ConfigError(f"mode: unknown '{self.cfg['mode']}' (known: {list(MODES)})")
+        v = self.cfg["sensing_range"]
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 <= v < np.inf:
+            raise ConfigError(f"sensing_range: must be a number >= 0 (0 = no disk marker), got {v!r}")
+        if not isinstance(self.cfg["lifecycle"], bool):
+            raise ConfigError(f"lifecycle: must be true or false, got {self.cfg['lifecycle']!r}")
         if not isinstance(self.cfg["predict_state_to_now"], bool):
             raise ConfigError(f"predict_state_to_now: must be true or false, got {self.cfg['predict_state_to_now']!r}")
         if self.cfg["fallback_mode"] not in FALLBACK_MODES:
@@ -198,6 +246,8 @@ class SafetyFilterNode(Node):
     def _on_set_parameters(self, changes):
         """Validate a run-time parameter change like at start-up; apply it or reject it with the reason."""
         new = {p.name: p.value for p in changes}
+        if self.filter is None:       # an unconfigured managed node: 'configure' validates everything
+            return SetParametersResult(successful=True)
         refused = [k for k in new if k not in LIVE_KEYS]
         if refused:
             return SetParametersResult(successful=False, reason=(
@@ -283,7 +333,7 @@ class SafetyFilterNode(Node):
     def _on_nominal(self, msg):
         t_in = time.perf_counter()
         t = self._time()
-        if t is None:
+        if t is None or not self.active:      # an inactive managed node publishes no cmd
             return
         try:
             u_nom = conv.command_from_msg(msg, self.filter.m)
@@ -300,6 +350,9 @@ class SafetyFilterNode(Node):
     def _on_timer(self):
         t = self._time()
         if t is None:
+            return
+        if not self.active:
+            self.pub_diag.publish(self._diagnostics(Status.OK, "inactive (lifecycle): no cmd published", None))
             return
         decision, status, detail = self.runtime.periodic(t)
         if decision is not None:
@@ -362,15 +415,19 @@ class SafetyFilterNode(Node):
                 pos = self.filter.rollout_positions(d.info)
                 stamp = self.get_clock().now().to_msg()
                 if np.all(np.isfinite(pos)):
-                    self.pub_markers.publish(conv.rollout_markers(pos, sel, list(self.filter.policy_names),
-                                                                  self.cfg["frame_id"], stamp))
+                    markers = conv.rollout_markers(pos, sel, list(self.filter.policy_names),
+                                                   self.cfg["frame_id"], stamp)
+                    if self.cfg["sensing_range"] > 0:
+                        markers.markers.append(conv.sensing_disk_marker(pos[sel][0], float(self.cfg["sensing_range"]),
+                                                                        self.cfg["frame_id"], stamp))
+                    self.pub_markers.publish(markers)
                     self.pub_path.publish(conv.path_from_positions(pos[sel], self.cfg["frame_id"], stamp))
 
     def _diagnostics(self, status: Status, detail: str, d, u=None, latency=None, what=None) -> DiagnosticArray:
         from .. import runtime as rt
 
         values = {"status_code": int(status), "reason": status.reason,
-                  "method": getattr(self.filter, "method", "pl_cbf")}
+                  "method": getattr(self.filter, "method", "pl_cbf"), "active": self.active}
         values.update(what or {})       # selected_policy, intervening, ... (runtime.decision_values)
         if d is not None and d.info is not None:
             info = d.info
@@ -391,18 +448,53 @@ class SafetyFilterNode(Node):
         msg = DiagnosticArray()
         msg.header.stamp = self.get_clock().now().to_msg()
         msg.status = [conv.diagnostic_status(f"{self.get_name()}: {METHOD_TITLES.get(values['method'], values['method'])} safety filter", self.get_fully_qualified_name(),
-                                             rt.mode_level(self.runtime.mode, status), detail, values)]
+                                             max(rt.mode_level(self.runtime.mode, status),
+                                                 rt.LEVEL_OK if self.active else rt.LEVEL_WARN), detail, values)]
         return msg
+
+
+class SafetyFilterNode(SafetyFilterBody, Node):
+    """The plain node: configured, compiled and active from construction (StartupError otherwise)."""
+
+    def __init__(self, **kwargs):
+        super().__init__("safety_filter", automatically_declare_parameters_from_overrides=True, **kwargs)
+        self._declare()
+        self._load()
+        self._open(self.create_publisher)
+
+
+def _make_node():
+    """SafetyFilterNode, or the managed node when the parameter ``lifecycle`` is true.
+
+    rclpy gives the parameters only to a node: a short-lived probe node of the same name reads it.
+    """
+    from rclpy.parameter import Parameter
+
+    probe = Node("safety_filter", automatically_declare_parameters_from_overrides=True,
+                 start_parameter_services=False, enable_rosout=False)
+    try:
+        managed = probe.get_parameter_or("lifecycle", Parameter("lifecycle", value=False)).value
+    finally:
+        probe.destroy_node()
+    if not isinstance(managed, bool):
+        raise StartupError("safety_filter", f"lifecycle: must be true or false, got {managed!r}")
+    if not managed:
+        return SafetyFilterNode()
+    from .safety_filter_lifecycle import LifecycleSafetyFilterNode
+
+    return LifecycleSafetyFilterNode()
 
 
 def main(args=None) -> int:
     configure_cpu_runtime()
     enable_x64()
     def choose(node):
+        if getattr(node, "managed", False):   # rclpy's executor (safety_filter_lifecycle.py says why)
+            return "single"
         node.defer_extras = node.cfg["executor"] == "lean"
         return node.cfg["executor"]
 
-    return spin_main(SafetyFilterNode, args, executor=choose)
+    return spin_main(_make_node, args, executor=choose)
 
 
 if __name__ == "__main__":

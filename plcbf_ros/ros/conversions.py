@@ -486,3 +486,24 @@ def rollout_markers(rollouts, selected: Optional[int], names: Optional[Sequence[
             marker.text = str(names[i])
         markers.append(marker)
     return MarkerArray(markers=markers)
+
+
+SENSING_COLOR = (0.25, 0.5, 1.0, 0.5)       # exact in float32
+
+
+def sensing_disk_marker(center, radius: float, frame_id: str, stamp, ns: str = "sensing",
+                        segments: int = 64) -> Marker:
+    """A closed LINE_STRIP circle of ``radius`` around ``center`` (2 or 3 values; the circle lies in
+    the horizontal plane at the centre's z): the sensing range drawn beside the rollouts (id 0)."""
+    c = _points_array(np.asarray(center, dtype=np.float64)[None], "center", 2)[0]
+    if not (np.all(np.isfinite(c)) and np.isfinite(radius) and radius > 0):
+        raise MessageError("non_finite", f"sensing disk needs a finite centre and radius > 0, got {c}, {radius}")
+    a = np.linspace(0.0, 2.0 * np.pi, segments + 1)
+    marker = Marker(header=make_header(frame_id, stamp), ns=ns, id=0, type=Marker.LINE_STRIP, action=Marker.ADD)
+    marker.pose.orientation.w = 1.0
+    marker.scale.x = OTHER_WIDTH
+    marker.color = ColorRGBA(r=SENSING_COLOR[0], g=SENSING_COLOR[1], b=SENSING_COLOR[2], a=SENSING_COLOR[3])
+    marker.points = [Point(x=x, y=y, z=float(c[2])) for x, y in zip((c[0] + radius * np.cos(a)).tolist(),
+                                                                   (c[1] + radius * np.sin(a)).tolist())]
+    marker.text = f"sensing range {radius:g} m"
+    return marker

@@ -355,3 +355,15 @@ def test_rollout_markers():
     bad[1, 5, 0] = np.nan
     _error(cv.rollout_markers, bad, 0, names, "map", 0, "n", reason="non_finite",
            contains=("'left'",))
+
+
+def test_sensing_disk_marker():
+    m = cv.sensing_disk_marker([1.0, -2.0, 3.0], 13.0, "odom", 5)
+    assert m.type == Marker.LINE_STRIP and m.ns == "sensing" and m.id == 0 and m.header.frame_id == "odom"
+    pts = np.array([(q.x, q.y, q.z) for q in m.points])
+    np.testing.assert_allclose(np.hypot(pts[:, 0] - 1.0, pts[:, 1] + 2.0), 13.0, atol=1e-9)
+    np.testing.assert_array_equal(pts[:, 2], 3.0)                  # horizontal, at the centre's height
+    np.testing.assert_allclose(pts[0], pts[-1], atol=1e-9)          # closed
+    assert cv.sensing_disk_marker([0.0, 0.0], 1.0, "map", 0).points[0].z == 0.0
+    _error(cv.sensing_disk_marker, [0.0, np.nan], 1.0, "map", 0, reason="non_finite")
+    _error(cv.sensing_disk_marker, [0.0, 0.0], 0.0, "map", 0, reason="non_finite")

@@ -218,6 +218,28 @@ def test_rollout_markers_one_per_policy(harness, di_shipped):
     assert markers[0].points[0].x == pytest.approx(X_NEAR[0])
 
 
+def test_sensing_disk_marker_with_the_rollouts(harness, di_shipped):
+    node = harness.filter_node
+    assert node.set_parameters([Parameter("sensing_range", value=13.0)])[0].successful
+    assert not node.set_parameters([Parameter("sensing_range", value=-1.0)])[0].successful
+    try:
+        harness.good_inputs()
+        n = len(harness.markers)
+        t0 = time.monotonic()
+        harness.spin_until(lambda: time.monotonic() - t0 > 0.25, what="marker period")
+        harness.send_state()
+        harness.nominal(U_NOM)
+        harness.spin_until(lambda: len(harness.markers) > n, what="~/rollouts")
+    finally:
+        node.set_parameters([Parameter("sensing_range", value=0.0)])
+    markers = harness.markers[-1].markers
+    assert len(markers) == len(di_shipped.policy_names) + 1
+    disk = next(m for m in markers if m.ns == "sensing")
+    assert disk.header.frame_id == markers[0].header.frame_id == "map"          # frame_id, like the rollouts
+    pts = np.array([(q.x, q.y) for q in disk.points])
+    np.testing.assert_allclose(np.hypot(*(pts - X_NEAR[:2]).T), 13.0, atol=1e-6)   # around the robot
+
+
 def test_stale_state_gives_fallback_and_error(harness, di_shipped):
     harness.good_inputs()
     stamp = harness.runtime.inputs["state"].stamp
