@@ -60,9 +60,9 @@ fig1: $(STAMP)
 	$(PY) -m plcbf_ros.eval.cli coverage --out docs \
 		--libraries config/double_integrator_library.yaml config/double_integrator_library_plus.yaml
 
-# The HJ kernel's grid-refinement study (docs/hj_grid_study.md; 51^4 takes ~10 min, 61^4 ~25 min)
+# The HJ kernel's grid-refinement study (docs/hj_grid_study.md; 51^4 takes ~10 min per radius on an idle VM)
 hj-study: $(STAMP)
-	$(PY) -m plcbf_ros.eval.hj_kernel --out docs
+	$(PY) -m plcbf_ros.eval.hj_kernel --points 31,41,51,61 --radius 1.55,1.5 --min-points 51 --out docs
 
 clean:
 	rm -rf $(VENV) build *.egg-info

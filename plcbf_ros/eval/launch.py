@@ -176,7 +176,8 @@ def run(scenario: str, out: Path, duration: float, params_file=None, rate_factor
             if procs["simulator"][0].poll() is not None or time.monotonic() > ready_by:
                 raise RuntimeError(f"simulator did not publish a state; see {out / 'simulator.log'}")
         procs["nominal_planner"] = _start("nominal_planner", ["-p", f"scenario:={scenario}",
-                                                              "-p", f"layout_seed:={int(seed)}"], env, out)
+                                                              "-p", f"layout_seed:={int(seed)}",
+                                                              "-p", "wait_for_subscribers:=2"], env, out)
         wall_limit = 60.0 + 2.0 * duration / rate_factor
         last_print = 0.0
         # The episode is over when the simulator has written its summary (it exits a little later).

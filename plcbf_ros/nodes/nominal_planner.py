@@ -25,7 +25,10 @@ from ..ros import conversions as conv
 from ..scenarios import get_scenario
 from .common import StartupError, declare_defaults, spin_main
 
-DEFAULTS = {"scenario": "double_integrator", "layout_seed": -1, "frame_id": "map"}
+# wait_for_subscribers: publish nothing until each of the three outputs has this many subscribers (the
+# launcher passes 2: the filter and the recorder, so the bag holds the episode's first commands; the
+# simulator only advances once commands flow, so waiting loses nothing).
+DEFAULTS = {"scenario": "double_integrator", "layout_seed": -1, "frame_id": "map", "wait_for_subscribers": 0}
 
 
 class NominalPlannerNode(Node):
@@ -44,6 +47,7 @@ class NominalPlannerNode(Node):
         self.pub_plan = self.create_publisher(Float64MultiArray, "nominal_plan", 10)
         self.pub_path = self.create_publisher(Path, "nominal_path", 10)
         self.frame_id = str(self.get_parameter("frame_id").value)
+        self.wait_for = int(self.get_parameter("wait_for_subscribers").value)
         self.create_subscription(JointState, "state", self._on_state, 10)
         self.create_subscription(Float64, "friction", self._on_friction, 10)
 
@@ -63,7 +67,19 @@ class NominalPlannerNode(Node):
         if msg.data > 0 and msg.data == msg.data:
             self.mu = float(msg.data)
 
+    def _matched(self) -> bool:
+        if self.wait_for <= 0:
+            return True
+        if all(p.get_subscription_count() >= self.wait_for for p in (self.pub, self.pub_plan, self.pub_path)):
+            self.wait_for = 0          # matched once: never wait again
+            return True
+        return False
+
     def _on_state(self, msg):
+        if not self._matched():
+            self.get_logger().info("waiting for the filter and the recorder to subscribe",
+                                   throttle_duration_sec=1.0)
+            return
         try:
             x = conv.state_from_joint_state(msg, self.world.state_names)
         except conv.MessageError as exc:

@@ -156,6 +156,37 @@ def ros_type_name(msg) -> str:
 
 # ---------------------------------------------------------------------- writing
 
+def _duration_yaml(ns: int) -> str:
+    return f"sec: {int(ns) // 1_000_000_000}\n    nsec: {int(ns) % 1_000_000_000}"
+
+
+def qos_yaml(profiles) -> str:
+    """rosbag2's ``offered_qos_profiles`` text (YAML list, enum names in lower case, durations as
+    sec/nsec) of the publishers' rclpy ``QoSProfile`` objects, e.g. from ``get_publishers_info_by_topic``."""
+    items = []
+    for q in profiles:
+        def name(policy):
+            return getattr(policy, "name", str(policy)).lower()
+        items.append(
+            f"- history: {name(q.history)}\n  depth: {int(q.depth)}\n  reliability: {name(q.reliability)}\n"
+            f"  durability: {name(q.durability)}\n  deadline:\n    {_duration_yaml(q.deadline.nanoseconds)}\n"
+            f"  lifespan:\n    {_duration_yaml(q.lifespan.nanoseconds)}\n  liveliness: {name(q.liveliness)}\n"
+            f"  liveliness_lease_duration:\n    {_duration_yaml(q.liveliness_lease_duration.nanoseconds)}\n"
+            f"  avoid_ros_namespace_conventions: {str(bool(q.avoid_ros_namespace_conventions)).lower()}")
+    return "\n".join(items) + ("\n" if items else "")
+
+
+def topic_qos(path) -> Dict[str, str]:
+    """{topic: offered_qos_profiles text} of the channels that record one."""
+    with _open(path) as stream:
+        try:
+            summary = make_reader(stream, validate_crcs=True).get_summary()
+        except Exception as err:
+            raise _corrupt(path, err) from err
+    channels = summary.channels.values() if summary is not None else ()
+    return {ch.topic: ch.metadata["offered_qos_profiles"] for ch in channels if "offered_qos_profiles" in ch.metadata}
+
+
 def available_compression() -> str:
     """Best chunk compression the installed mcap supports: 'zstd', 'lz4' or 'none'."""
     if getattr(_mcap_writer, "zstandard", None) is not None:
@@ -203,10 +234,13 @@ class BagWriter:
         if self._closed:
             raise BagError(f"bag {self.path} is closed")
 
-    def add_topic(self, topic: str, type_name: str) -> int:
+    def add_topic(self, topic: str, type_name: str, qos: Optional[str] = None,
+                  definition: Optional[str] = None) -> int:
         """Register ``topic`` with message type ``type_name``; returns the channel id.
 
-        Registering the same topic again with the same type is a no-op.
+        ``qos``: the publisher's QoS as rosbag2 records it (YAML, see :func:`qos_yaml`), stored in the
+        channel metadata as ``offered_qos_profiles``. ``definition``: the schema text (default: the
+        installed .msg files). Registering the same topic again with the same type is a no-op.
         """
         self._check_open()
         type_name = normalize_type(type_name)
@@ -217,11 +251,11 @@ class BagWriter:
             return channel
         schema = self._schemas.get(type_name)
         if schema is None:
-            data = message_definition(type_name).encode("utf-8")
+            data = (definition if definition is not None else message_definition(type_name)).encode("utf-8")
             schema = self._writer.register_schema(name=type_name, encoding="ros2msg", data=data)
             self._schemas[type_name] = schema
-        channel = self._writer.register_channel(topic=topic, message_encoding="cdr",
-                                                schema_id=schema)
+        channel = self._writer.register_channel(topic=topic, message_encoding="cdr", schema_id=schema,
+                                                metadata={} if qos is None else {"offered_qos_profiles": qos})
         self._topics[topic] = (type_name, channel)
         self.counts[topic] = 0
         self._sequence[topic] = 0
@@ -320,23 +354,95 @@ def read_bag(path, topics: Optional[Iterable[str]] = None
     """Yield (topic, type_name, log_time_ns, decoded message) in log-time order.
 
     Messages are decoded with ``mcap_ros2`` from the schemas stored in the file
-    (no ROS installation needed).  A truncated or corrupt file raises
-    :class:`BagError`.
+    (no ROS installation needed).  A truncated or corrupt file, a channel that
+    is not ROS 2 (cdr + ros2msg), or a message its schema cannot decode raises
+    :class:`BagError` naming the topic.
     """
     from mcap_ros2.decoder import DecoderFactory
 
     topics = list(topics) if topics is not None else None
+    factory, decoders = DecoderFactory(), {}
     with _open(path) as stream:
         try:
-            reader = make_reader(stream, validate_crcs=True,
-                                 decoder_factories=[DecoderFactory()])
-            for schema, channel, message, decoded in reader.iter_decoded_messages(
-                    topics=topics, log_time_order=True):
+            reader = make_reader(stream, validate_crcs=True)
+            for schema, channel, message in reader.iter_messages(topics=topics, log_time_order=True):
+                decode = decoders.get(channel.id)
+                if decode is None:
+                    decode = decoders[channel.id] = _decoder(path, factory, schema, channel)
+                try:
+                    decoded = decode(message.data)
+                except Exception as err:
+                    raise BagError(f"{os.fspath(path)}: a {channel.topic} message does not decode with its "
+                                   f"schema {schema.name} (schema mismatch?): {type(err).__name__}: {err}") from err
                 yield channel.topic, schema.name if schema else "", message.log_time, decoded
         except BagError:
             raise
         except Exception as err:  # mcap/zstd/struct errors of a damaged file
             raise _corrupt(path, err) from err
+
+
+def _decoder(path, factory, schema, channel):
+    """The mcap_ros2 decoder of a channel, or BagError naming why it is not a ROS 2 channel."""
+    what = (f"{os.fspath(path)}: topic {channel.topic} is not a ROS 2 channel (message encoding "
+            f"{channel.message_encoding!r}, schema {getattr(schema, 'name', None)!r} encoded "
+            f"{getattr(schema, 'encoding', None)!r}; expected 'cdr' and 'ros2msg')")
+    try:
+        decode = factory.decoder_for(channel.message_encoding, schema)
+    except Exception as err:
+        raise BagError(f"{os.fspath(path)}: the schema {schema.name} of {channel.topic} does not parse: "
+                       f"{type(err).__name__}: {err}") from err
+    if decode is None:
+        raise BagError(what)
+    return decode
+
+
+def topic_types(path) -> Dict[str, str]:
+    """{topic: schema name} of the file's channels (from the summary, else by scanning)."""
+    with _open(path) as stream:
+        try:
+            reader = make_reader(stream, validate_crcs=True)
+            summary = reader.get_summary()
+            if summary is not None:
+                return {ch.topic: (summary.schemas[ch.schema_id].name if ch.schema_id in summary.schemas else "")
+                        for ch in summary.channels.values()}
+            return {ch.topic: schema.name if schema else "" for schema, ch, _ in reader.iter_messages()}
+        except Exception as err:
+            raise _corrupt(path, err) from err
+
+
+def copy_bag(src, dst, metadata: Optional[Dict[str, Dict[str, str]]] = None,
+             drop_topics: Iterable[str] = ()) -> Dict[str, int]:
+    """Copy an MCAP file record for record (raw CDR bytes), optionally replacing metadata records
+    (``{name: {key: value}}``, merged over the source's) and dropping topics; returns the counts written.
+    For tests and for re-labelling a bag; the copy is written by this library."""
+    drop = set(drop_topics)
+    records = read_metadata(src)
+    records.update(metadata or {})
+    with _open(src) as stream, BagWriter(dst) as out:
+        try:
+            reader = make_reader(stream, validate_crcs=True)
+            for name, data in records.items():
+                out.add_metadata(name, data)
+            summary = reader.get_summary()
+            for channel in (summary.channels.values() if summary is not None else ()):   # empty ones too
+                if channel.topic not in drop and channel.schema_id in summary.schemas:
+                    _copy_channel(out, summary.schemas[channel.schema_id], channel)
+            for schema, channel, message in reader.iter_messages(log_time_order=True):
+                if channel.topic in drop:
+                    continue
+                if channel.topic not in out.counts:
+                    _copy_channel(out, schema, channel)
+                out.write(channel.topic, message.data, message.log_time, message.publish_time)
+        except BagError:
+            raise
+        except Exception as err:
+            raise _corrupt(src, err) from err
+        return dict(out.counts)
+
+
+def _copy_channel(out: BagWriter, schema, channel) -> None:
+    out.add_topic(channel.topic, schema.name, qos=channel.metadata.get("offered_qos_profiles"),
+                  definition=schema.data.decode("utf-8"))
 
 
 def read_metadata(path) -> Dict[str, Dict[str, str]]:

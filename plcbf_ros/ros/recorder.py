@@ -1,5 +1,9 @@
 """In-process MCAP recorder node: subscribes raw (serialized) messages and writes them to a bag.
 
+Each topic becomes a channel at its first message, with the QoS its publishers offer stored as
+rosbag2 does (channel metadata ``offered_qos_profiles``, YAML); topics that never published get a
+channel without QoS when the recorder closes.
+
 Also measures end-to-end latency of the filter hop: each nominal_cmd receipt is paired, in order,
 with the next cmd receipt (the filter publishes exactly one cmd per nominal command); latency is
 the cmd's middleware receive time minus the nominal's source (publish) time.
@@ -13,7 +17,7 @@ from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.serialization import deserialize_message
 
-from .bag import BagWriter, ros_type_name
+from .bag import BagWriter, qos_yaml, ros_type_name
 
 
 STARTUP_SKIP = 20     # filtered commands excluded from e2e latency at start-up
@@ -27,9 +31,13 @@ class Recorder(Node):
       e2e_ms: nominal -> cmd latencies (ms) from the middleware's source/receive timestamps, for
         the commands that passed the nominal unchanged (paired by value, see _pair).
       startup_unanswered: nominals received before the first cmd that got no answer.
+
+    Subscriptions are reliable, depth 200; ``qos_overrides`` ({topic: QoSProfile}) sets others (a
+    best-effort subscription for best-effort publishers such as sensor drivers).
     """
 
-    def __init__(self, path, topics: dict, nominal_topic="nominal_cmd", cmd_topic="cmd", on_message=None):
+    def __init__(self, path, topics: dict, nominal_topic="nominal_cmd", cmd_topic="cmd", on_message=None,
+                 qos_overrides=None):
         super().__init__("plcbf_recorder")
         self.bag = BagWriter(path)
         self.received = collections.Counter()
@@ -41,10 +49,12 @@ class Recorder(Node):
         self._types = topics
         self._on_message = on_message
         qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=200, reliability=ReliabilityPolicy.RELIABLE)
+        self._classes = {}       # resolved topic -> message class; each becomes a channel at its first message
         for topic, cls in topics.items():
             resolved = self.resolve_topic_name(topic)
-            self.bag.add_topic(resolved, ros_type_name(cls))
-            self.create_subscription(cls, topic, self._callback(resolved, cls), qos, raw=True)
+            self._classes[resolved] = cls
+            self.create_subscription(cls, topic, self._callback(resolved, cls), (qos_overrides or {}).get(topic, qos),
+                                     raw=True)
 
     def _callback(self, topic, cls):
         def on_message(data, info):      # two arguments: rclpy passes the MessageInfo too
@@ -57,6 +67,8 @@ class Recorder(Node):
         recv_ns = info.get("received_timestamp", 0) if isinstance(info, dict) else 0
         self.received[topic] += 1
         try:
+            if topic not in self.bag.counts:
+                self._register(topic)
             self.bag.write(topic, data, self.get_clock().now().nanoseconds or time.time_ns())
         except Exception as exc:  # keep recording the other topics
             self.errors.append(f"{topic}: {exc!r}")
@@ -109,5 +121,16 @@ class Recorder(Node):
     def written(self):
         return dict(self.bag.counts)
 
+    def _register(self, topic: str) -> None:
+        """The topic's channel, with its publishers' QoS as rosbag2 records it (offered_qos_profiles)."""
+        try:
+            qos = qos_yaml([info.qos_profile for info in self.get_publishers_info_by_topic(topic)])
+        except Exception:  # graph query failed: record without QoS rather than lose messages
+            qos = None
+        self.bag.add_topic(topic, ros_type_name(self._classes[topic]), qos=qos or None)
+
     def close(self):
+        for topic, cls in self._classes.items():     # topics that never published still get a channel
+            if topic not in self.bag.counts:
+                self.bag.add_topic(topic, ros_type_name(cls))
         self.bag.close()

@@ -1,0 +1,39 @@
+"""Helpers for users' own tests: replay a recorded bag through the core filter and compare.
+
+>>> from plcbf_ros.testing import replay_bag
+>>> def test_my_run_replays():
+...     report = replay_bag("test/data/my_run.mcap", tol=1e-9)
+...     assert report.passed, report.summary()
+
+``replay_bag`` rebuilds the filter from the parameters ``plcbf-launch`` recorded in the bag (or
+``params``, a safety_filter parameters file), feeds it the recorded state, obstacles, friction and
+nominal plan/path in log-time order, and compares every command the node answered with status ok
+(from its /diagnostics) with the replayed one. The :class:`~plcbf_ros.eval.replay.Report` gives
+``compared``, ``max_abs_error`` (max |du| over inputs and commands), ``policy_mismatches``,
+``missing_outputs``, ``unmatched_nominal``, ``differences`` (one entry per differing command) and
+``passed``; ``summary()`` is a readable diff. Errors (unreadable bag, missing topics, topics of other
+types, parameters that do not fit the bag) raise ReplayError, BagError or ConfigError.
+"""
+from __future__ import annotations
+
+from .eval.replay import Difference, Report, ReplayError  # noqa: F401  (re-exported for users)
+
+__all__ = ["replay_bag", "Report", "Difference", "ReplayError"]
+
+
+def replay_bag(bag, params=None, tol: float = 1e-9, overrides=None, max_policy_mismatches: int = 0,
+               max_missing: int = 0) -> Report:
+    """Replay ``bag`` offline and compare with the node's recorded commands.
+
+    tol: largest |du| per input that counts as identical (1e-9: the filter is deterministic float64
+    code, so a replay on the same build reproduces the node bit for bit; the margin covers other CPUs'
+    rounding). overrides: {parameter: value} replacing recorded (or ``params``) values, e.g.
+    ``{"alpha": 2.0}`` to see which commands a parameter change would alter. The max_* arguments are
+    the mismatches ``passed`` tolerates.
+    """
+    from .eval.replay import compare
+    from .precision import enable_x64
+
+    enable_x64()        # the filter (and the recorded node) run in float64
+    return compare(bag, params, tol=tol, overrides=overrides, max_policy_mismatches=max_policy_mismatches,
+                   max_missing=max_missing)
