@@ -128,6 +128,71 @@ def mode_level(mode: str, status: Status) -> int:
     return max(level_of(status), LEVEL_WARN if mode != "filter" else LEVEL_OK)
 
 
+@dataclasses.dataclass(frozen=True)
+class Plausibility:
+    """Physical bounds of finite inputs (node parameters of the same names; 0 or inf disables a bound).
+
+    A state whose position coordinates exceed ``position_max`` [m] in magnitude or whose velocity states
+    (model.velocity_indices) have a norm above ``speed_max``; an obstacle with radius <= 0 or above
+    ``obstacle_radius_max``, or a speed above ``obstacle_speed_max``; a friction estimate outside
+    [friction_min, friction_max]: each is rejected with a reason naming the field, and the fallback is
+    published. The defaults never reject the shipped scenarios' data (highway x < 200 m, speeds < 25 m/s,
+    obstacle radii <= 2 m, friction 0.25-1).
+    """
+
+    position_max: float = 1.0e4
+    speed_max: float = 200.0
+    obstacle_radius_max: float = 100.0
+    obstacle_speed_max: float = 200.0
+    friction_min: float = 0.01
+    friction_max: float = 3.0
+
+    def __post_init__(self):
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not v >= 0:
+                raise ValueError(f"{f.name}: must be a number >= 0, got {v!r}")
+        if not self.friction_min <= self.friction_max:
+            raise ValueError(f"friction_min: must be <= friction_max ({self.friction_max}), got {self.friction_min}")
+
+    @staticmethod
+    def _on(bound: float) -> bool:
+        return 0.0 < bound < np.inf
+
+    def state_problem(self, x, names, position_indices, velocity_indices):
+        """None, or why the (finite) state is implausible."""
+        if self._on(self.position_max):
+            for i in position_indices:
+                if abs(x[i]) > self.position_max:
+                    return f"{names[i]} = {x[i]:.6g} m is beyond +-{self.position_max:g} m (position_max)"
+        if self._on(self.speed_max) and len(velocity_indices):
+            speed = float(np.linalg.norm(np.asarray(x)[list(velocity_indices)]))
+            if speed > self.speed_max:
+                return f"speed {speed:.6g} is above speed_max {self.speed_max:g}"
+        return None
+
+    def obstacle_problem(self, obs):
+        """None, or why the (finite) obstacle array (M, 7) is implausible (the first offending row)."""
+        for j, row in enumerate(np.asarray(obs).reshape(-1, 7)):
+            r = row[6]
+            if r <= 0:
+                return f"radius {r:.6g} of obstacle {j} is not > 0"
+            if self._on(self.obstacle_radius_max) and r > self.obstacle_radius_max:
+                return f"radius {r:.6g} of obstacle {j} is above obstacle_radius_max {self.obstacle_radius_max:g}"
+            speed = float(np.linalg.norm(row[3:6]))
+            if self._on(self.obstacle_speed_max) and speed > self.obstacle_speed_max:
+                return f"speed {speed:.6g} of obstacle {j} is above obstacle_speed_max {self.obstacle_speed_max:g}"
+            if self._on(self.position_max) and np.any(np.abs(row[0:3]) > self.position_max):
+                return f"position of obstacle {j} is beyond +-{self.position_max:g} m (position_max)"
+        return None
+
+    def friction_problem(self, mu: float):
+        if not self.friction_min <= mu <= self.friction_max:
+            return f"friction {mu:.6g} is outside [friction_min, friction_max] = [{self.friction_min:g}, " \
+                   f"{self.friction_max:g}]"
+        return None
+
+
 @dataclasses.dataclass
 class _Input:
     value: object = None          # last good value
@@ -152,7 +217,7 @@ class FilterRuntime:
 
     def __init__(self, safety_filter, timeouts: dict, fallback_mode: str = "safest_policy",
                  fallback_command=None, default_friction: float = 1.0, mode: str = "filter",
-                 predict_state: bool = False):
+                 predict_state: bool = False, plausibility: Optional[Plausibility] = None):
         if mode not in MODES:
             raise ValueError(f"mode: unknown '{mode}' (known: {list(MODES)})")
         if fallback_mode not in FALLBACK_MODES:
@@ -177,6 +242,7 @@ class FilterRuntime:
         self.last_nominal_stamp: Optional[float] = None
         self.last_decision: Optional[Decision] = None
         self.mode = mode
+        self.plausibility = Plausibility() if plausibility is None else plausibility
         self.state_stamp: Optional[float] = None    # header stamp of the last good state (None: unstamped)
         self.predictor = None
         if predict_state:
@@ -198,7 +264,15 @@ class FilterRuntime:
     def on_state(self, x, t: float, stamp: Optional[float] = None):
         """A good state received at node time t; ``stamp``: its header time on the same clock (None or
         <= 0: unstamped, its age is unknown)."""
-        self._good("state", np.asarray(x, float), t)
+        x = np.asarray(x, float)
+        model = self.filter.spec.model
+        names = getattr(model, "state_names", None) or [f"x[{i}]" for i in range(len(x))]
+        why = self.plausibility.state_problem(x, names, getattr(model, "position_indices", ()),
+                                              getattr(model, "velocity_indices", ()))
+        if why is not None:
+            self._bad("state", Status.IMPLAUSIBLE_STATE, why)
+            return
+        self._good("state", x, t)
         self.state_stamp = None if stamp is None or stamp <= 0 else float(stamp)
 
     def state_age(self, t: float) -> Optional[float]:
@@ -220,11 +294,18 @@ class FilterRuntime:
         return (xp, age, True) if np.all(np.isfinite(xp)) else (x, age, False)
 
     def on_obstacles(self, obstacles, t: float):
-        self._good("obstacles", np.asarray(obstacles, float).reshape(-1, 7), t)
+        obs = np.asarray(obstacles, float).reshape(-1, 7)
+        why = self.plausibility.obstacle_problem(obs)
+        if why is not None:
+            self._bad("obstacles", Status.BAD_CLOUD, why)
+            return
+        self._good("obstacles", obs, t)
 
     def on_friction(self, mu: float, t: float):
         if not np.isfinite(mu) or mu <= 0:
             self._bad("friction", Status.NONFINITE_SNAPSHOT, f"friction {mu} is not a positive finite number")
+        elif (why := self.plausibility.friction_problem(float(mu))) is not None:
+            self._bad("friction", Status.IMPLAUSIBLE_FRICTION, why)
         else:
             self._good("friction", float(mu), t)
 

@@ -282,5 +282,6 @@ NODE_ONLY_KEYS = {
     "friction_timeout", "nominal_timeout", "fallback_mode", "rollout_marker_period", "status_period",
     "frame_id", "use_sim_time", "warn_throttle", "filter", "executor", "realtime_priority", "config_dir",
     "mode", "predict_state_to_now", "obstacles_durability", "lifecycle",
+    "position_max", "speed_max", "obstacle_radius_max", "obstacle_speed_max", "friction_min", "friction_max",
     "sensing_range",
 }

@@ -21,6 +21,8 @@ class Status(enum.IntEnum):
     BAD_NAMES = 20
     BAD_SIZE = 21
     BAD_CLOUD = 22
+    IMPLAUSIBLE_STATE = 23    # finite but outside the configured physical bounds (runtime.Plausibility)
+    IMPLAUSIBLE_FRICTION = 24
     INTERNAL_ERROR = 30
 
     @property
@@ -48,5 +50,7 @@ _REASONS = {
     Status.BAD_NAMES: "bad names",
     Status.BAD_SIZE: "bad size",
     Status.BAD_CLOUD: "bad obstacle cloud",
+    Status.IMPLAUSIBLE_STATE: "implausible state",
+    Status.IMPLAUSIBLE_FRICTION: "implausible friction",
     Status.INTERNAL_ERROR: "internal error",
 }

@@ -40,7 +40,7 @@ from ..core.config import ConfigError, build_filter, NODE_ONLY_KEYS
 from ..core.status import Status
 from ..precision import configure_cpu_runtime, enable_x64
 from ..ros import conversions as conv
-from ..runtime import FALLBACK_MODES, MODES, Decision, FilterRuntime, StatusLog, decision_values
+from ..runtime import FALLBACK_MODES, MODES, Decision, FilterRuntime, Plausibility, StatusLog, decision_values
 from .common import (StartupError, check_realtime_priority, declare_defaults, now_s, parameters_as_dict,
                      qos_by_name, set_realtime_priority, spin_main)
 
@@ -57,7 +57,13 @@ NODE_DEFAULTS = {
     "obstacles_durability": "volatile",   # volatile | transient_local (a static map published once)
     "sensing_range": 0.0,  # m: > 0 adds the sensing disk (around the rollouts' start) to ~/rollouts
     "lifecycle": False,    # true: a managed node (safety_filter_lifecycle.py), read by main() only
+    # physical bounds of finite inputs (runtime.Plausibility; 0 disables one): outside them the input is
+    # rejected with a reason naming the field and the fallback is published
+    "position_max": 1.0e4, "speed_max": 200.0, "obstacle_radius_max": 100.0, "obstacle_speed_max": 200.0,
+    "friction_min": 0.01, "friction_max": 3.0,
 }
+PLAUSIBILITY_KEYS = ("position_max", "speed_max", "obstacle_radius_max", "obstacle_speed_max", "friction_min",
+                     "friction_max")
 
 # Parameters accepted by ``ros2 param set`` while running: filter values swapped into the compiled step
 # (same shapes, no recompilation) and node settings.
@@ -114,7 +120,8 @@ class SafetyFilterBody:
             timeouts = {k: float(self.cfg[f"{k}_timeout"]) for k in ("state", "obstacles", "friction", "nominal")}
             fb = params.get("fallback_command")
             runtime = FilterRuntime(filt, timeouts, self.cfg["fallback_mode"], fb, mode=self.cfg["mode"],
-                                    predict_state=self.cfg["predict_state_to_now"])
+                                    predict_state=self.cfg["predict_state_to_now"],
+                                    plausibility=Plausibility(**{k: self.cfg[k] for k in PLAUSIBILITY_KEYS}))
         except (ConfigError, ValueError) as exc:
             msg = str(exc)
             if all(k in NODE_DEFAULTS for k in params):     # nothing from a params file at all
