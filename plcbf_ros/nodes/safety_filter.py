@@ -213,6 +213,8 @@ class SafetyFilterBody:
             qos_by_name(self.cfg[f"{k}_qos"], f"{k}_qos")
         qos_by_name(self.cfg["obstacles_qos"], "obstacles_qos", durability=self.cfg["obstacles_durability"],
                     durability_key="obstacles_durability")
+        if not isinstance(self.cfg["frame_id"], str) or not self.cfg["frame_id"]:
+            raise ConfigError(f"frame_id: must be a non-empty frame name, got {self.cfg['frame_id']!r}")
         cdir = self.cfg["config_dir"]
         if not isinstance(cdir, str) or (cdir and not os.path.isdir(os.path.expanduser(cdir))):
             raise ConfigError(f"config_dir: must be an existing folder or '' (none), got {cdir!r}")
