@@ -172,19 +172,29 @@ class Plausibility:
         return None
 
     def obstacle_problem(self, obs):
-        """None, or why the (finite) obstacle array (M, 7) is implausible (the first offending row)."""
-        for j, row in enumerate(np.asarray(obs).reshape(-1, 7)):
-            r = row[6]
-            if r <= 0:
-                return f"radius {r:.6g} of obstacle {j} is not > 0"
-            if self._on(self.obstacle_radius_max) and r > self.obstacle_radius_max:
-                return f"radius {r:.6g} of obstacle {j} is above obstacle_radius_max {self.obstacle_radius_max:g}"
-            speed = float(np.linalg.norm(row[3:6]))
-            if self._on(self.obstacle_speed_max) and speed > self.obstacle_speed_max:
-                return f"speed {speed:.6g} of obstacle {j} is above obstacle_speed_max {self.obstacle_speed_max:g}"
-            if self._on(self.position_max) and np.any(np.abs(row[0:3]) > self.position_max):
-                return f"position of obstacle {j} is beyond +-{self.position_max:g} m (position_max)"
-        return None
+        """None, or why the (finite) obstacle array (M, 7) is implausible (the first offending row).
+
+        Vectorised: it runs on every obstacle message (73 rows in the warehouse)."""
+        obs = np.asarray(obs, float).reshape(-1, 7)
+        if not len(obs):
+            return None
+        r, speed = obs[:, 6], np.linalg.norm(obs[:, 3:6], axis=1)
+        checks = [(r <= 0, lambda j: f"radius {r[j]:.6g} of obstacle {j} is not > 0")]
+        if self._on(self.obstacle_radius_max):
+            checks.append((r > self.obstacle_radius_max, lambda j: f"radius {r[j]:.6g} of obstacle {j} is above "
+                                                                   f"obstacle_radius_max {self.obstacle_radius_max:g}"))
+        if self._on(self.obstacle_speed_max):
+            checks.append((speed > self.obstacle_speed_max, lambda j: f"speed {speed[j]:.6g} of obstacle {j} is above "
+                                                                      f"obstacle_speed_max {self.obstacle_speed_max:g}"))
+        if self._on(self.position_max):
+            checks.append((np.any(np.abs(obs[:, 0:3]) > self.position_max, axis=1),
+                           lambda j: f"position of obstacle {j} is beyond +-{self.position_max:g} m (position_max)"))
+        bad = np.stack([c for c, _ in checks])                 # (checks, M)
+        rows = np.flatnonzero(bad.any(axis=0))
+        if not len(rows):
+            return None
+        j = int(rows[0])
+        return checks[int(np.argmax(bad[:, j]))][1](j)
 
     def friction_problem(self, mu: float):
         if not self.friction_min <= mu <= self.friction_max:
