@@ -22,7 +22,7 @@ def plot_trial(path, config_dir, seed: int, trial: int, v_ref: float, planner: s
     from .highway_eval import _filter_for, _planner, _set_v_ref
 
     layout = sample_layout(np.random.default_rng([seed, trial]))
-    fig, ax = plt.subplots(figsize=(14, 3.4))
+    fig, ax = plt.subplots(figsize=(14, 3.6))
     world = HighwayWorld(obstacles=layout, v0=v_ref)
     ax.add_patch(plt.Circle(world.ice_center, world.ice_radius, color="lightblue", alpha=0.6, label="black ice (mu 0.25)"))
     for y in (-ROAD_HALF_WIDTH, ROAD_HALF_WIDTH):
@@ -64,7 +64,8 @@ def plot_trial(path, config_dir, seed: int, trial: int, v_ref: float, planner: s
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
     ax.set_title(f"Highway with black ice, layout {trial} (seed {seed}), v_ref = {v_ref} m/s, lanes {LANES}")
-    ax.legend(loc="upper left", fontsize=7, ncol=3)
+    # below the road, so it never hides the failures near the ice patch
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.32), fontsize=8, ncol=4, frameon=False)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
