@@ -5,7 +5,6 @@ References: a filter freshly built with the new value (for live parameters), the
 (pass-through and shadow), and the core step on the same inputs (shadow_cmd).
 """
 import array
-import time
 from pathlib import Path
 
 import numpy as np
@@ -14,7 +13,6 @@ import pytest
 rclpy = pytest.importorskip("rclpy")
 
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
-from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 from sensor_msgs.msg import JointState, PointCloud2  # noqa: E402
 from std_msgs.msg import Float64MultiArray  # noqa: E402
@@ -25,6 +23,7 @@ from plcbf_ros.core.snapshot import make_snapshot  # noqa: E402
 from plcbf_ros.nodes.common import overrides_from_file  # noqa: E402
 from plcbf_ros.nodes.safety_filter import SafetyFilterNode  # noqa: E402
 from plcbf_ros.ros import conversions as conv  # noqa: E402
+from ros_helpers import spun_nodes  # noqa: E402
 
 DI_CONFIG = Path(__file__).resolve().parents[2] / "config" / "double_integrator.yaml"
 OBSTACLE = np.array([[0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]])
@@ -35,18 +34,14 @@ WAIT_S = 10.0
 
 @pytest.fixture(scope="module")
 def live(ros_isolation):
-    rclpy.init()
-    nodes, ex = [], None
-    try:
+    def make():
         params = [p for p in overrides_from_file(DI_CONFIG, "safety_filter") if p.name != "nominal_timeout"]
-        node = SafetyFilterNode(parameter_overrides=params + [Parameter("nominal_timeout", value=0.0)],
-                                namespace="live")
-        helper = rclpy.create_node("live_test_helper", namespace="live")
-        nodes += [node, helper]
-        ex = SingleThreadedExecutor()
-        for n in nodes:
-            ex.add_node(n)
-        h = {"node": node, "ex": ex, "cmds": [], "shadow": [], "diags": [],
+        yield SafetyFilterNode(parameter_overrides=params + [Parameter("nominal_timeout", value=0.0)],
+                               namespace="live")
+        yield rclpy.create_node("live_test_helper", namespace="live")
+
+    with spun_nodes(make, WAIT_S) as ((node, helper), spin_until):
+        h = {"node": node, "cmds": [], "shadow": [], "diags": [], "spin_until": spin_until,
              "state": helper.create_publisher(JointState, "state", 10),
              "obs": helper.create_publisher(PointCloud2, "obstacles", 10),
              "nominal": helper.create_publisher(Float64MultiArray, "nominal_cmd", 10),
@@ -57,25 +52,10 @@ def live(ros_isolation):
         helper.create_subscription(DiagnosticArray, "/diagnostics",
                                    lambda m: h["diags"].extend(s for s in m.status if "/live/" in s.hardware_id
                                                                or "live" in s.name), 50)
-
-        def spin_until(cond, what):
-            deadline = time.monotonic() + WAIT_S
-            while not cond():
-                if time.monotonic() > deadline:
-                    raise AssertionError(f"timed out waiting for {what}")
-                ex.spin_once(timeout_sec=0.02)
-
-        h["spin_until"] = spin_until
         spin_until(lambda: h["state"].get_subscription_count() and h["obs"].get_subscription_count()
                    and h["nominal"].get_subscription_count() and node.pub_cmd.get_subscription_count()
                    and node.pub_shadow.get_subscription_count() and h["enable"].service_is_ready(), "discovery")
         yield h
-    finally:
-        if ex is not None:
-            ex.shutdown(timeout_sec=1.0)
-        for n in nodes:
-            n.destroy_node()
-        rclpy.try_shutdown()
 
 
 def _command(h, x=X_NEAR, stamp=None):

@@ -5,7 +5,6 @@ obstacle on the robot's heading) and comes back as the base's Twist; far from th
 command is the planner's, near it the forward speed is cut to what the stop policy's rollout allows
 (checked against the kinematics: the filtered speed keeps the one-step clearance condition).
 """
-import time
 from pathlib import Path
 
 import numpy as np
@@ -15,7 +14,6 @@ rclpy = pytest.importorskip("rclpy")
 
 from builtin_interfaces.msg import Time  # noqa: E402
 from geometry_msgs.msg import Twist, TwistStamped  # noqa: E402
-from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 from sensor_msgs.msg import JointState, PointCloud2  # noqa: E402
 
@@ -23,6 +21,7 @@ from plcbf_ros.nodes.common import overrides_from_file  # noqa: E402
 from plcbf_ros.ros import conversions as conv  # noqa: E402
 from plcbf_ros.ros.conversions import MessageError  # noqa: E402
 from plcbf_ros.ros.twist import input_from_twist, twist_from_input  # noqa: E402
+from ros_helpers import spun_nodes  # noqa: E402
 
 CONFIG = Path(__file__).resolve().parents[2] / "config" / "unicycle.yaml"
 WAIT_S = 15.0
@@ -69,40 +68,23 @@ def loop(ros_isolation):
     from plcbf_ros.nodes.safety_filter import SafetyFilterNode
     from plcbf_ros.nodes.twist_adapter import TwistAdapterNode
 
-    rclpy.init()
-    nodes, ex = [], None
-    try:
+    def make():
         params = [p for p in overrides_from_file(CONFIG, "safety_filter") if p.name != "nominal_timeout"]
-        nodes.append(SafetyFilterNode(parameter_overrides=params + [Parameter("nominal_timeout", value=0.0)]))
-        nodes.append(TwistAdapterNode(parameter_overrides=[Parameter("stamped", value=True)]))
-        helper = rclpy.create_node("twist_adapter_test")
-        nodes.append(helper)
-        ex = SingleThreadedExecutor()
-        for n in nodes:
-            ex.add_node(n)
+        yield SafetyFilterNode(parameter_overrides=params + [Parameter("nominal_timeout", value=0.0)])
+        yield TwistAdapterNode(parameter_overrides=[Parameter("stamped", value=True)])
+        yield rclpy.create_node("twist_adapter_test")
+
+    with spun_nodes(make, WAIT_S) as (nodes, spin_until):
+        helper = nodes[2]
         pubs = {"state": helper.create_publisher(JointState, "state", 10),
                 "obstacles": helper.create_publisher(PointCloud2, "obstacles", 10),
                 "nominal": helper.create_publisher(TwistStamped, "cmd_vel_nominal", 10)}
         out = []
         helper.create_subscription(TwistStamped, "cmd_vel", out.append, 50)
-
-        def spin_until(cond, what):
-            deadline = time.monotonic() + WAIT_S
-            while not cond():
-                if time.monotonic() > deadline:
-                    raise AssertionError(f"timed out waiting for {what}")
-                ex.spin_once(timeout_sec=0.02)
-
         spin_until(lambda: all(p.get_subscription_count() >= 1 for p in pubs.values())
                    and nodes[1].pub_cmd_vel.get_subscription_count() >= 1
                    and nodes[0].pub_cmd.get_subscription_count() >= 1, "discovery")
         yield nodes[0], pubs, out, spin_until
-    finally:
-        if ex is not None:
-            ex.shutdown(timeout_sec=1.0)
-        for n in nodes:
-            n.destroy_node()
-        rclpy.try_shutdown()
 
 
 def _command(loop, x, obstacle, v, w, sec):
