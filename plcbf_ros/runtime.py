@@ -10,6 +10,13 @@ Fallback command (``fallback_mode``):
     good state (even if stale), the latest good obstacles and the nominal path while it is fresh;
     the fixed command if no state was ever received or that evaluation fails.
   * ``command``: always the fixed ``fallback_command``.
+
+Clock jumps: every call carries the node time t. A time earlier than the latest one seen (sim time
+looping a bag, a system clock stepped back) or later by more than ``clock_jump_threshold`` (sim time
+skipping ahead; 0 disables this direction) is a jump: the state and the inputs with a timeout (their
+freshness is checked) are dropped, since their stamps are on the old time line; inputs without one (a
+static map published once) are kept and re-stamped. Until every dropped input has been received again the status is CLOCK_JUMP and the
+fallback is published; the count and the last jump are reported (``clock_jumps``, ``last_clock_jump``).
 """
 from __future__ import annotations
 
@@ -227,7 +234,8 @@ class FilterRuntime:
 
     def __init__(self, safety_filter, timeouts: dict, fallback_mode: str = "safest_policy",
                  fallback_command=None, default_friction: float = 1.0, mode: str = "filter",
-                 predict_state: bool = False, plausibility: Optional[Plausibility] = None):
+                 predict_state: bool = False, plausibility: Optional[Plausibility] = None,
+                 clock_jump_threshold: float = 0.0):
         if mode not in MODES:
             raise ValueError(f"mode: unknown '{mode}' (known: {list(MODES)})")
         if fallback_mode not in FALLBACK_MODES:
@@ -237,8 +245,17 @@ class FilterRuntime:
                 raise ValueError(f"{k}_timeout: unknown input")
             if not v >= 0:
                 raise ValueError(f"{k}_timeout: must be >= 0 (0 disables), got {v}")
+        if not clock_jump_threshold >= 0:
+            raise ValueError(f"clock_jump_threshold: must be >= 0 (0: forward jumps not detected), got "
+                             f"{clock_jump_threshold}")
         self.filter = safety_filter
         self.m = safety_filter.m
+        self.clock_jump_threshold = float(clock_jump_threshold)
+        self.clock_jumps = 0                 # jumps seen so far
+        self.last_clock_jump = ""            # description of the latest one
+        self._latest_t: Optional[float] = None
+        self._awaiting: tuple = ()           # inputs dropped by the latest jump and not received since
+        self._jump_note = ""
         self.timeouts = {"state": 0.0, "obstacles": 0.0, "friction": 0.0, "nominal": 0.0, **timeouts}
         self.fallback_mode = fallback_mode
         fb = np.zeros(self.m) if fallback_command is None else np.asarray(fallback_command, float).reshape(-1)
@@ -262,10 +279,44 @@ class FilterRuntime:
             x0 = np.zeros(safety_filter.spec.model.n)
             self.predictor(x0, np.zeros(self.m), 0.0, 1.0)       # compile now, not on the first command
 
+    # ----------------------------------------------------------------------------- time
+    def _clock(self, t: float) -> None:
+        """Note node time t; a jump (see the module docstring) drops the timed inputs."""
+        last = self._latest_t
+        if last is None or t == last:
+            self._latest_t = t
+            return
+        back = t < last
+        if not back and not (self.clock_jump_threshold > 0 and t - last > self.clock_jump_threshold):
+            self._latest_t = t
+            return
+        self._latest_t = t
+        self.clock_jumps += 1
+        dropped = []
+        for key, inp in self.inputs.items():
+            timed = self.timeouts.get(key if key in self.timeouts else "nominal", 0.0) > 0
+            if inp.value is None and inp.fault is None:
+                continue
+            if timed or key == "state":
+                self.inputs[key] = _Input()
+                dropped.append(key)
+            else:
+                inp.stamp = t                 # untimed (e.g. a static map): kept on the new time line
+        if "state" in dropped:
+            self.state_stamp = None
+        if self.last_nominal_stamp is not None:
+            self.last_nominal_stamp = t      # the nominal timeout counts from the jump
+        self.last_clock_jump = (f"time jumped {'back' if back else 'ahead'} {abs(t - last):.3f} s "
+                                f"({last:.3f} -> {t:.3f} s)")
+        self._awaiting = tuple(k for k in dropped if k in ("state", "obstacles", "friction"))
+        self._jump_note = f"{self.last_clock_jump}: inputs from before it dropped ({', '.join(dropped) or 'none'})"
+
     # ----------------------------------------------------------------------------- inputs
     def _good(self, key, value, t):
         inp = self.inputs[key]
         inp.value, inp.stamp, inp.fault, inp.detail = value, t, None, ""
+        if key in self._awaiting:
+            self._awaiting = tuple(k for k in self._awaiting if k != key)
 
     def _bad(self, key, status: Status, detail: str):
         inp = self.inputs[key]
@@ -274,6 +325,7 @@ class FilterRuntime:
     def on_state(self, x, t: float, stamp: Optional[float] = None):
         """A good state received at node time t; ``stamp``: its header time on the same clock (None or
         <= 0: unstamped, its age is unknown)."""
+        self._clock(t)
         x = np.asarray(x, float)
         model = self.filter.spec.model
         names = getattr(model, "state_names", None) or [f"x[{i}]" for i in range(len(x))]
@@ -304,6 +356,7 @@ class FilterRuntime:
         return (xp, age, True) if np.all(np.isfinite(xp)) else (x, age, False)
 
     def on_obstacles(self, obstacles, t: float):
+        self._clock(t)
         obs = np.asarray(obstacles, float).reshape(-1, 7)
         why = self.plausibility.obstacle_problem(obs)
         if why is not None:
@@ -312,6 +365,7 @@ class FilterRuntime:
         self._good("obstacles", obs, t)
 
     def on_friction(self, mu: float, t: float):
+        self._clock(t)
         if not np.isfinite(mu) or mu <= 0:
             self._bad("friction", Status.NONFINITE_SNAPSHOT, f"friction {mu} is not a positive finite number")
         elif (why := self.plausibility.friction_problem(float(mu))) is not None:
@@ -320,12 +374,14 @@ class FilterRuntime:
             self._good("friction", float(mu), t)
 
     def on_plan(self, plan, t: float):
+        self._clock(t)
         self._good("plan", np.asarray(plan, float), t)
 
     def on_path(self, path, t: float):
         """The nominal planner's waypoints (W, d), oldest first, current target last."""
         from .methods.base import as_path
 
+        self._clock(t)
         self._good("path", as_path(path, len(self.filter.spec.model.position_indices)), t)
 
     def on_input_error(self, key: str, status: Status, detail: str):
@@ -340,6 +396,8 @@ class FilterRuntime:
 
     def input_problem(self, t: float):
         """(Status, detail) of the first problem with state/obstacles/friction, or None."""
+        if self._awaiting:
+            return Status.CLOCK_JUMP, f"{self._jump_note}; waiting for {', '.join(self._awaiting)}"
         st = self.inputs["state"]
         if st.fault is not None:
             return st.fault, f"state: {st.detail}"
@@ -424,6 +482,7 @@ class FilterRuntime:
 
     def on_nominal(self, u_nom, t: float) -> Decision:
         """One nominal command received at time t (``u_nom`` None: unusable message), in the current mode."""
+        self._clock(t)
         self.last_nominal_stamp = t
         problem = self.input_problem(t)
         if problem is not None:
@@ -467,6 +526,7 @@ class FilterRuntime:
 
         Returns a fallback Decision to publish when the nominal command has timed out.
         """
+        self._clock(t)
         if self.timeouts["nominal"] > 0 and (self.last_nominal_stamp is None
                                              or t - self.last_nominal_stamp > self.timeouts["nominal"]):
             if self.last_nominal_stamp is None:

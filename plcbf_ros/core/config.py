@@ -283,5 +283,5 @@ NODE_ONLY_KEYS = {
     "frame_id", "use_sim_time", "warn_throttle", "filter", "executor", "realtime_priority", "config_dir",
     "mode", "predict_state_to_now", "obstacles_durability", "lifecycle",
     "position_max", "speed_max", "obstacle_radius_max", "obstacle_speed_max", "friction_min", "friction_max",
-    "sensing_range",
+    "sensing_range", "overload_policy", "clock_jump_threshold",
 }

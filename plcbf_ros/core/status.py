@@ -18,6 +18,7 @@ class Status(enum.IntEnum):
     STALE_FRICTION = 12
     STALE_NOMINAL = 13
     NO_STATE = 14
+    CLOCK_JUMP = 15           # node time jumped (sim time looped or skipped): timed inputs dropped
     BAD_NAMES = 20
     BAD_SIZE = 21
     BAD_CLOUD = 22
@@ -47,6 +48,7 @@ _REASONS = {
     Status.STALE_FRICTION: "stale friction",
     Status.STALE_NOMINAL: "stale nominal",
     Status.NO_STATE: "no state received",
+    Status.CLOCK_JUMP: "clock jump",
     Status.BAD_NAMES: "bad names",
     Status.BAD_SIZE: "bad size",
     Status.BAD_CLOUD: "bad obstacle cloud",

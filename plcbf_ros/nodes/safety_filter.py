@@ -7,7 +7,7 @@ Subscribes (relative names, so the node runs under a namespace):
   oldest first, current target last; the waypoint and retrace policies follow it).
 Publishes: cmd (std_msgs/Float64MultiArray), /diagnostics (diagnostic_msgs/DiagnosticArray),
   ~/selected_policy (std_msgs/String), ~/rollouts (visualization_msgs/MarkerArray, rate-limited, in
-  ``frame_id``; with ``sensing_range`` > 0 also the sensing disk), ~/selected_rollout (nav_msgs/Path),
+  the state message's frame, ``frame_id`` when it names none; with ``sensing_range`` > 0 also the sensing disk), ~/selected_rollout (nav_msgs/Path),
   ~/shadow_cmd (Float64MultiArray, mode 'shadow' only: the filtered command that was not applied).
 QoS: KEEP_LAST 10, reliable (``<input>_qos: best_effort`` for SensorDataQoS publishers: a reliable
   reader does not match them), volatile (``obstacles_durability: transient_local`` for a map published once).
@@ -16,10 +16,15 @@ Service: ~/enable (std_srvs/SetBool): false = pass the nominal through unfiltere
 lifecycle manager; both share SafetyFilterBody.
 Parameters that change at run time (``ros2 param set``, validated like at start-up, rejected with the
 reason otherwise): LIVE_KEYS below; anything that changes the compiled step's shapes is refused.
-All timing uses the node clock (use_sim_time works; nothing is published before the first /clock).
+All timing uses the node clock (use_sim_time works; nothing is published before the first /clock; a
+jump of that clock drops the timed inputs until they arrive again: runtime.py).
+Overload (``overload_policy: newest``): when nominal commands queue up faster than the filter answers,
+only the newest queued one is answered; /diagnostics counts the others (nominal_dropped, and
+nominal_dropped_now per answer) and reports nominal_rate_hz / answer_rate_hz over the last second.
 """
 from __future__ import annotations
 
+import collections
 import gc
 import os
 import sys
@@ -61,6 +66,12 @@ NODE_DEFAULTS = {
     # rejected with a reason naming the field and the fallback is published
     "position_max": 1.0e4, "speed_max": 200.0, "obstacle_radius_max": 100.0, "obstacle_speed_max": 200.0,
     "friction_min": 0.01, "friction_max": 3.0,
+    # nominal commands arriving faster than the filter answers: 'newest' answers only the newest queued one
+    # (the older ones are counted in /diagnostics as nominal_dropped), 'every' answers each in order
+    "overload_policy": "newest",
+    # s: with use_sim_time, node time advancing more than this between two callbacks is a forward clock
+    # jump (0: not detected); a backward jump is always detected. Either drops the timed inputs (runtime.py).
+    "clock_jump_threshold": 1.0,
 }
 PLAUSIBILITY_KEYS = ("position_max", "speed_max", "obstacle_radius_max", "obstacle_speed_max", "friction_min",
                      "friction_max")
@@ -69,10 +80,13 @@ PLAUSIBILITY_KEYS = ("position_max", "speed_max", "obstacle_radius_max", "obstac
 # (same shapes, no recompilation) and node settings.
 LIVE_FILTER_KEYS = ("alpha", "robot_radius", "barrier_margin")
 LIVE_NODE_KEYS = ("state_timeout", "obstacles_timeout", "friction_timeout", "nominal_timeout", "mode",
-                  "warn_throttle", "rollout_marker_period", "sensing_range")
+                  "warn_throttle", "rollout_marker_period", "sensing_range", "overload_policy",
+                  "clock_jump_threshold")
 LIVE_KEYS = LIVE_FILTER_KEYS + LIVE_NODE_KEYS
 
 EXECUTORS = ("lean", "single")     # lean: nodes/lean_spin.py; single: rclpy's SingleThreadedExecutor
+OVERLOAD_POLICIES = ("newest", "every")
+RATE_WINDOW_S = 1.0                # node time over which nominal_rate_hz / answer_rate_hz are counted
 
 _REASON_STATUS = {"bad_names": Status.BAD_NAMES, "bad_size": Status.BAD_SIZE, "bad_layout": Status.BAD_SIZE,
                   "bad_cloud": Status.BAD_CLOUD, "non_finite": None}
@@ -121,7 +135,8 @@ class SafetyFilterBody:
             fb = params.get("fallback_command")
             runtime = FilterRuntime(filt, timeouts, self.cfg["fallback_mode"], fb, mode=self.cfg["mode"],
                                     predict_state=self.cfg["predict_state_to_now"],
-                                    plausibility=Plausibility(**{k: self.cfg[k] for k in PLAUSIBILITY_KEYS}))
+                                    plausibility=Plausibility(**{k: self.cfg[k] for k in PLAUSIBILITY_KEYS}),
+                                    clock_jump_threshold=self._forward_jump_threshold())
         except (ConfigError, ValueError) as exc:
             msg = str(exc)
             if all(k in NODE_DEFAULTS for k in params):     # nothing from a params file at all
@@ -151,6 +166,12 @@ class SafetyFilterBody:
         gc.collect()
         gc.freeze()
 
+    def _forward_jump_threshold(self) -> float:
+        """clock_jump_threshold under sim time; 0 on the system clock, where a long gap between callbacks
+        is a stalled process, not a jump (its inputs then go stale by their timeouts)."""
+        sim = self.get_parameter("use_sim_time").value if self.has_parameter("use_sim_time") else False
+        return float(self.cfg["clock_jump_threshold"]) if sim else 0.0
+
     def _open(self, create_publisher):
         """Publishers (from ``create_publisher``), ~/enable, subscriptions, status timer, then RT priority."""
         pubs = [create_publisher(Float64MultiArray, self.cfg["cmd_topic"], 10),
@@ -170,6 +191,10 @@ class SafetyFilterBody:
             self.create_subscription(Float64MultiArray, self.cfg["plan_topic"], self._on_plan, q["nominal"]),
             self.create_subscription(Path, self.cfg["path_topic"], self._on_path, q["nominal"])]
         nominal = self.create_subscription(Float64MultiArray, self.cfg["nominal_topic"], self._on_nominal, q["nominal"])
+        self._nominal_sub = nominal
+        self.nominal_received = self.nominal_dropped = 0
+        self._received_times, self._answer_times = collections.deque(), collections.deque()
+        self._state_frame = self.cfg["frame_id"]
         # For the lean spin loop (nodes/lean_spin.py): inputs first and only their newest message,
         # then every nominal command in order.
         self.lean_policy = {**{s: (1, True) for s in perception}, nominal: (2, False)}
@@ -218,6 +243,13 @@ class SafetyFilterBody:
         cdir = self.cfg["config_dir"]
         if not isinstance(cdir, str) or (cdir and not os.path.isdir(os.path.expanduser(cdir))):
             raise ConfigError(f"config_dir: must be an existing folder or '' (none), got {cdir!r}")
+        if self.cfg["overload_policy"] not in OVERLOAD_POLICIES:
+            raise ConfigError(f"overload_policy: unknown '{self.cfg['overload_policy']}' (known: "
+                              f"{list(OVERLOAD_POLICIES)})")
+        v = self.cfg["clock_jump_threshold"]
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 <= v < np.inf:
+            raise ConfigError(f"clock_jump_threshold: must be a number of seconds >= 0 (0: forward jumps not "
+                              f"detected), got {v!r}")
         if self.cfg["executor"] not in EXECUTORS:
             raise ConfigError(f"executor: unknown '{self.cfg['executor']}' (known: {list(EXECUTORS)})")
         check_realtime_priority(self.cfg["realtime_priority"])
@@ -236,6 +268,10 @@ class SafetyFilterBody:
             v = self.cfg[k]
             if isinstance(v, bool) or not isinstance(v, (int, float)) or v <= 0:
                 raise ConfigError(f"{k}: must be a number > 0, got {v!r}")
+        v = self.cfg["clock_jump_threshold"]
+        if 0 < v <= self.cfg["status_period"]:
+            raise ConfigError(f"clock_jump_threshold: must exceed status_period ({self.cfg['status_period']} s: "
+                              f"the status timer alone calls the node that often), got {v!r}")
 
     # ------------------------------------------------------------------ mode and live parameters
     def _set_mode(self, mode: str, why: str) -> None:
@@ -282,6 +318,7 @@ class SafetyFilterBody:
             self._core_cfg.update({k: v for k, v in new.items() if k in LIVE_FILTER_KEYS})
         for key in ("state", "obstacles", "friction", "nominal"):
             self.runtime.timeouts[key] = float(self.cfg[f"{key}_timeout"])
+        self.runtime.clock_jump_threshold = self._forward_jump_threshold()
         if "mode" in new:
             self._set_mode(self.cfg["mode"], "parameter 'mode'")
         self.get_logger().info(f"parameters changed: {new}")
@@ -304,6 +341,7 @@ class SafetyFilterBody:
         stamp = msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec
         try:
             self.runtime.on_state(conv.state_from_joint_state(msg, self.state_names), t, stamp)
+            self._state_frame = msg.header.frame_id or self.cfg["frame_id"]    # markers go in the state's frame
         except conv.MessageError as exc:
             self._input_error("state", exc, Status.NONFINITE_STATE)
 
@@ -339,11 +377,41 @@ class SafetyFilterBody:
         except conv.MessageError as exc:
             self.get_logger().error(f"nominal_path ignored: {exc}", throttle_duration_sec=float(self.cfg["warn_throttle"]))
 
+    def _newest_nominal(self, msg):
+        """Overload policy 'newest': take every nominal already queued behind ``msg`` and keep the newest
+        (a stale command is never filtered after a newer one exists). Returns (message, how many skipped)."""
+        skipped = 0
+        if self.cfg["overload_policy"] == "newest":
+            handle = self._nominal_sub.handle
+            while True:
+                with handle:
+                    taken = handle.take_message(Float64MultiArray, False)
+                if taken is None:
+                    break
+                msg, skipped = taken[0], skipped + 1
+        return msg, skipped
+
+    def _count_nominals(self, t: float, received: int, skipped: int) -> dict:
+        """Received/dropped counters and the rates over the last RATE_WINDOW_S of node time."""
+        self.nominal_received += received
+        self.nominal_dropped += skipped
+        rx, ans = self._received_times, self._answer_times
+        rx.extend([t] * received)
+        ans.append(t)
+        for q in (rx, ans):
+            while q and (q[0] <= t - RATE_WINDOW_S or q[0] > t):     # > t: the clock jumped back
+                q.popleft()
+        return {"nominal_received": self.nominal_received, "nominal_dropped": self.nominal_dropped,
+                "nominal_dropped_now": skipped, "nominal_rate_hz": len(rx) / RATE_WINDOW_S,
+                "answer_rate_hz": len(ans) / RATE_WINDOW_S}
+
     def _on_nominal(self, msg):
         t_in = time.perf_counter()
         t = self._time()
         if t is None or not self.active:      # an inactive managed node publishes no cmd
             return
+        msg, skipped = self._newest_nominal(msg)
+        load = self._count_nominals(t, 1 + skipped, skipped)
         try:
             u_nom = conv.command_from_msg(msg, self.filter.m)
         except conv.MessageError as exc:
@@ -354,7 +422,7 @@ class SafetyFilterBody:
         except Exception as exc:  # last line of defence: never die, never publish NaN
             d = Decision(self.runtime.fallback_command.copy(), Status.INTERNAL_ERROR, f"runtime raised {exc!r}",
                          fallback=True)
-        self._publish(d, t_in)
+        self._publish(d, t_in, load)
 
     def _on_timer(self):
         t = self._time()
@@ -370,11 +438,12 @@ class SafetyFilterBody:
             self.pub_diag.publish(self._diagnostics(status, detail, None))
 
     # ----------------------------------------------------------------------------- outputs
-    def _publish(self, d: Decision, t_in: float | None = None):
+    def _publish(self, d: Decision, t_in: float | None = None, load: dict | None = None):
         """Publish cmd first (it is what matters), then diagnostics and visualisation.
 
         ``t_in``: perf_counter at the nominal callback's entry; the diagnostics then carry
         ``node_latency_ms``, receipt to cmd published (conversion, checks, filter step, publish).
+        ``load``: the nominal counters and rates at this answer (_count_nominals).
         """
         u = np.asarray(d.u, float)
         if u.shape != (self.filter.m,) or not np.all(np.isfinite(u)):
@@ -384,9 +453,9 @@ class SafetyFilterBody:
         if d.shadow_u is not None:
             self.pub_shadow.publish(conv.command_to_msg(d.shadow_u))
         if self.defer_extras:
-            self._extras.append((d, u, latency))
+            self._extras.append((d, u, latency, load))
         else:
-            self._run_extras(d, u, latency)
+            self._run_extras(d, u, latency, load)
 
     # Deferred diagnostics (lean spin loop): run when no input is waiting, in arrival order.
     def lean_pending(self) -> bool:
@@ -396,14 +465,15 @@ class SafetyFilterBody:
         while self._extras:
             self._run_extras(*self._extras.pop(0))
 
-    def _run_extras(self, d: Decision, u, latency=None):
+    def _run_extras(self, d: Decision, u, latency=None, load=None):
         try:
-            self._publish_extras(d, u, latency)
+            self._publish_extras(d, u, latency, load)
         except Exception as exc:   # diagnostics/markers must never take the node down
             self.get_logger().error(f"diagnostics/visualisation failed: {exc!r}", throttle_duration_sec=2.0)
 
-    def _publish_extras(self, d: Decision, u, latency=None):
+    def _publish_extras(self, d: Decision, u, latency=None, load=None):
         what = decision_values(d, u, self.filter.policy_names)
+        what.update(load or {})
         self.pub_diag.publish(self._diagnostics(d.status, d.detail, d, u, latency, what))
         throttle = float(self.cfg["warn_throttle"])
         change = self._status_log.update(d.status)     # log transitions only; /diagnostics carries the state
@@ -417,6 +487,8 @@ class SafetyFilterBody:
         if d.info is not None:
             sel = int(d.policy) if d.fallback and d.policy is not None else int(d.info.selected)
             t = now_s(self)
+            if t < self._last_markers:      # the clock jumped back: restart the rate limit
+                self._last_markers = -np.inf
             # Rate-limited, and only built when someone listens (65 quadrotor rollouts: ~15 ms of Python).
             if t - self._last_markers >= float(self.cfg["rollout_marker_period"]) and (
                     self.pub_markers.get_subscription_count() or self.pub_path.get_subscription_count()):
@@ -424,19 +496,23 @@ class SafetyFilterBody:
                 pos = self.filter.rollout_positions(d.info)
                 stamp = self.get_clock().now().to_msg()
                 if np.all(np.isfinite(pos)):
-                    markers = conv.rollout_markers(pos, sel, list(self.filter.policy_names),
-                                                   self.cfg["frame_id"], stamp)
+                    frame = self._state_frame
+                    markers = conv.rollout_markers(pos, sel, list(self.filter.policy_names), frame, stamp)
                     if self.cfg["sensing_range"] > 0:
                         markers.markers.append(conv.sensing_disk_marker(pos[sel][0], float(self.cfg["sensing_range"]),
-                                                                        self.cfg["frame_id"], stamp))
+                                                                        frame, stamp))
                     self.pub_markers.publish(markers)
-                    self.pub_path.publish(conv.path_from_positions(pos[sel], self.cfg["frame_id"], stamp))
+                    self.pub_path.publish(conv.path_from_positions(pos[sel], frame, stamp))
 
     def _diagnostics(self, status: Status, detail: str, d, u=None, latency=None, what=None) -> DiagnosticArray:
         from .. import runtime as rt
 
         values = {"status_code": int(status), "reason": status.reason,
-                  "method": getattr(self.filter, "method", "pl_cbf"), "active": self.active}
+                  "method": getattr(self.filter, "method", "pl_cbf"), "active": self.active,
+                  "nominal_dropped": int(getattr(self, "nominal_dropped", 0)),
+                  "clock_jumps": int(self.runtime.clock_jumps)}
+        if self.runtime.last_clock_jump:
+            values["last_clock_jump"] = self.runtime.last_clock_jump
         values.update(what or {})       # selected_policy, intervening, ... (runtime.decision_values)
         if d is not None and d.info is not None:
             info = d.info
