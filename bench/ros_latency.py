@@ -2,6 +2,7 @@
 
     .venv/bin/python bench/ros_latency.py [--count 2000] [--rate 100] [--block 50]
                                           [--control-compute-ms MS] [--realtime-priority N]
+    .venv/bin/python bench/ros_latency.py --flood ...   (the overload benchmark: bench/ros_flood.py)
 
 Both nodes run as separate processes on one isolated DDS domain, each under its own namespace
 (/relay, /filter). This process sends nominal commands at `rate` Hz to one target at a time, in
@@ -354,7 +355,16 @@ def main(argv=None) -> int:
                                                "node latency, world published just before) to this .npz")
     ap.add_argument("--realtime-priority", type=int, default=0,
                     help="SCHED_FIFO priority for every node (their realtime_priority parameter; 0 = normal scheduling)")
+    ap.add_argument("--flood", action="store_true",
+                    help="the overload benchmark instead (bench/ros_flood.py): nominals at rising rates per scenario")
+    ap.add_argument("--scenarios", default="double_integrator,highway,quadrotor", help="--flood: scenarios")
+    ap.add_argument("--flood-rates", default="50,100,200,400,800,1600", help="--flood: nominal rates (Hz)")
+    ap.add_argument("--flood-seconds", type=float, default=4.0, help="--flood: seconds per rate")
     args = ap.parse_args(argv)
+    if args.flood:
+        import ros_flood
+
+        return ros_flood.main(args)
     if args.count < 1 or args.block < 1 or args.block_warmup < 0 or args.rate <= 0:
         ap.error("--count and --block must be >= 1, --block-warmup >= 0, --rate > 0")
     res = run(args)

@@ -80,12 +80,12 @@ PLAUSIBILITY_KEYS = ("position_max", "speed_max", "obstacle_radius_max", "obstac
 # (same shapes, no recompilation) and node settings.
 LIVE_FILTER_KEYS = ("alpha", "robot_radius", "barrier_margin")
 LIVE_NODE_KEYS = ("state_timeout", "obstacles_timeout", "friction_timeout", "nominal_timeout", "mode",
-                  "warn_throttle", "rollout_marker_period", "sensing_range", "overload_policy",
-                  "clock_jump_threshold")
+                  "warn_throttle", "rollout_marker_period", "sensing_range", "clock_jump_threshold")
 LIVE_KEYS = LIVE_FILTER_KEYS + LIVE_NODE_KEYS
 
 EXECUTORS = ("lean", "single")     # lean: nodes/lean_spin.py; single: rclpy's SingleThreadedExecutor
 OVERLOAD_POLICIES = ("newest", "every")
+NEWEST_QUEUE_DEPTH = 1000          # nominal subscription depth under 'newest' ('every': 10)
 RATE_WINDOW_S = 1.0                # node time over which nominal_rate_hz / answer_rate_hz are counted
 
 _REASON_STATUS = {"bad_names": Status.BAD_NAMES, "bad_size": Status.BAD_SIZE, "bad_layout": Status.BAD_SIZE,
@@ -190,7 +190,11 @@ class SafetyFilterBody:
             self.create_subscription(Float64, self.cfg["friction_topic"], self._on_friction, q["friction"]),
             self.create_subscription(Float64MultiArray, self.cfg["plan_topic"], self._on_plan, q["nominal"]),
             self.create_subscription(Path, self.cfg["path_topic"], self._on_path, q["nominal"])]
-        nominal = self.create_subscription(Float64MultiArray, self.cfg["nominal_topic"], self._on_nominal, q["nominal"])
+        # 'newest' takes the whole queue on every answer: a deep one costs nothing and lets the node count every
+        # nominal it skips (with 10, a burst beyond 10 was discarded by the middleware unseen)
+        depth = NEWEST_QUEUE_DEPTH if self.cfg["overload_policy"] == "newest" else 10
+        nominal = self.create_subscription(Float64MultiArray, self.cfg["nominal_topic"], self._on_nominal,
+                                           qos_by_name(self.cfg["nominal_qos"], "nominal_qos", depth=depth))
         self._nominal_sub = nominal
         self.nominal_received = self.nominal_dropped = 0
         self._received_times, self._answer_times = collections.deque(), collections.deque()

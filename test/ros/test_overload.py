@@ -15,7 +15,8 @@ import pytest
 
 DI_CONFIG = Path(__file__).resolve().parents[2] / "config" / "double_integrator.yaml"
 X_FAR = np.array([-8.0, 3.0, 0.5, 0.0])
-QUEUED = 8            # below the subscription depth (10): the middleware keeps them all
+QUEUED = {"newest": 40,   # beyond the middleware's default depth of 10: the node's deep queue keeps and counts all
+          "every": 8}     # below 'every''s depth (10)
 NS = "overload_test"
 
 
@@ -74,12 +75,12 @@ def _run(policy: str, loop: str):
         pub_state.publish(conv.joint_state_from_state(X_FAR, node.state_names, None))
         until(lambda: node.runtime.inputs["state"].value is not None, "state")
         # Queue QUEUED nominals while the filter does not spin; the helper's own copy tells they are out.
-        for i in range(QUEUED):
+        for i in range(QUEUED[policy]):
             pub_nom.publish(conv.command_to_msg([0.01 * (i + 1), 0.0]))
-        until(lambda: len(seen) == QUEUED, "the nominals on the wire", spin_filter=False)
+        until(lambda: len(seen) == QUEUED[policy], "the nominals on the wire", spin_filter=False)
         time.sleep(0.5)          # the same delivery reaches the filter's reader (a bound, not a timing assert)
         answered = lambda: sum("cmd" in d for d in diags)                # noqa: E731
-        until(lambda: answers and answers[-1] == pytest.approx(0.01 * QUEUED) and answered() == len(answers),
+        until(lambda: answers and answers[-1] == pytest.approx(0.01 * QUEUED[policy]) and answered() == len(answers),
               "the newest nominal's answer")
         for _ in range(20):      # anything still in flight
             spin_node()
@@ -99,19 +100,20 @@ def _run(policy: str, loop: str):
 @pytest.mark.parametrize("loop", ["lean", "executor"])
 def test_newest_answers_the_newest_and_counts_the_rest(ros_isolation, loop):
     answers, diags = _run("newest", loop)
+    n = QUEUED["newest"]
     values = [round(a / 0.01) for a in answers]
     assert values == sorted(set(values)), f"an older nominal was answered after a newer one: {values}"
-    assert values[-1] == QUEUED
+    assert values[-1] == n
     dropped = int(diags[-1]["nominal_dropped"])
-    assert len(values) + dropped == QUEUED, (values, dropped)     # every nominal answered or counted
-    assert dropped >= 1 and len(values) < QUEUED                  # the queue was collapsed
+    assert len(values) + dropped == n, (values, dropped)     # every nominal answered or counted
+    assert dropped >= 1 and len(values) < n                  # the queue was collapsed
     assert sum(int(d["nominal_dropped_now"]) for d in diags) == dropped
-    assert int(diags[-1]["nominal_received"]) == QUEUED
+    assert int(diags[-1]["nominal_received"]) == n
     assert float(diags[-1]["nominal_rate_hz"]) >= float(diags[-1]["answer_rate_hz"]) > 0
 
 
 @pytest.mark.parametrize("loop", ["lean", "executor"])
 def test_every_answers_each_in_order(ros_isolation, loop):
     answers, diags = _run("every", loop)
-    assert [round(a / 0.01) for a in answers] == list(range(1, QUEUED + 1))
+    assert [round(a / 0.01) for a in answers] == list(range(1, QUEUED["every"] + 1))
     assert int(diags[-1]["nominal_dropped"]) == 0
