@@ -47,6 +47,7 @@ setup(
             "plcbf-launch = plcbf_ros.eval.launch:main",
             "plcbf-eval = plcbf_ros.eval.cli:main",
             "plcbf-replay = plcbf_ros.eval.replay:main",
+            "plcbf-record = plcbf_ros.ros.record_cli:main",
             "plcbf-golden = plcbf_ros.eval.golden:main",
             "plcbf-demo = plcbf_ros.eval.demo:main",
         ],

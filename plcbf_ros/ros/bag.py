@@ -9,6 +9,13 @@ Messages are CDR bytes from ``rclpy.serialization.serialize_message``.
 index (``AMENT_PREFIX_PATH``), ``<sys.prefix>/share`` (where the PyPI ROS
 wheels install them in a virtualenv), the user data dir, and
 ``/opt/ros/jazzy/share``.
+
+Crash safety: :meth:`BagWriter.flush` finishes the chunk in progress and hands the bytes to the
+OS, so a writer killed after it leaves a file whose complete records hold every message written
+before the flush. Such a file has no summary, footer or closing magic: the readers below refuse it
+by default (a truncated file is reported, never silently read) and read it with ``recover=True``,
+a streaming scan of the records up to the first one the file does not hold completely (see
+:func:`recoverable_bytes`); a damaged record before that point is still an error.
 """
 
 from __future__ import annotations
@@ -16,13 +23,18 @@ from __future__ import annotations
 import functools
 import os
 import re
+import struct
 import sys
 import sysconfig
 from pathlib import Path
 from typing import Dict, Iterable, Iterator, Optional, Tuple
 
 from mcap import writer as _mcap_writer
+from mcap.exceptions import EndOfFile
+from mcap.opcode import Opcode
 from mcap.reader import make_reader
+from mcap.records import Channel, Message, Metadata, Schema
+from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
 SEPARATOR = "=" * 80
@@ -176,14 +188,17 @@ def qos_yaml(profiles) -> str:
     return "\n".join(items) + ("\n" if items else "")
 
 
-def topic_qos(path) -> Dict[str, str]:
-    """{topic: offered_qos_profiles text} of the channels that record one."""
-    with _open(path) as stream:
-        try:
-            summary = make_reader(stream, validate_crcs=True).get_summary()
-        except Exception as err:
-            raise _corrupt(path, err) from err
-    channels = summary.channels.values() if summary is not None else ()
+def topic_qos(path, recover: bool = False) -> Dict[str, str]:
+    """{topic: offered_qos_profiles text} of the channels that record one (``recover``: see read_bag)."""
+    if recover and not _finished(path):
+        channels = _Recovery(path).scan().channels.values()
+    else:
+        with _open(path) as stream:
+            try:
+                summary = make_reader(stream, validate_crcs=True).get_summary()
+            except Exception as err:
+                raise _corrupt(path, err) from err
+        channels = summary.channels.values() if summary is not None else ()
     return {ch.topic: ch.metadata["offered_qos_profiles"] for ch in channels if "offered_qos_profiles" in ch.metadata}
 
 
@@ -206,8 +221,9 @@ class BagWriter:
     >>> with BagWriter("run.mcap") as bag:
     ...     bag.write_msg("/joint_states", msg, log_time_ns)
 
-    ``compression``: 'zstd', 'lz4', 'none', or None for the best available.
-    ``counts`` maps each topic to the number of messages written.
+    ``compression``: 'zstd', 'lz4', 'none', or None for the best available. ``chunk_size``: the
+    uncompressed bytes after which a chunk is finished and written (:meth:`flush` finishes one
+    sooner). ``counts`` maps each topic to the number of messages written.
     """
 
     def __init__(self, path, compression: Optional[str] = None, chunk_size: int = 1 << 20):
@@ -220,7 +236,11 @@ class BagWriter:
         self._schemas: Dict[str, int] = {}
         self._sequence: Dict[str, int] = {}
         self._closed = False
-        self._stream = open(self.path, "wb")
+        try:
+            self._stream = open(self.path, "wb")
+        except OSError as err:
+            self._closed = True
+            raise BagError(f"cannot write bag {self.path}: {err.strerror or err}") from err
         try:
             self._writer = Writer(self._stream, chunk_size=chunk_size,
                                   compression=_COMPRESSION[self.compression])
@@ -290,6 +310,22 @@ class BagWriter:
         self._check_open()
         self._writer.add_metadata(name, {str(k): str(v) for k, v in data.items()})
 
+    def flush(self) -> bool:
+        """Finish the chunk in progress and hand everything written so far to the OS.
+
+        A process killed after this call leaves a file that ``read_bag(..., recover=True)`` reads
+        through every message written before it (an OS crash or power loss would also need an
+        fsync, which this does not do). Each call ends a chunk, so frequent calls cost compression.
+        Returns False when the installed mcap ``Writer`` has no ``flush()``: then only the chunks
+        that reached ``chunk_size`` are in the file.
+        """
+        self._check_open()
+        finish_chunk = getattr(self._writer, "flush", None)
+        if finish_chunk is not None:
+            finish_chunk()
+        self._stream.flush()
+        return finish_chunk is not None
+
     def close(self) -> None:
         """Write the summary and close the file (idempotent)."""
         if self._closed:
@@ -310,10 +346,11 @@ class BagWriter:
 # ---------------------------------------------------------------------- reading
 
 _MAGIC = b"\x89MCAP0\r\n"
+_RECOVER_HINT = "recover=True reads it up to its last complete chunk"
 
 
-def _open(path) -> object:
-    """Open a finished MCAP file, checking the magic bytes at both ends."""
+def _open(path, finished: bool = True) -> object:
+    """Open an MCAP file, checking the magic bytes at its start and (``finished``) at its end."""
     try:
         stream = open(os.fspath(path), "rb")
     except OSError as err:
@@ -337,11 +374,21 @@ def _open(path) -> object:
         stream.close()
         raise BagError(f"{os.fspath(path)} is not an MCAP file (bad magic at start, "
                        f"{size} bytes)")
-    if tail != _MAGIC:
+    if finished and tail != _MAGIC:
         stream.close()
         raise BagError(f"{os.fspath(path)} is truncated: no MCAP magic at the end "
-                       f"({size} bytes; writer not closed or file cut short)")
+                       f"({size} bytes; writer not closed or file cut short; {_RECOVER_HINT})")
     return stream
+
+
+def _finished(path) -> bool:
+    """Whether the file ends with the MCAP magic (its writer was closed)."""
+    with _open(path, finished=False) as stream:
+        size = stream.seek(0, os.SEEK_END)
+        if size < 2 * len(_MAGIC):
+            return False
+        stream.seek(size - len(_MAGIC))
+        return stream.read(len(_MAGIC)) == _MAGIC
 
 
 def _corrupt(path, err: Exception) -> BagError:
@@ -349,7 +396,7 @@ def _corrupt(path, err: Exception) -> BagError:
                     f"{type(err).__name__}: {err}")
 
 
-def read_bag(path, topics: Optional[Iterable[str]] = None
+def read_bag(path, topics: Optional[Iterable[str]] = None, recover: bool = False
              ) -> Iterator[Tuple[str, str, int, object]]:
     """Yield (topic, type_name, log_time_ns, decoded message) in log-time order.
 
@@ -357,28 +404,43 @@ def read_bag(path, topics: Optional[Iterable[str]] = None
     (no ROS installation needed).  A truncated or corrupt file, a channel that
     is not ROS 2 (cdr + ros2msg), or a message its schema cannot decode raises
     :class:`BagError` naming the topic.
+
+    ``recover=True`` also reads a file whose writer never closed it (killed
+    recorder, see :meth:`BagWriter.flush`): the messages of its complete
+    records, up to the first record the file holds only in part (they are
+    sorted in memory by log time).  A finished file reads as without it;
+    damage before the cut is still an error.
     """
     from mcap_ros2.decoder import DecoderFactory
 
     topics = list(topics) if topics is not None else None
     factory, decoders = DecoderFactory(), {}
+    if recover and not _finished(path):
+        found = sorted(_Recovery(path).messages(topics), key=lambda item: item[2].log_time)
+        yield from _decoded(path, found, factory, decoders)
+        return
     with _open(path) as stream:
         try:
             reader = make_reader(stream, validate_crcs=True)
-            for schema, channel, message in reader.iter_messages(topics=topics, log_time_order=True):
-                decode = decoders.get(channel.id)
-                if decode is None:
-                    decode = decoders[channel.id] = _decoder(path, factory, schema, channel)
-                try:
-                    decoded = decode(message.data)
-                except Exception as err:
-                    raise BagError(f"{os.fspath(path)}: a {channel.topic} message does not decode with its "
-                                   f"schema {schema.name} (schema mismatch?): {type(err).__name__}: {err}") from err
-                yield channel.topic, schema.name if schema else "", message.log_time, decoded
+            yield from _decoded(path, reader.iter_messages(topics=topics, log_time_order=True), factory, decoders)
         except BagError:
             raise
         except Exception as err:  # mcap/zstd/struct errors of a damaged file
             raise _corrupt(path, err) from err
+
+
+def _decoded(path, found, factory, decoders):
+    """(topic, type, log time, decoded message) of mcap (schema, channel, message) triples."""
+    for schema, channel, message in found:
+        decode = decoders.get(channel.id)
+        if decode is None:
+            decode = decoders[channel.id] = _decoder(path, factory, schema, channel)
+        try:
+            decoded = decode(message.data)
+        except Exception as err:
+            raise BagError(f"{os.fspath(path)}: a {channel.topic} message does not decode with its "
+                           f"schema {schema.name} (schema mismatch?): {type(err).__name__}: {err}") from err
+        yield channel.topic, schema.name if schema else "", message.log_time, decoded
 
 
 def _decoder(path, factory, schema, channel):
@@ -396,8 +458,13 @@ def _decoder(path, factory, schema, channel):
     return decode
 
 
-def topic_types(path) -> Dict[str, str]:
-    """{topic: schema name} of the file's channels (from the summary, else by scanning)."""
+def topic_types(path, recover: bool = False) -> Dict[str, str]:
+    """{topic: schema name} of the file's channels (from the summary, else by scanning; ``recover``: see
+    read_bag)."""
+    if recover and not _finished(path):
+        scan = _Recovery(path).scan()
+        return {ch.topic: scan.schemas[ch.schema_id].name if ch.schema_id in scan.schemas else ""
+                for ch in scan.channels.values()}
     with _open(path) as stream:
         try:
             reader = make_reader(stream, validate_crcs=True)
@@ -411,10 +478,14 @@ def topic_types(path) -> Dict[str, str]:
 
 
 def copy_bag(src, dst, metadata: Optional[Dict[str, Dict[str, str]]] = None,
-             drop_topics: Iterable[str] = ()) -> Dict[str, int]:
+             drop_topics: Iterable[str] = (), recover: bool = False) -> Dict[str, int]:
     """Copy an MCAP file record for record (raw CDR bytes), optionally replacing metadata records
     (``{name: {key: value}}``, merged over the source's) and dropping topics; returns the counts written.
-    For tests and for re-labelling a bag; the copy is written by this library."""
+    For tests and for re-labelling a bag; the copy is written by this library. ``recover=True`` copies
+    what read_bag(..., recover=True) reads of an unfinished file into a finished one (with a summary,
+    so any MCAP reader opens it)."""
+    if recover and not _finished(src):
+        return _copy_recovered(src, dst, metadata, set(drop_topics))
     drop = set(drop_topics)
     records = read_metadata(src)
     records.update(metadata or {})
@@ -440,13 +511,33 @@ def copy_bag(src, dst, metadata: Optional[Dict[str, Dict[str, str]]] = None,
         return dict(out.counts)
 
 
+def _copy_recovered(src, dst, metadata, drop) -> Dict[str, int]:
+    recovery = _Recovery(src)
+    with BagWriter(dst) as out:
+        for schema, channel, message in recovery.messages():
+            if channel.topic in drop:
+                continue
+            if channel.topic not in out.counts:
+                _copy_channel(out, schema, channel)
+            out.write(channel.topic, message.data, message.log_time, message.publish_time)
+        for channel in recovery.channels.values():          # channels without messages too
+            if channel.topic not in drop and channel.topic not in out.counts and channel.schema_id in recovery.schemas:
+                _copy_channel(out, recovery.schemas[channel.schema_id], channel)
+        for name, data in {**recovery.metadata, **(metadata or {})}.items():
+            out.add_metadata(name, data)
+        return dict(out.counts)
+
+
 def _copy_channel(out: BagWriter, schema, channel) -> None:
     out.add_topic(channel.topic, schema.name, qos=channel.metadata.get("offered_qos_profiles"),
                   definition=schema.data.decode("utf-8"))
 
 
-def read_metadata(path) -> Dict[str, Dict[str, str]]:
-    """The file's MCAP metadata records: {name: {key: value}} (the last record of a name wins)."""
+def read_metadata(path, recover: bool = False) -> Dict[str, Dict[str, str]]:
+    """The file's MCAP metadata records: {name: {key: value}} (the last record of a name wins;
+    ``recover``: see read_bag)."""
+    if recover and not _finished(path):
+        return _Recovery(path).scan().metadata
     with _open(path) as stream:
         try:
             return {m.name: dict(m.metadata) for m in make_reader(stream, validate_crcs=True).iter_metadata()}
@@ -454,8 +545,15 @@ def read_metadata(path) -> Dict[str, Dict[str, str]]:
             raise _corrupt(path, err) from err
 
 
-def topic_counts(path) -> Dict[str, int]:
-    """Messages per topic, from the file's statistics (or by scanning if absent)."""
+def topic_counts(path, recover: bool = False) -> Dict[str, int]:
+    """Messages per topic, from the file's statistics (or by scanning if absent; ``recover``: see
+    read_bag, every channel of the complete records counted, also those without messages)."""
+    if recover and not _finished(path):
+        recovery = _Recovery(path)
+        counts: Dict[str, int] = {}
+        for _, channel, _ in recovery.messages():
+            counts[channel.topic] = counts.get(channel.topic, 0) + 1
+        return {**{ch.topic: 0 for ch in recovery.channels.values()}, **counts}
     with _open(path) as stream:
         try:
             reader = make_reader(stream, validate_crcs=True)
@@ -465,9 +563,115 @@ def topic_counts(path) -> Dict[str, int]:
                 for channel_id, n in summary.statistics.channel_message_counts.items():
                     counts[summary.channels[channel_id].topic] += n
                 return counts
-            counts: Dict[str, int] = {}
+            counts = {}
             for _, channel, _ in reader.iter_messages(log_time_order=False):
                 counts[channel.topic] = counts.get(channel.topic, 0) + 1
             return counts
         except Exception as err:
             raise _corrupt(path, err) from err
+
+
+# ------------------------------------------------------------------- recovering
+
+_RECORD_HEAD = struct.Struct("<BQ")          # opcode, record length
+_OPCODES = frozenset(int(op) for op in Opcode)
+
+
+def recoverable_bytes(path) -> Tuple[int, int]:
+    """(bytes of the leading complete records, file size) of an MCAP file.
+
+    The scan walks the record framing (opcode, length) from the start and stops after the Data
+    End record or before the first record that runs past the end of the file: what the
+    ``recover=True`` readers read. For a finished file the first number covers the data section.
+    """
+    with _open(path, finished=False) as stream:
+        size = stream.seek(0, os.SEEK_END)
+        return _complete_prefix(path, stream, size), size
+
+
+def _complete_prefix(path, stream, size: int) -> int:
+    pos = len(_MAGIC)
+    while pos + _RECORD_HEAD.size <= size:
+        stream.seek(pos)
+        opcode, length = _RECORD_HEAD.unpack(stream.read(_RECORD_HEAD.size))
+        if opcode not in _OPCODES and opcode < 0x80:      # 0x80-0xff: private records, allowed
+            raise BagError(f"{os.fspath(path)} is corrupt: record opcode 0x{opcode:02x} at byte {pos} "
+                           "is not an MCAP record (damage, not a truncation: not recovered)")
+        if pos + _RECORD_HEAD.size + length > size:
+            break                                          # the record being written when the writer stopped
+        pos += _RECORD_HEAD.size + length
+        if opcode == Opcode.DATA_END:
+            break
+    return pos
+
+
+class _Prefix:
+    """The first ``end`` bytes of a binary stream, as a readable stream (read() only)."""
+
+    def __init__(self, stream, end: int):
+        self._stream, self.left = stream, end
+
+    def read(self, n: int = -1) -> bytes:
+        n = self.left if n is None or n < 0 else min(n, self.left)
+        data = self._stream.read(n)
+        self.left -= len(data)
+        return data
+
+
+class _Recovery:
+    """Streaming read of an unfinished MCAP file: the records before its first incomplete one.
+
+    ``messages()`` yields (schema, channel, message) in file order with chunk CRCs checked and fills
+    ``schemas``, ``channels`` (by id) and ``metadata`` (by name) as it goes; ``scan()`` runs it to the end.
+    """
+
+    def __init__(self, path):
+        self.path = path
+        self.schemas: Dict[int, Schema] = {}
+        self.channels: Dict[int, Channel] = {}
+        self.metadata: Dict[str, Dict[str, str]] = {}
+
+    def scan(self) -> "_Recovery":
+        for _ in self.messages():
+            pass
+        return self
+
+    def messages(self, topics: Optional[Iterable[str]] = None):
+        wanted = set(topics) if topics is not None else None
+        for record in self._records():
+            if isinstance(record, Schema):
+                self.schemas[record.id] = record
+            elif isinstance(record, Channel):
+                if record.schema_id and record.schema_id not in self.schemas:
+                    raise self._damaged(f"channel {record.topic} refers to schema {record.schema_id}, never defined")
+                self.channels[record.id] = record
+            elif isinstance(record, Metadata):
+                self.metadata[record.name] = dict(record.metadata)
+            elif isinstance(record, Message):
+                channel = self.channels.get(record.channel_id)
+                if channel is None:
+                    raise self._damaged(f"a message of channel {record.channel_id}, never defined")
+                if wanted is None or channel.topic in wanted:
+                    yield self.schemas.get(channel.schema_id), channel, record
+
+    def _records(self):
+        with _open(self.path, finished=False) as stream:
+            size = stream.seek(0, os.SEEK_END)
+            prefix = _Prefix(stream, _complete_prefix(self.path, stream, size))
+            stream.seek(0)
+            records = StreamReader(prefix, validate_crcs=True).records
+            while True:
+                try:
+                    record = next(records)
+                except StopIteration:
+                    return
+                except EndOfFile as err:
+                    if prefix.left == 0:       # the end of the complete records: done
+                        return
+                    raise _corrupt(self.path, err) from err
+                except Exception as err:       # CRC mismatch, undecodable chunk: damage, not truncation
+                    raise _corrupt(self.path, err) from err
+                yield record
+
+    def _damaged(self, what: str) -> BagError:
+        return BagError(f"{os.fspath(self.path)} is corrupt (unreadable MCAP): {what}")

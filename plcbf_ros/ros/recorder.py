@@ -33,13 +33,20 @@ class Recorder(Node):
       startup_unanswered: nominals received before the first cmd that got no answer.
 
     Subscriptions are reliable, depth 200; ``qos_overrides`` ({topic: QoSProfile}) sets others (a
-    best-effort subscription for best-effort publishers such as sensor drivers).
+    best-effort subscription for best-effort publishers such as sensor drivers). :meth:`subscribe`
+    adds a topic later (plcbf-record, once a publisher appears). ``compression`` and ``chunk_size``
+    go to the :class:`BagWriter`; a path it cannot write raises BagError before the node exists
+    (in ``context``, default rclpy's global one).
     """
 
     def __init__(self, path, topics: dict, nominal_topic="nominal_cmd", cmd_topic="cmd", on_message=None,
-                 qos_overrides=None):
-        super().__init__("plcbf_recorder")
-        self.bag = BagWriter(path)
+                 qos_overrides=None, compression=None, chunk_size=1 << 20, node_name="plcbf_recorder", context=None):
+        self.bag = BagWriter(path, compression=compression, chunk_size=chunk_size)
+        try:
+            super().__init__(node_name, context=context)
+        except Exception:
+            self.bag.close()
+            raise
         self.received = collections.Counter()
         self.errors = []
         self.e2e_ms = []
@@ -48,13 +55,19 @@ class Recorder(Node):
         self._nominal, self._cmd = nominal_topic, cmd_topic
         self._types = topics
         self._on_message = on_message
-        qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=200, reliability=ReliabilityPolicy.RELIABLE)
         self._classes = {}       # resolved topic -> message class; each becomes a channel at its first message
         for topic, cls in topics.items():
-            resolved = self.resolve_topic_name(topic)
-            self._classes[resolved] = cls
-            self.create_subscription(cls, topic, self._callback(resolved, cls), (qos_overrides or {}).get(topic, qos),
-                                     raw=True)
+            self.subscribe(topic, cls, (qos_overrides or {}).get(topic))
+
+    def subscribe(self, topic: str, cls, qos=None) -> str:
+        """Record ``topic`` (messages of class ``cls``) from now on; ``qos`` defaults to reliable, depth 200.
+        Returns the resolved topic name (the bag's channel topic)."""
+        if qos is None:
+            qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=200, reliability=ReliabilityPolicy.RELIABLE)
+        resolved = self.resolve_topic_name(topic)
+        self._classes[resolved] = cls
+        self.create_subscription(cls, topic, self._callback(resolved, cls), qos, raw=True)
+        return resolved
 
     def _callback(self, topic, cls):
         def on_message(data, info):      # two arguments: rclpy passes the MessageInfo too
