@@ -32,7 +32,8 @@ from .core.status import Status
 FALLBACK_MODES = ("safest_policy", "command")
 # 'filter': cmd = the filtered command; 'shadow': everything is computed and reported (Decision.shadow_u),
 # but cmd carries the nominal (how a team evaluates a filter on a robot before trusting it);
-# 'pass_through': no filtering, cmd = the nominal. Input faults and a stale nominal still give the
+# 'pass_through': no filtering, cmd = the nominal. In both, the nominal is clipped to the input box (every
+# published command is inside it, whatever the mode). Input faults and a stale nominal still give the
 # fallback in every mode (a NaN or missing command is never forwarded).
 MODES = ("filter", "shadow", "pass_through")
 
@@ -263,6 +264,7 @@ class FilterRuntime:
             raise ValueError(f"fallback_command: must be {self.m} finite numbers")
         lo, hi = np.asarray(safety_filter.params.u_min), np.asarray(safety_filter.params.u_max)
         self.fallback_command = np.clip(fb, lo, hi)
+        self._u_lo, self._u_hi = np.asarray(lo, float), np.asarray(hi, float)
         self.default_friction = float(default_friction)
         self.inputs = {k: _Input() for k in ("state", "obstacles", "friction", "plan", "path")}
         self.obstacles_dropped = 0      # of the last snapshot built
@@ -474,6 +476,11 @@ class FilterRuntime:
                         0 if path is None or info is None else min(len(path), self.filter.spec.max_path),
                         fallback=True, policy=policy)
 
+    def _boxed(self, u):
+        """The nominal as published by the unfiltered modes: finite (else the fallback) and clipped to the box."""
+        u = self._finite(u)
+        return np.clip(u, self._u_lo, self._u_hi)
+
     def _finite(self, u):
         u = np.asarray(u, float).reshape(-1)
         if u.shape != (self.m,) or not np.all(np.isfinite(u)):
@@ -492,7 +499,7 @@ class FilterRuntime:
                 d = self.fallback(Status.NONFINITE_NOMINAL, "pass-through: nominal command unusable", t=t)
             else:
                 u = np.asarray(u_nom, float)
-                d = Decision(self._finite(u), Status.OK, "pass-through: not filtering", None, 0.0, u,
+                d = Decision(self._boxed(u), Status.OK, "pass-through: not filtering", None, 0.0, u,
                              state_age=self.state_age(t))
         else:
             bad_nominal = u_nom is None
@@ -514,7 +521,7 @@ class FilterRuntime:
                              self.obstacles_dropped, 0 if path is None else min(len(path), self.filter.spec.max_path),
                              state_age=age, predicted=predicted)
                 if self.mode == "shadow" and not bad_nominal:
-                    d.shadow_u, d.u = d.u, self._finite(u_in)
+                    d.shadow_u, d.u = d.u, self._boxed(u_in)
             except Exception as exc:
                 d = self.fallback(Status.INTERNAL_ERROR, f"filter step raised {exc!r}", u_nom, t)
         d.mode = self.mode
