@@ -4,6 +4,9 @@
 rank promotion (e.g. ``plcbf_ros/core/volume.py`` ``c = a * w`` with a (P, m) and w (m,), and
 ``plcbf_ros/core/qp.py`` ``jnp.clip(u_nom[None, :] + ..., lo, hi)`` with (2m+1, m) vs (m,)), so
 raising would break every filter step.
+
+Missing ROS packages (rclpy, the message packages, rosbags, mcap_ros2) stop the session with one message
+saying what to install, unless ``PLCBF_TESTS_WITHOUT_ROS=1`` is set (test/required_packages.py).
 """
 from plcbf_ros.precision import enable_x64
 
@@ -13,8 +16,32 @@ from pathlib import Path  # noqa: E402
 
 import pytest  # noqa: E402
 
+import required_packages  # noqa: E402
+
 REPO = Path(__file__).resolve().parents[1]
 DI_CONFIG = REPO / "config" / "double_integrator.yaml"
+
+
+MISSING_ROS = pytest.StashKey[dict]()
+
+
+def pytest_configure(config):
+    config.stash[MISSING_ROS] = required_packages.check(config)
+
+
+def pytest_report_header(config):
+    missing = config.stash.get(MISSING_ROS, {})
+    if missing:
+        return (f"{required_packages.OPT_OUT}=1: not installed: {', '.join(sorted(missing))}; "
+                "the tests that import them are skipped")
+    return None
+
+
+def pytest_terminal_summary(terminalreporter, config):
+    missing = config.stash.get(MISSING_ROS, {})
+    if missing:
+        terminalreporter.write_line(f"{required_packages.OPT_OUT}=1: tests importing {', '.join(sorted(missing))} "
+                                    "were skipped (not installed)", yellow=True)
 
 
 @pytest.fixture(scope="session")

@@ -2,7 +2,8 @@
 
 The same words as the node's /diagnostics: ``selected_policy`` (the certified backup whose constraint
 the QP used, or the fallback's policy) and ``intervening`` (whether the command differs from the
-nominal). Status codes are printed with their names (plcbf_ros/core/status.py).
+nominal). Status codes are printed with their names (plcbf_ros/core/status.py). Also the command
+accounting: which nominal commands got no answer and no reported drop (``command_accounting``).
 """
 from __future__ import annotations
 
@@ -23,6 +24,40 @@ def status_counts(diags) -> dict:
     """{'<code> <name>': number of command diagnostics with that status}, codes in order."""
     counts = collections.Counter(int(d["status_code"]) for d in diags if "status_code" in d and "cmd" in d)
     return {f"{c} {status_name(c)}": n for c, n in sorted(counts.items())}
+
+
+def _count(value) -> int:
+    """A /diagnostics counter (text); 0 where it is absent or not a number."""
+    try:
+        return int(value)
+    except (TypeError, ValueError):
+        return 0
+
+
+def command_accounting(nominals: int, cmds: int, startup_unanswered: int, diags) -> dict:
+    """How the nominal commands were served, from the recorder's counts and the command diagnostics.
+
+    ``nominals_dropped``: the filter's last cumulative ``nominal_dropped`` (nominals it skipped because a
+    newer one was queued). ``timer_commands``: cmds the status timer published (a fallback, no answer):
+    the command diagnostics without ``nominal_dropped_now``, which every answer carries; 0 for a filter
+    that reports no such key. ``missed_commands``: nominals that got neither an answer nor a reported
+    drop, ``nominals - startup_unanswered - (cmds - timer_commands) - dropped``, never below 0.
+
+    ``startup_unanswered`` (the recorder's count: nominals pending at the first cmd, minus the one it
+    answers) already holds the nominals the filter dropped at its first answer (that answer's
+    ``nominal_dropped_now``), so those (at most ``startup_unanswered`` of them) are not subtracted twice.
+    Diagnostics without the keys (an older filter) count as no drops.
+    """
+    with_total = [d for d in diags if "nominal_dropped" in d]
+    dropped = _count(with_total[-1]["nominal_dropped"]) if with_total else 0
+    commands = [d for d in diags if "cmd" in d]
+    answers = [d for d in commands if "nominal_dropped_now" in d]
+    timer = len(commands) - len(answers) if answers else 0
+    at_first = _count(answers[0]["nominal_dropped_now"]) if answers else 0
+    counted_at_startup = min(at_first, max(0, int(startup_unanswered)))
+    answered = int(cmds) - timer
+    missed = int(nominals) - int(startup_unanswered) - answered - (dropped - counted_at_startup)
+    return {"nominals_dropped": dropped, "timer_commands": timer, "missed_commands": max(0, missed)}
 
 
 def progress_line(scenario: str, wall_s: float, states: int, cmds: int, last_diag: dict | None) -> str:
@@ -61,18 +96,32 @@ def _ms(v) -> str:
     return "n/a" if v is None else f"{v:.3f}"
 
 
+def failure_line(s: dict):
+    """'FAILED: <what> (episode time, commands answered)' for a run that failed, else None."""
+    f = s.get("failure")
+    if not f:
+        return None
+    t = f.get("episode_time_s")
+    when = "" if t is None else f" (episode time {t:.2f} s, {f.get('commands_answered', '?')} commands answered)"
+    return f"  FAILED: {f['message']}{when}"
+
+
 def summary_lines(s: dict) -> list:
-    """The closing lines of plcbf-launch: only what applies to the scenario (goal_reached only where
-    the scenario has a goal), status codes with their names."""
-    first = f"  collided={s['collided']}"
+    """The closing lines of plcbf-launch: the failure or interruption if any, then only what applies to
+    the scenario (goal_reached only where the scenario has a goal), status codes with their names."""
+    lines = [line for line in (failure_line(s),) if line]
+    if s.get("interrupted"):
+        lines.append(f"  interrupted by {s.get('interrupted_by') or 'SIGINT'}: children stopped, bag closed")
+    collided = "unknown (no simulator summary)" if s.get("collided", False) is None else s["collided"]
+    first = f"  collided={collided}"
     if s.get("goal_reached") is not None:
         first += f" goal_reached={s['goal_reached']}"
     clearance = s.get("min_clearance_m")
     first += (f" steps={s['steps']} min_clearance={'n/a' if clearance is None else f'{clearance:.3f}'} m"
               f" intervening={s['interventions']}/{s.get('commands', '?')} commands")
-    lines = [first,
-             f"  filter p50/p99 {_ms(s['filter_ms_p50'])}/{_ms(s['filter_ms_p99'])} ms, e2e p99 "
-             f"{_ms(s['e2e_ms_p99'])} ms, missed={s['missed_commands']}"]
+    lines += [first,
+              f"  filter p50/p99 {_ms(s['filter_ms_p50'])}/{_ms(s['filter_ms_p99'])} ms, e2e p99 "
+              f"{_ms(s['e2e_ms_p99'])} ms, missed={s['missed_commands']} dropped={s.get('nominals_dropped', 0)}"]
     counts = s.get("status_counts") or {}
     if counts:
         lines.append("  status: " + ", ".join(f"{k} x{n}" for k, n in counts.items()))

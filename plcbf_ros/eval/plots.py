@@ -1,8 +1,11 @@
 """PNG plot of a plcbf-launch run (run.png), time in simulated seconds on every time axis.
 
 Panels: the trajectory with the obstacles; ``selected_policy`` per command with ``intervening`` (the words
-of /diagnostics); each input's intervention (u - u_nom) divided by its input box half-width; H_T of the
-selected policy beside the true clearance; the speed.
+of /diagnostics; the commands the filter changed in red, over shaded bands); each input's intervention
+(u - u_nom) divided by its input box half-width; H_T of the selected policy beside the true clearance;
+the speed. Where the filter changed commands, a bottom row zooms the selected_policy, intervention and
+certificate panels on that window (first to last change, with a margin; shaded in the panels above)
+and the title says how many commands it changed; otherwise the title says it never intervened.
 """
 from __future__ import annotations
 
@@ -48,48 +51,123 @@ def _speed(world, traj):
     return np.linalg.norm(traj[:, idx], axis=1) if idx else None
 
 
-def plot_run(path, world, traj: np.ndarray, diags: list, selected: list = None, steps=None, clearance=None,
-             input_box=None) -> None:
-    """``steps``: simulated steps of the run (the tracks of moving obstacles); default len(traj) - 1.
-    ``clearance``: the simulator's true clearance per published state; ``input_box``: (names, lower, upper)."""
-    dt = float(world.dt)
-    fig = plt.figure(figsize=(14, 11))
-    grid = fig.add_gridspec(3, 2, height_ratios=[1.25, 1.0, 1.0])
-    _trajectory(fig.add_subplot(grid[0, :]), world, traj, steps)
-    series = command_series(diags, input_box, dt)
-    t_cmd = series["t"]
+def intervention_window(t: np.ndarray, intervening: np.ndarray, t_end: float, min_margin: float = 1.0,
+                        margin_fraction: float = 0.15):
+    """(lo, hi): the span from the first to the last command the filter changed, widened on each side by
+    max(min_margin, margin_fraction x its length) and clipped to [0, t_end]; None if it changed none."""
+    if not np.any(intervening):
+        return None
+    first, last = float(np.min(t[intervening])), float(np.max(t[intervening]))
+    margin = max(min_margin, margin_fraction * (last - first))
+    return max(0.0, first - margin), min(max(float(t_end), last), last + margin)
 
-    ax = fig.add_subplot(grid[1, 0])
-    names = sorted(set(series["selected"]))
+
+def intervening_runs(t: np.ndarray, intervening: np.ndarray, dt: float) -> list:
+    """[(t0, t1)] of each run of consecutive changed commands, each command covering t +- dt/2."""
+    runs, start = [], None
+    for k, on in enumerate(list(intervening) + [False]):
+        if on and start is None:
+            start = k
+        elif not on and start is not None:
+            runs.append((float(t[start]) - dt / 2, float(t[k - 1]) + dt / 2))
+            start = None
+    return runs
+
+
+def _title(series: dict, window) -> str:
+    n, on = len(series["t"]), series["intervening"]
+    if window is None:
+        return f"the filter never intervened: none of the {n} commands was changed (no zoom row)"
+    t_on = series["t"][on]
+    return (f"the filter intervened on {int(on.sum())} of {n} commands, between t = {t_on.min():.2f} and "
+            f"{t_on.max():.2f} s; bottom row: zoom on {window[0]:.2f} - {window[1]:.2f} s (shaded above)")
+
+
+def plot_run(path, world, traj: np.ndarray, diags: list, selected: list = None, steps=None, clearance=None,
+             input_box=None, note=None) -> None:
+    """``steps``: simulated steps of the run (the tracks of moving obstacles); default len(traj) - 1.
+    ``clearance``: the simulator's true clearance per published state; ``input_box``: (names, lower, upper);
+    ``note``: a second title line (how a failed or interrupted run ended).
+    Where the filter changed a command, a bottom row repeats the selected_policy, intervention and
+    certificate panels over the intervention window (``intervention_window``)."""
+    dt = float(world.dt)
+    series = command_series(diags, input_box, dt)
+    t_end = max(len(traj) - 1, 0) * dt
+    window = intervention_window(series["t"], series["intervening"], max(t_end, float(np.max(series["t"], initial=0))))
+    rows = 3 if window is None else 4
+    fig = plt.figure(figsize=(14, 11 if window is None else 14.5))
+    grid = fig.add_gridspec(rows, 6, height_ratios=[1.25, 1.0, 1.0, 1.0][:rows])
+    _trajectory(fig.add_subplot(grid[0, :]), world, traj, steps)
+    _selected_panel(fig.add_subplot(grid[1, :3]), series, dt)     # its red bands already mark the changes
+    _intervention_panel(fig.add_subplot(grid[1, 3:]), series, input_box, shade=window)
+    _certificate_panel(fig.add_subplot(grid[2, :3]), series, clearance, dt, shade=window)
+    _speed_panel(fig.add_subplot(grid[2, 3:]), world, traj, dt, shade=window)
+    if window is not None:        # the same panels over the window, without legends (the same marks)
+        _zoom([_selected_panel(fig.add_subplot(grid[3, :2]), series, dt, legend=False)], window,
+              "zoom: selected_policy, changed commands in red", fit_y=False)
+        _zoom([_intervention_panel(fig.add_subplot(grid[3, 2:4]), series, input_box, legend=False)], window,
+              "zoom: intervention per input")
+        _zoom(_certificate_panel(fig.add_subplot(grid[3, 4:]), series, clearance, dt, legend=False), window,
+              "zoom: certificate and true clearance")
+    fig.suptitle(_title(series, window) + ("" if not note else f"\n{note}"), fontsize=11,
+                 color="k" if not note else "tab:red")
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def _shade(ax, window) -> None:
+    if window is not None:
+        ax.axvspan(*window, color="gold", alpha=0.15, lw=0, label="zoomed in the bottom row")
+
+
+def _selected_panel(ax, series: dict, dt: float, legend: bool = True, shade=None):
+    """selected_policy per command; the commands the filter changed in red, over red bands."""
+    t_cmd, names = series["t"], sorted(set(series["selected"]))
+    _shade(ax, shade)
     if names:
         idx = np.array([names.index(s) for s in series["selected"]])
         on = series["intervening"]
+        for k, (t0, t1) in enumerate(intervening_runs(t_cmd, on, dt)):
+            ax.axvspan(t0, t1, color="tab:red", alpha=0.12, lw=0,
+                       label="steps where the filter changed the command" if k == 0 else None)
         ax.plot(t_cmd[~on], idx[~on], ".", color="0.5", ms=3, label="intervening False (nominal passed unchanged)")
         ax.plot(t_cmd[on], idx[on], ".", color="tab:red", ms=4, label="intervening True (command changed)")
         every = -(-len(names) // 16)         # at most 16 labels (the quadrotor has up to 65 policies)
         ax.set_yticks(range(0, len(names), every), names[::every], fontsize=8 if every > 1 else None)
-        ax.legend(loc="best", fontsize=8)
+        ax.set_ylim(-0.5, len(names) - 0.5)
+        if legend:
+            ax.legend(loc="best", fontsize=8)
     ax.set_xlabel("time [s]")
     ax.set_title("selected_policy (the QP's backup; on a fallback: the policy applied)", fontsize=10)
+    return ax
 
-    ax = fig.add_subplot(grid[1, 1])
+
+def _intervention_panel(ax, series: dict, input_box, legend: bool = True, shade=None):
+    """(u - u_nom) per input divided by its box half-width (model units without a box)."""
+    _shade(ax, shade)
     labels = list(input_box[0]) if input_box is not None else [f"u{i}" for i in range(series["scaled"].shape[1])]
     for i, name in enumerate(labels[:series["scaled"].shape[1]]):
-        ax.plot(t_cmd, series["scaled"][:, i], lw=1, label=f"{name} (half-width {series['half_width'][i]:.3g})")
+        ax.plot(series["t"], series["scaled"][:, i], lw=1, label=f"{name} (half-width {series['half_width'][i]:.3g})")
     ax.axhline(0.0, color="k", lw=0.5, label="0: nominal unchanged")
     ax.set_xlabel("time [s]")
     ax.set_ylabel("(u - u_nom) / box half-width" if input_box is not None else "u - u_nom (model units)")
     ax.set_title("intervention per input")
-    if labels:
+    if legend and labels:
         ax.legend(loc="best", fontsize=8)
+    return ax
 
-    ax = fig.add_subplot(grid[2, 0])
-    ax.plot(t_cmd, series["H"], "g-", lw=1, label="H_T of selected_policy (left axis)")
+
+def _certificate_panel(ax, series: dict, clearance, dt: float, legend: bool = True, shade=None) -> list:
+    """H_T of the selected policy (left axis) beside the simulator's true clearance (right axis).
+    Returns the axes drawn on (the right one only with a clearance)."""
+    _shade(ax, shade)
+    ax.plot(series["t"], series["H"], "g-", lw=1, label="H_T of selected_policy (left axis)")
     ax.axhline(0.0, color="g", lw=0.8, ls=":", label="H_T = 0 (left axis)")
     ax.set_xlabel("time [s]")
     ax.set_ylabel("H_T (worst case over the horizon)", color="g")
     ax.set_title("certificate and true clearance")
-    handles = ax.get_legend_handles_labels()
+    axes, handles = [ax], ax.get_legend_handles_labels()
     if clearance is not None and len(clearance):
         right = ax.twinx()        # clearance spans tens of metres, H_T about one: an axis each
         right.plot(np.arange(len(clearance)) * dt, clearance, "b-", lw=1, label="true clearance (right axis)")
@@ -97,19 +175,46 @@ def plot_run(path, world, traj: np.ndarray, diags: list, selected: list = None, 
         right.set_ylabel("true clearance [m] (simulator)", color="b")
         more = right.get_legend_handles_labels()
         handles = (handles[0] + more[0], handles[1] + more[1])
-    ax.legend(*handles, loc="best", fontsize=8)
+        axes.append(right)
+    if legend:
+        ax.legend(*handles, loc="best", fontsize=8)
+    return axes
 
-    ax = fig.add_subplot(grid[2, 1])
+
+def _speed_panel(ax, world, traj, dt: float, shade=None):
+    _shade(ax, shade)
     speed = _speed(world, traj)
     if speed is not None:
         ax.plot(np.arange(len(speed)) * dt, speed, "k-", lw=1, label="speed")
+    if ax.get_legend_handles_labels()[0]:
         ax.legend(loc="best", fontsize=8)
     ax.set_xlabel("time [s]")
     ax.set_ylabel("speed [m/s]")
     ax.set_title("speed")
-    fig.tight_layout()
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
+    return ax
+
+
+def _zoom(axes: list, window, title: str, fit_y: bool = True) -> None:
+    """x-limits on ``window`` and ``title``; with ``fit_y`` the y-limits fitted to the data drawn inside
+    the window and the horizontal reference lines (axhline), axis by axis."""
+    axes[0].set_title(title, fontsize=10)
+    for ax in axes:
+        ax.set_xlim(*window)
+        if not fit_y:
+            continue
+        ys = []
+        for line in ax.get_lines():
+            x, y = np.asarray(line.get_xdata(), float), np.asarray(line.get_ydata(), float)
+            if line.get_transform() is not ax.transData:          # axhline: a reference level
+                ys.append(y[:1])
+            else:
+                ys.append(y[(x >= window[0]) & (x <= window[1])])
+        ys = np.concatenate(ys) if ys else np.zeros(0)
+        ys = ys[np.isfinite(ys)]
+        if len(ys):
+            lo, hi = float(ys.min()), float(ys.max())
+            pad = 0.06 * (hi - lo) if hi > lo else max(abs(hi), 1.0) * 0.1
+            ax.set_ylim(lo - pad, hi + pad)
 
 
 def _trajectory(ax, world, traj, steps) -> None:

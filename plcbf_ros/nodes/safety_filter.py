@@ -451,6 +451,10 @@ class SafetyFilterBody:
         """
         u = np.asarray(d.u, float)
         if u.shape != (self.filter.m,) or not np.all(np.isfinite(u)):
+            # the last guard: reported as what it is, not as the decision it replaced
+            d.status, d.fallback, d.policy = Status.INTERNAL_ERROR, True, None
+            d.detail = f"last-resort guard: command {np.array2string(u, precision=3)} not {self.filter.m} finite values; " \
+                       "fallback_command published"
             u = self.runtime.fallback_command.copy()
         self.pub_cmd.publish(conv.command_to_msg(u, self._cmd_msg))
         latency = None if t_in is None else (time.perf_counter() - t_in) * 1e3

@@ -115,13 +115,70 @@ def test_selected_is_argmax_volume_among_safe(either_filter):
 
 
 # ---------------------------------------------------------------- defined fallbacks
+def qp_on_segment(u_nom, a, b, lo, hi):
+    """min ||u - u_nom||^2 s.t. a . u >= b, lo <= u <= hi in 2-D, independently of core/qp.py: the box
+    projection if it satisfies the row, else the point of the segment {a . u = b} n box nearest to u_nom
+    (the row is active at the optimum of this strictly convex problem). None if that segment is empty."""
+    u = np.clip(u_nom, lo, hi)
+    if a @ u >= b:
+        return u
+    if not np.any(a):                                     # 0 >= b fails everywhere
+        return None
+    p0 = a * b / (a @ a)                                  # a point of the line, d its direction
+    d = np.array([-a[1], a[0]])
+    t_lo, t_hi = -np.inf, np.inf
+    for i in range(2):
+        if abs(d[i]) < 1e-15:
+            if not lo[i] <= p0[i] <= hi[i]:
+                return None
+            continue
+        t1, t2 = sorted(((lo[i] - p0[i]) / d[i], (hi[i] - p0[i]) / d[i]))
+        t_lo, t_hi = max(t_lo, t1), min(t_hi, t2)
+    if t_lo > t_hi:
+        return None
+    t = np.clip((u_nom - p0) @ d / (d @ d), t_lo, t_hi)
+    return p0 + t * d
+
+
+# 1.56 m / 1.45 m from the centre of the disk (inflated radius 1.55 m) and moving towards it: no policy
+# has H_T > 0, the one with the largest H_T is unique ('stop', 'up'), and its QP is feasible.
+UNCERTIFIED = (np.array([-1.56, 0.3, 0.2, 0.0]), np.array([-1.45, 0.3, 0.0, -0.1]))
+
+
+@pytest.mark.parametrize("x", UNCERTIFIED)
+def test_no_certified_policy_uses_the_largest_H_for_the_qp(either_filter, x):
+    """Alg. 1 with no certified policy: the QP (eq. 13) is solved for the policy with the largest H_T
+    (status NO_SAFE_POLICY); the command is that QP's solution, not the policy's own control."""
+    filt = either_filter
+    lo, hi = np.asarray(filt.params.u_min), np.asarray(filt.params.u_max)
+    u_nom = PLANNER.command(x)
+    u, info = filt.step(x, snap(), u_nom)
+    H = np.asarray(info.H)
+    best = int(np.argmax(H))
+    assert np.all(H <= 0) and np.sum(H >= H[best] - 1e-3) == 1, H          # nothing certified, a unique best
+    assert int(info.status) == Status.NO_SAFE_POLICY and bool(info.qp_feasible)
+    assert int(info.selected) == best
+    _, _, a, b = reference_selection(x, info, np.asarray(filt.params.alphas), lo, hi)
+    u_ref = qp_on_segment(u_nom, a[best], b[best], lo, hi)
+    assert u_ref is not None
+    np.testing.assert_allclose(u, u_ref, rtol=0, atol=1e-9)
+    assert np.linalg.norm(u - u_nom) > 0.1 and np.linalg.norm(u - np.asarray(info.u_policy)[best]) > 1e-3
+
+
 def test_no_safe_policy_inside_obstacle(di_filter):
+    """Inside the disk no policy's CBF row can be met in the box: the selected (largest-H_T) policy's own
+    control is applied (QP_INFEASIBLE), whose status outranks NO_SAFE_POLICY."""
     lo, hi = np.asarray(di_filter.params.u_min), np.asarray(di_filter.params.u_max)
+    alphas = np.asarray(di_filter.params.alphas)
     for x in (np.array([0.2, 0.0, 0.0, 0.0]), np.array([-0.5, 0.3, 1.0, -0.2])):
         u, info = di_filter.step(x, snap(), PLANNER.command(x))
         assert np.all(info.H <= 0)
-        assert int(info.status) in (Status.NO_SAFE_POLICY, Status.QP_INFEASIBLE)
-        assert int(info.selected) == int(np.argmax(info.H))
+        assert int(info.status) == Status.QP_INFEASIBLE and not bool(info.qp_feasible)
+        sel = int(info.selected)
+        assert sel == int(np.argmax(info.H))
+        _, _, a, b = reference_selection(x, info, alphas, lo, hi)
+        assert qp_on_segment(PLANNER.command(x), a[sel], b[sel], lo, hi) is None       # independently infeasible
+        np.testing.assert_array_equal(u, np.clip(np.asarray(info.u_policy)[sel], lo, hi))
         assert np.all(np.isfinite(u)) and np.all(u >= lo) and np.all(u <= hi)
 
 

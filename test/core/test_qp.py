@@ -1,5 +1,6 @@
 """qp.solve_box_halfspace (closed form) against qpsolvers (OSQP, DAQP) and qp.PersistentOSQP."""
 import warnings
+from collections import Counter
 
 import jax
 import jax.numpy as jnp
@@ -76,8 +77,7 @@ def objective(u, u_nom):
 
 @pytest.mark.parametrize("solver", ["osqp", ACTIVE_SET])
 def test_closed_form_against_qpsolvers(solver):
-    assert len(PROBLEMS) >= 1000
-    n_infeasible = n_active = 0
+    n_infeasible, n_active = Counter(), Counter()           # per input dimension m
     for idx, (u_nom, a, b, lo, hi) in enumerate(PROBLEMS):
         u, ok = closed_form(u_nom, a, b, lo, hi)
         ref = reference(u_nom, a, b, lo, hi, solver)
@@ -87,7 +87,7 @@ def test_closed_form_against_qpsolvers(solver):
         # the returned point is always inside the box
         assert np.all(u >= lo) and np.all(u <= hi), idx
         if not ok:
-            n_infeasible += 1
+            n_infeasible[len(u_nom)] += 1
             # closest to feasible: maximises a . u over the box
             assert abs(float(a @ u) - box_max(a, lo, hi)) <= 1e-12 * (1 + np.abs(a).sum() * np.abs(hi).max()), idx
             continue
@@ -96,9 +96,9 @@ def test_closed_form_against_qpsolvers(solver):
         assert objective(u, u_nom) <= objective(ref, u_nom) + 1e-7, (idx, u, ref)  # optimality
         tol = 1e-5 if solver == "osqp" else 1e-7
         np.testing.assert_allclose(u, ref, atol=tol, rtol=0, err_msg=f"problem {idx}")
-        n_active += int(a @ np.clip(u_nom, lo, hi) < b)
-    # the set exercises both branches substantially
-    assert n_infeasible >= 200 and n_active >= 200, (n_infeasible, n_active)
+        n_active[len(u_nom)] += int(a @ np.clip(u_nom, lo, hi) < b)
+    # the set exercises both branches substantially in every dimension
+    assert all(n_infeasible[m] >= 30 and n_active[m] >= 30 for m in (1, 2, 3, 4)), (n_infeasible, n_active)
 
 
 def test_closed_form_kkt_multiplier():

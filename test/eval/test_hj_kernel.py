@@ -5,6 +5,7 @@ analytic labels come from independent NumPy formulas of the per-axis braking tra
 provable collision bound, each with a margin of two grid cells.
 """
 import re
+import time
 
 import numpy as np
 import pytest
@@ -21,9 +22,15 @@ MARGIN_P = max(MARGIN_X, MARGIN_Y)
 LO, HI = np.array(SPEC.lower), np.array(SPEC.upper)
 
 
+COMPUTE_WALL_S = {}      # what this module saw compute() take
+
+
 @pytest.fixture(scope="module")
 def kernel():
-    return hk.compute(SPEC)
+    t0 = time.perf_counter()
+    k = hk.compute(SPEC)
+    COMPUTE_WALL_S["kernel"] = time.perf_counter() - t0
+    return k
 
 
 # --- independent analytic formulas ------------------------------------------------------------------
@@ -87,7 +94,7 @@ def test_solve_runs_float32_under_global_x64(kernel):
     import jax
     assert jax.config.jax_enable_x64  # test/conftest.py enables x64 for the whole suite
     assert kernel.values.dtype == np.float32 and kernel.values.shape == SPEC.points
-    assert kernel.run_time_s > 0
+    assert 0 < kernel.run_time_s <= COMPUTE_WALL_S["kernel"]     # seconds of this solve, inside compute()
     conv = kernel.convergence
     assert len(conv["max_abs_change"]) == SPEC.time_samples - 1
     # V changes a lot early on (the backward tube grows), nothing over the last second

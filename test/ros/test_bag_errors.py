@@ -9,7 +9,6 @@ from pathlib import Path
 
 import pytest
 
-pytest.importorskip("rclpy")
 
 from mcap.writer import Writer  # noqa: E402
 

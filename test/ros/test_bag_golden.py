@@ -3,10 +3,11 @@
 Each bag is a few seconds of `plcbf-launch <scenario>`: the inputs the node received and the commands
 it answered. Replaying them offline through the core filter must give the recorded commands and
 selected policies. Tolerance 1e-9 per input: the filter is deterministic float64 code (eps 2.2e-16;
-inputs up to 8000 N of highway force, one rounding is 2e-12 there), and the same build reproduces
-the node to within rounding (max |du| 0 for two bags, 9e-16 for the quadrotor); 1e-9 leaves room
-for another CPU's rounding while any change of a gain or a parameter moves intervening commands by
-far more (1e-3 and up, see the alpha test below).
+inputs up to 8000 N of highway force, one rounding is 2e-12 there). Where the bags were recorded the
+replay gave max |du| 0 for two bags and 9e-16 for the quadrotor; on another host it is not bit for bit (measured
+on 2026-12-15: max |du| 1.4e-13 double integrator, 1.2e-10 highway, 5.2e-12 quadrotor), and 1e-9 leaves
+room for that rounding while any change of a gain or a parameter moves intervening commands by far
+more (1e-3 and up, see the alpha test below). Bit for bit on the recording host: test_launch_e2e.py.
 """
 import json
 import re
@@ -14,7 +15,6 @@ from pathlib import Path
 
 import pytest
 
-pytest.importorskip("rclpy")
 
 from plcbf_ros.eval import replay as rp  # noqa: E402
 from plcbf_ros.ros.bag import copy_bag, read_bag, read_metadata, topic_counts  # noqa: E402

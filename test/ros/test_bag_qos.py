@@ -4,8 +4,7 @@ import time
 
 import pytest
 
-rclpy = pytest.importorskip("rclpy")
-pytest.importorskip("rosbags")        # its parser of offered_qos_profiles is the independent check
+import rclpy
 
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy  # noqa: E402
 from std_msgs.msg import Float64, String  # noqa: E402

@@ -7,9 +7,6 @@ decoded and checked against facts of the scenario (state names, input size, diag
 from collections import Counter
 from pathlib import Path
 
-import pytest
-
-pytest.importorskip("rclpy")
 
 DATA = Path(__file__).resolve().parents[2] / "test" / "data"
 BAG = DATA / "double_integrator.mcap"
@@ -60,7 +57,7 @@ def test_mcap_ros2_reader():
 
 
 def test_rosbags_reader_with_its_own_jazzy_types():
-    rosbags = pytest.importorskip("rosbags")
+    import rosbags
     from rosbags.rosbag2 import Reader
     from rosbags.typesys import Stores, get_typestore
 

@@ -9,9 +9,6 @@ import io
 import struct
 
 import pytest
-
-pytest.importorskip("rclpy")
-
 from rclpy.qos import DurabilityPolicy, QoSProfile  # noqa: E402
 from rclpy.serialization import deserialize_message, serialize_message  # noqa: E402
 from std_msgs.msg import Float64MultiArray, String  # noqa: E402

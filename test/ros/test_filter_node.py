@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-rclpy = pytest.importorskip("rclpy")
+import rclpy
 
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 from rclpy.executors import SingleThreadedExecutor  # noqa: E402
@@ -31,7 +31,10 @@ STATE_NAMES = ["px", "py", "vx", "vy"]
 OBSTACLE = np.array([[0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]])
 X_NEAR = np.array([-5.0, 0.2, 1.5, 0.0])       # heading at the obstacle: non-zero intervention
 U_NOM = np.array([0.5, 0.0])
-STATE_TIMEOUT = 0.2
+# Long enough that no test depends on how fast this machine answers; the stale-state test shortens it
+# (a live parameter) and waits on the node clock.
+STATE_TIMEOUT = 60.0
+STALE_TIMEOUT = 0.2
 WAIT_S = 10.0
 
 
@@ -106,16 +109,20 @@ class Harness:
         self.send_obstacles()
 
     def nominal(self, data):
-        """Publish one nominal command; return (cmd, the diagnostic published with it)."""
+        """Publish one nominal command; return (cmd, the diagnostic published with it).
+
+        ``self.round_trip_ms``: publish to the answer's arrival here, which contains the node's handling."""
         n_cmd, n_diag = len(self.cmds), len(self.diags)
         msg = Float64MultiArray()
         msg.data = array.array("d", [float(v) for v in data])
+        t0 = time.perf_counter()
         self.pub_nominal.publish(msg)
 
         def answered():
             return len(self.cmds) > n_cmd and any(_has_key(d, "cmd") for d in self.diags[n_diag:])
 
         self.spin_until(answered, what="cmd + diagnostics")
+        self.round_trip_ms = (time.perf_counter() - t0) * 1e3
         assert len(self.cmds) == n_cmd + 1, "one cmd per nominal"
         diag = next(d for d in self.diags[n_diag:] if _has_key(d, "cmd"))
         return self.cmds[-1], diag
@@ -184,9 +191,9 @@ def test_cmd_equals_core_filter(harness, di_shipped):
     assert v["selected_policy"] == di_shipped.policy_names[int(info.selected)]
     for name, h in zip(di_shipped.policy_names, np.asarray(info.H)):
         assert float(v[f"H.{name}"]) == pytest.approx(float(h), abs=1e-12)
-    assert float(v["solve_time_ms"]) > 0
-    # Callback entry to cmd published: contains the step, and the diagnostics are about this command.
-    assert float(v["node_latency_ms"]) >= float(v["solve_time_ms"])
+    # Callback entry to cmd published contains the step, and lies inside this test's publish-to-answer time.
+    assert 0 < float(v["solve_time_ms"]) <= float(v["node_latency_ms"]) <= harness.round_trip_ms, (
+        v["solve_time_ms"], v["node_latency_ms"], harness.round_trip_ms)
     assert float(v["intervention_norm"]) == pytest.approx(float(np.linalg.norm(u_ref - U_NOM)), abs=1e-12)
 
 
@@ -241,12 +248,16 @@ def test_sensing_disk_marker_with_the_rollouts(harness, di_shipped):
 
 
 def test_stale_state_gives_fallback_and_error(harness, di_shipped):
+    node = harness.filter_node
     harness.good_inputs()
     stamp = harness.runtime.inputs["state"].stamp
-    node = harness.filter_node
-    harness.spin_until(lambda: node.get_clock().now().nanoseconds * 1e-9 - stamp > STATE_TIMEOUT + 0.05,
-                       what="state to go stale")
-    cmd, diag = harness.nominal(U_NOM)
+    assert node.set_parameters([Parameter("state_timeout", value=STALE_TIMEOUT)])[0].successful
+    try:
+        harness.spin_until(lambda: node.get_clock().now().nanoseconds * 1e-9 - stamp > STALE_TIMEOUT + 0.05,
+                           what="state to go stale")
+        cmd, diag = harness.nominal(U_NOM)
+    finally:
+        node.set_parameters([Parameter("state_timeout", value=STATE_TIMEOUT)])
     assert _level(diag) == 2
     assert "state" in diag.message and "old" in diag.message
     v = _values(diag)

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-rclpy = pytest.importorskip("rclpy")
+import rclpy
 
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
@@ -30,13 +30,16 @@ OBSTACLE = np.array([[0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]])
 X_NEAR = np.array([-5.0, 0.2, 1.5, 0.0])
 U_NOM = np.array([0.5, 0.0])
 WAIT_S = 10.0
+STATE_TIMEOUT = 60.0       # no test here may depend on how fast the machine answers
 
 
 @pytest.fixture(scope="module")
 def live(ros_isolation):
     def make():
-        params = [p for p in overrides_from_file(DI_CONFIG, "safety_filter") if p.name != "nominal_timeout"]
-        yield SafetyFilterNode(parameter_overrides=params + [Parameter("nominal_timeout", value=0.0)],
+        params = [p for p in overrides_from_file(DI_CONFIG, "safety_filter")
+                  if p.name not in ("nominal_timeout", "state_timeout")]
+        yield SafetyFilterNode(parameter_overrides=params + [Parameter("nominal_timeout", value=0.0),
+                                                             Parameter("state_timeout", value=STATE_TIMEOUT)],
                                namespace="live")
         yield rclpy.create_node("live_test_helper", namespace="live")
 
@@ -107,10 +110,10 @@ def test_invalid_or_structural_changes_are_rejected_with_the_reason(live):
     assert not res.successful and "horizon: cannot change while running" in res.reason
     (res,) = node.set_parameters([Parameter("state_timeout", value=-1.0)])
     assert not res.successful and "state_timeout" in res.reason
-    assert node.runtime.timeouts["state"] == 0.5
-    (res,) = node.set_parameters([Parameter("state_timeout", value=0.8)])
-    assert res.successful and node.runtime.timeouts["state"] == 0.8
-    node.set_parameters([Parameter("state_timeout", value=0.5)])
+    assert node.runtime.timeouts["state"] == STATE_TIMEOUT
+    (res,) = node.set_parameters([Parameter("state_timeout", value=STATE_TIMEOUT + 0.8)])
+    assert res.successful and node.runtime.timeouts["state"] == STATE_TIMEOUT + 0.8
+    node.set_parameters([Parameter("state_timeout", value=STATE_TIMEOUT)])
     np.testing.assert_allclose(_command(live)[0], _reference(), atol=1e-9)
 
 
@@ -144,7 +147,10 @@ def test_enable_service_switches_to_pass_through_and_back(live):
 
 
 def test_state_age_is_reported(live):
-    now = live["node"].get_clock().now().nanoseconds
+    clock = live["node"].get_clock()
+    now = clock.now().nanoseconds
     _, values, _ = _command(live, stamp=now - 150_000_000)           # a state stamped 0.15 s ago
-    assert 0.15 <= float(values["state_age_s"]) < 1.0
+    answered = clock.now().nanoseconds
+    # the node clock at the decision lies between the stamp's base and the answer's arrival here
+    assert 0.15 <= float(values["state_age_s"]) <= (answered - now) * 1e-9 + 0.15
     assert values["state_predicted"] == "False"                       # predict_state_to_now is off here

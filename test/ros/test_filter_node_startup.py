@@ -11,8 +11,6 @@ from pathlib import Path
 
 import pytest
 
-rclpy = pytest.importorskip("rclpy")
-
 from rclpy.parameter import Parameter  # noqa: E402
 
 from plcbf_ros.nodes.common import StartupError, overrides_from_file  # noqa: E402
@@ -83,3 +81,26 @@ def test_startup_error_printed_once_with_the_nearest_name(tmp_path, ros_isolatio
     assert "did you mean 'nominal_timeout'?" in out
     assert "'nominal_timeout'" in out.split("node parameters:")[1], out     # the node's own keys are listed
     assert "Traceback" not in out
+
+
+@pytest.mark.parametrize("setting, message", [
+    ("alpha:=-1.0", "alpha: must be > 0"),                          # a filter parameter
+    ("status_period:=0.0", "status_period: must be a number > 0"),  # a node parameter
+])
+def test_invalid_parameter_value_makes_main_return_2(ros_isolation, capfd, monkeypatch, setting, message):
+    """``safety_filter`` (nodes/safety_filter.py ``main``) on an invalid value: one line on stderr, exit code 2."""
+    import jax
+
+    from plcbf_ros.nodes import safety_filter
+
+    # main() configures this process's XLA runtime (XLA_FLAGS if unset, synchronous dispatch): undone after
+    monkeypatch.setenv("XLA_FLAGS", os.environ.get("XLA_FLAGS", ""))
+    dispatch = jax.config.read("jax_cpu_enable_async_dispatch")
+    try:
+        code = safety_filter.main(["--ros-args", "--params-file", str(DI_CONFIG), "-p", setting,
+                                   "-r", "__ns:=/exit_code_test"])
+    finally:
+        jax.config.update("jax_cpu_enable_async_dispatch", dispatch)
+    err = capfd.readouterr().err
+    assert code == 2, err
+    assert f"[safety_filter] startup failed: {message}" in err and err.count("startup failed") == 1, err

@@ -8,11 +8,9 @@ import os
 import struct
 
 import numpy as np
-import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-pytest.importorskip("rclpy")
 
 from nav_msgs.msg import Path  # noqa: E402
 from geometry_msgs.msg import PoseStamped  # noqa: E402

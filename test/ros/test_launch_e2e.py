@@ -11,9 +11,9 @@ import sys
 from collections import Counter
 from pathlib import Path
 
+import numpy as np
 import pytest
 
-pytest.importorskip("rclpy")
 
 REPO = Path(__file__).resolve().parents[2]
 BAG_TOPICS = ("/state", "/obstacles", "/friction", "/nominal_cmd", "/cmd", "/diagnostics",
@@ -58,8 +58,22 @@ def test_exit_code_and_summary(launched):
     assert s["missed_commands"] == 0
     assert s["recorder_errors"] == []
     assert s["bag"] == str(launched["out"] / "run.mcap")
-    # The node's own latency (callback to cmd published) contains its filter step.
-    assert s["filter_ms_p50"] > 0 and s["node_latency_ms_p50"] >= s["filter_ms_p50"]
+
+
+def test_summary_timings_are_the_nodes_own(launched, bag_messages):
+    """The summary's filter-step and node-latency figures are those the node reported per command
+    (recomputed from the bag's /diagnostics), and each command's node latency contains its filter step."""
+    diags = [{kv.key: kv.value for kv in st.values} for topic, _, _, msg in bag_messages if topic == "/diagnostics"
+             for st in msg.status]
+    solve = np.array([float(d["solve_time_ms"]) for d in diags if "solve_time_ms" in d])
+    latency = np.array([float(d["node_latency_ms"]) for d in diags if d.get("node_latency_ms", "n/a") != "n/a"])
+    both = [(float(d["solve_time_ms"]), float(d["node_latency_ms"])) for d in diags
+            if "solve_time_ms" in d and d.get("node_latency_ms", "n/a") != "n/a"]
+    assert len(both) > 100
+    assert all(lat >= step for step, lat in both), min(lat - step for step, lat in both)
+    s = launched["summary"]
+    assert s["filter_ms_p50"] == float(np.percentile(solve[1:], 50))
+    assert s["node_latency_ms_p50"] == float(np.percentile(latency[1:], 50))
 
 
 def test_recorder_wrote_everything_it_received(launched):
@@ -112,25 +126,27 @@ def test_plot_written(launched):
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
-def test_bag_replays_through_the_core_filter(launched):
-    """Golden-bag replay: the recorded ok commands are reproduced bit for bit by the core filter
-    from the recorded inputs (the filter is a pure function of state, obstacles, friction, nominal)."""
+def test_bag_replays_through_the_core_filter_bit_for_bit(launched):
+    """The recorded ok commands are reproduced bit for bit (tolerance 0) by the core filter from the
+    recorded inputs on the machine that recorded them: the filter is a pure float64 function of state,
+    obstacles, friction and nominal (README, Recording and replay)."""
     from plcbf_ros.eval.replay import replay
 
-    res = replay(launched["out"] / "run.mcap", REPO / "config" / "double_integrator.yaml", tol=1e-9)
+    res = replay(launched["out"] / "run.mcap", REPO / "config" / "double_integrator.yaml", tol=0.0)
     assert res["compared"] >= 100, res
-    assert res["match_fraction"] >= 0.95, res
+    assert res["matched"] == res["compared"] and res["max_abs_error"] == 0.0, res
+    assert res["policy_mismatches"] == 0 and res["passed"], res
 
 
 def test_bag_replays_with_the_parameters_it_records(launched, capsys):
-    """`plcbf-replay run.mcap` with no --params: the bag records the run's parameters."""
+    """`plcbf-replay run.mcap --tol 0 --check` with no --params: the bag records the run's parameters."""
     from plcbf_ros.eval.replay import main
 
-    assert main([str(launched["out"] / "run.mcap")]) == 0
+    assert main([str(launched["out"] / "run.mcap"), "--tol", "0", "--check"]) == 0
     out = capsys.readouterr().out
     assert "recorded in the bag (scenario double_integrator" in out
     res = json.loads(out.strip().splitlines()[-1])
-    assert res["compared"] >= 100 and res["match_fraction"] >= 0.95, res
+    assert res["compared"] >= 100 and res["matched"] == res["compared"] and res["max_abs_error"] == 0.0, res
 
 
 def test_diagnostics_say_whether_the_command_was_changed(bag_messages):

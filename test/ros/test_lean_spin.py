@@ -7,7 +7,7 @@ import time
 
 import pytest
 
-rclpy = pytest.importorskip("rclpy")
+import rclpy
 
 from std_msgs.msg import Float64  # noqa: E402
 
@@ -19,6 +19,24 @@ def _wait_matched(*pubs, timeout=10.0):
     while not all(p.get_subscription_count() >= 1 for p in pubs):
         assert time.monotonic() < deadline, "discovery timed out"
         time.sleep(0.01)
+
+
+def _wait_queued(context, subs, timeout=30.0):
+    """Until every subscription has a message waiting, without taking any (a hang bound only). Within one
+    Context the middleware queues a message before publish() returns, so this returns at once."""
+    from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+
+    ws = _rclpy.WaitSet(len(subs), 0, 0, 0, 0, 0, context.handle)
+    deadline = time.monotonic() + timeout
+    while True:
+        ws.clear_entities()
+        for s in subs:
+            ws.add_subscription(s.handle)
+        ws.wait(100_000_000)
+        if all(s.handle.pointer in ws.get_ready_entities("subscription") for s in subs):
+            return
+        assert time.monotonic() < deadline, "messages never reached the queues"
+        time.sleep(0.001)
 
 
 def test_inputs_first_newest_only_then_every_command_in_order(ctx):
@@ -35,7 +53,7 @@ def test_inputs_first_newest_only_then_every_command_in_order(ctx):
     pub_cmd.publish(Float64(data=2.0))
     for v in (10.0, 11.0, 12.0):
         pub_inp.publish(Float64(data=v))
-    time.sleep(0.5)
+    _wait_queued(ctx, [sub_cmd, sub_inp])
     assert spinner.spin_once(int(1e9))
     # ...still see the newest input first, then every command in order
     assert calls == [("input", 12.0), ("cmd", 1.0), ("cmd", 2.0)], calls
@@ -46,17 +64,24 @@ def test_inputs_first_newest_only_then_every_command_in_order(ctx):
 
 
 def test_timers_are_served_and_shutdown_ends_spin(ctx):
+    """Ten ticks of a 20 ms timer, none early (the k-th not before k periods): counts, not a speed."""
+    period, n = 0.02, 10
     node = rclpy.create_node("lean_timer", context=ctx)
     ticks = []
-    node.create_timer(0.02, lambda: ticks.append(time.monotonic()))
+    t_created = time.monotonic()
+    node.create_timer(period, lambda: ticks.append(time.monotonic()))
     spinner = LeanSpinner(node, wake_period_s=0.05)
     thread = threading.Thread(target=spinner.spin, daemon=True)
     thread.start()
-    time.sleep(0.3)
+    deadline = time.monotonic() + 30.0                   # bounds a hang only
+    while len(ticks) < n and time.monotonic() < deadline:
+        time.sleep(0.01)
     rclpy.shutdown(context=ctx)
-    thread.join(2.0)
+    thread.join(5.0)
     assert not thread.is_alive(), "spin() did not return after context shutdown"
-    assert 5 <= len(ticks) <= 20, len(ticks)
+    assert len(ticks) >= n, len(ticks)
+    assert all(t - t_created >= k * period - 1e-3 for k, t in enumerate(ticks, start=1)), \
+        [round(t - t_created, 4) for t in ticks]
     node.destroy_node()
 
 
@@ -90,12 +115,11 @@ def test_deferred_work_runs_when_no_input_waits(ctx):
     _wait_matched(pub)
     thread = threading.Thread(target=spinner.spin, daemon=True)
     thread.start()
-    for v in (1.0, 2.0, 3.0):
+    deadline = time.monotonic() + 30.0                   # bounds a hang only
+    for i, v in enumerate((1.0, 2.0, 3.0)):
         pub.publish(Float64(data=v))
-        time.sleep(0.1)
-    deadline = time.monotonic() + 5.0
-    while len(state.log) < 6 and time.monotonic() < deadline:
-        time.sleep(0.01)
+        while len(state.log) < 2 * (i + 1) and time.monotonic() < deadline:   # its deferred work done
+            time.sleep(0.005)
     rclpy.shutdown(context=ctx)
     thread.join(2.0)
     kinds = [(k, v) for k, v, _ in state.log]

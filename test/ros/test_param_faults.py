@@ -4,7 +4,7 @@ wrong type (and numbers out of range) is a start-up error naming the key. A para
 table without validation makes this test fail."""
 import pytest
 
-rclpy = pytest.importorskip("rclpy")
+import rclpy
 
 from rclpy.parameter import Parameter  # noqa: E402
 

@@ -12,7 +12,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-pytest.importorskip("rclpy")
 
 REPO = Path(__file__).resolve().parents[2]
 SIM_SECONDS = 4.0
@@ -56,7 +55,6 @@ def test_episode_summary(launched):
     assert s["missed_commands"] == 0
     assert s["recorder_errors"] == []
     assert all(c == 0 for c in s["exit_codes"].values()), s["exit_codes"]
-    assert s["obstacles_dropped_max"] >= 0
     assert "plot" in s and (launched["out"] / "run.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", s.get("plot_error")
 
 
@@ -105,12 +103,25 @@ def test_filter_used_the_path(bag_messages):
     assert {d["selected_policy"] for d in stepped} <= {f"heading_{i}" for i in range(8)} | {"nominal"}
 
 
-def test_bag_replays_with_the_recorded_path(launched):
-    """The node's ok commands are reproduced by the core filter from the recorded state, obstacles
-    and nominal path (replay feeds /nominal_path like the node): the path the node used is the
-    one in the bag."""
+def test_obstacles_beyond_max_obstacles_are_counted(launched, bag_messages):
+    """obstacles_dropped (per command) and the summary's maximum against the clouds in the bag: the node
+    keeps the nearest max_obstacles (28: 16 pillars + 12 sensed), so a cloud of n drops max(0, n - 28)."""
+    max_obstacles = 28
+    assert f"max_obstacles: {max_obstacles}" in launched["params"].read_text()
+    sizes = [msg.width * msg.height for topic, _, _, msg in bag_messages if topic == "/obstacles"]
+    assert min(sizes) >= 16                                  # the pillars are always in the cloud
+    dropped = [int(kv.value) for topic, _, _, msg in bag_messages if topic == "/diagnostics"
+               for st in msg.status for kv in st.values if kv.key == "obstacles_dropped"]
+    assert dropped and max(dropped) <= max(0, max(sizes) - max_obstacles)
+    assert launched["summary"]["obstacles_dropped_max"] == max(dropped)
+
+
+def test_bag_replays_bit_for_bit_with_the_recorded_path(launched):
+    """The node's ok commands are reproduced bit for bit (tolerance 0) by the core filter from the recorded
+    state, obstacles and nominal path (replay feeds /nominal_path like the node): the path the node used
+    is the one in the bag."""
     from plcbf_ros.eval.replay import replay
 
-    res = replay(launched["out"] / "run.mcap", launched["params"], tol=1e-9)
+    res = replay(launched["out"] / "run.mcap", launched["params"], tol=0.0)
     assert res["compared"] >= 50, res
-    assert res["match_fraction"] >= 0.95, res
+    assert res["matched"] == res["compared"] and res["max_abs_error"] == 0.0 and res["passed"], res

@@ -1,8 +1,6 @@
 """The launcher's recorder pairs each filtered command with the nominal it answers (e2e latency)."""
 import pytest
 
-rclpy = pytest.importorskip("rclpy")
-
 from std_msgs.msg import Float64MultiArray  # noqa: E402
 
 from plcbf_ros.ros.recorder import Recorder  # noqa: E402

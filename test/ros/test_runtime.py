@@ -3,6 +3,7 @@
 All times are explicit (seconds), so nothing here depends on a clock.
 """
 import math
+import time
 
 import numpy as np
 import pytest
@@ -45,9 +46,21 @@ def _fed(filt, t=10.0, **kw):
     return rt
 
 
-def test_ok_path_equals_filter_step(filt):
+def test_ok_path_equals_filter_step(filt, monkeypatch):
     rt = _fed(filt)
+    step, step_ms = filt.step, []
+
+    def timed_step(*args, **kwargs):              # the filter step as the runtime calls it, timed from inside
+        t = time.perf_counter()
+        out = step(*args, **kwargs)
+        step_ms.append((time.perf_counter() - t) * 1e3)
+        return out
+
+    monkeypatch.setattr(filt, "step", timed_step)
+    t0 = time.perf_counter()
     d = rt.on_nominal(U_NOM, 10.01)
+    call_ms = (time.perf_counter() - t0) * 1e3
+    monkeypatch.undo()
     u_ref, info_ref = _ref(filt, X_NEAR, U_NOM)
     assert d.status == Status.OK and d.level == LEVEL_OK
     assert np.array_equal(d.u, u_ref)
@@ -56,7 +69,8 @@ def test_ok_path_equals_filter_step(filt):
     assert int(d.info.selected) == int(info_ref.selected)
     assert filt.policy_names[int(info_ref.selected)] in d.detail
     assert np.array_equal(d.u_nom, U_NOM)
-    assert d.solve_ms > 0
+    # solve_ms: milliseconds around the filter step (snapshot and step), inside the call
+    assert len(step_ms) == 1 and step_ms[0] <= d.solve_ms <= call_ms, (step_ms, d.solve_ms, call_ms)
     assert rt.last_decision is d
 
 

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-rclpy = pytest.importorskip("rclpy")
+import rclpy
 
 from builtin_interfaces.msg import Time  # noqa: E402
 from geometry_msgs.msg import Twist, TwistStamped  # noqa: E402
@@ -69,8 +69,11 @@ def loop(ros_isolation):
     from plcbf_ros.nodes.twist_adapter import TwistAdapterNode
 
     def make():
-        params = [p for p in overrides_from_file(CONFIG, "safety_filter") if p.name != "nominal_timeout"]
-        yield SafetyFilterNode(parameter_overrides=params + [Parameter("nominal_timeout", value=0.0)])
+        params = [p for p in overrides_from_file(CONFIG, "safety_filter")
+                  if p.name not in ("nominal_timeout", "state_timeout")]
+        # a long state_timeout: the answer must not depend on how fast this machine gets to the nominal
+        yield SafetyFilterNode(parameter_overrides=params + [Parameter("nominal_timeout", value=0.0),
+                                                             Parameter("state_timeout", value=60.0)])
         yield TwistAdapterNode(parameter_overrides=[Parameter("stamped", value=True)])
         yield rclpy.create_node("twist_adapter_test")
 

@@ -9,6 +9,17 @@ from plcbf_ros.eval import cli
 EXPECTED = [(m, fb) for m in ("MPS", "gatekeeper", "Backup CBF", "PCBF") for fb in ("stop", "left", "right")] + \
     [("PL-CBF", "library")]
 KEYS = {"method", "fallback", "trials", "failures", "infeasible", "ms_p50", "ms_mean"}
+# Seed 0, trial 0 is the README's Fig. 2 layout (centre obstacle at x = 80.1 m, left lane blocked at
+# 76.7 m): stop hits the centre obstacle and the left lane change leaves the road on the ice (MPS,
+# Backup CBF, PCBF alike), the right lane change passes, gatekeeper keeps its commitment straight on
+# into the centre obstacle, the library passes. (failure, certificate lost in some step) per row:
+OUTCOME = {("MPS", "stop"): ("collision", 1), ("MPS", "left"): ("off_road", 1), ("MPS", "right"): (None, 1),
+           ("gatekeeper", "stop"): ("collision", 1), ("gatekeeper", "left"): ("collision", 1),
+           ("gatekeeper", "right"): ("collision", 1),
+           ("Backup CBF", "stop"): ("collision", 1), ("Backup CBF", "left"): ("off_road", 1),
+           ("Backup CBF", "right"): (None, 0),
+           ("PCBF", "stop"): ("collision", 1), ("PCBF", "left"): ("off_road", 1), ("PCBF", "right"): (None, 0),
+           ("PL-CBF", "library"): (None, 0)}
 
 
 @pytest.fixture(scope="module")
@@ -20,20 +31,19 @@ def eval_out(tmp_path_factory):
 
 
 def test_results_json_rows(eval_out):
-    out, rc, _ = eval_out
+    out, rc, wall_s = eval_out
     assert rc == 0
     rows = json.loads((out / "results.json").read_text())
     assert [(r["method"], r["fallback"]) for r in rows] == EXPECTED
     for r in rows:
         assert KEYS <= set(r), r
         assert r["trials"] == 1
-        assert r["failures"] in (0, 1)
-        assert r["infeasible"] in (0, 1)
-        assert r["qp_fallback"] in (0, 1)
-        assert 0 <= r["infeasible_steps"] + r["qp_fallback_steps"] <= r["steps"]
-        assert r["ms_p50"] > 0 and r["ms_mean"] > 0
-    # seed 0 trial 0 (obstacles in the centre and right lanes on the ice): the library passes
-    assert rows[-1]["method"] == "PL-CBF" and rows[-1]["failures"] == 0
+        failure, lost = OUTCOME[(r["method"], r["fallback"])]
+        assert (r["failures"], r["infeasible"], r["qp_fallback"]) == (int(failure is not None), lost, 0), r
+        assert (r["infeasible_steps"] > 0) == bool(lost) and r["qp_fallback_steps"] == 0
+        assert r["infeasible_steps"] <= r["steps"]
+    # the step times are milliseconds of this run: all the rows' filter steps fit in its wall time
+    assert 0 < sum(r["ms_mean"] * r["steps"] for r in rows) <= wall_s * 1e3
 
 
 def test_results_md_table(eval_out):
@@ -45,7 +55,7 @@ def test_results_md_table(eval_out):
         cells = [c.strip() for c in line.strip("|").split("|")]
         assert cells[0] == method
         assert cells[1] == ("Pi" if fb == "library" else f"pi_{fb}")
-        assert cells[2].split(" ")[0] in ("0/1", "1/1")
+        assert cells[2].split(" ")[0] == f"{int(OUTCOME[(method, fb)][0] is not None)}/1"
 
 
 def test_trials_json_records(eval_out):
@@ -58,6 +68,7 @@ def test_trials_json_records(eval_out):
         assert t["trial"] == 0 and t["v_ref"] == 10.0
         assert t["steps"] <= 280
         assert (t["failure"] is not None) == (rows[(t["method"], t["fallback"])]["failures"] == 1)
+        assert t["failure"] == OUTCOME[(t["method"], t["fallback"])][0]
         if t["failure"] is None:
             assert t["steps"] == 280 and t["final_x"] > 100.0
 

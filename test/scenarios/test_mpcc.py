@@ -1,5 +1,6 @@
 """MPCC nominal for the highway (plcbf_ros/scenarios/mpcc.py): closed-loop behaviour, no obstacles."""
 import math
+import time
 import types
 
 import numpy as np
@@ -23,13 +24,16 @@ def _world(py0=0.0, V0=10.0, mu=1.0):
 
 
 def _closed_loop(planner, world, steps):
-    """States (steps + 1, 8), commands (steps, 2), plans (steps, H, 2), statuses, solve_ms."""
+    """States (steps + 1, 8), commands (steps, 2), plans (steps, H, 2), statuses, (steps, 2) of the planner's
+    solve_ms and the wall time of its command() call, in ms."""
     x = np.array(world.x0, float)
     xs, us, plans, stats, ms = [x], [], [], [], []
     for k in range(steps):
+        t0 = time.perf_counter()
         u = planner.command(x, k * world.dt, world.friction(x))
+        call_ms = (time.perf_counter() - t0) * 1e3
         us.append(np.array(u)); plans.append(np.array(planner.plan)); stats.append(planner.last_status)
-        ms.append(planner.solve_ms)
+        ms.append((planner.solve_ms, call_ms))
         x = world.step(x, u)
         xs.append(x)
     return np.array(xs), np.array(us), np.array(plans), stats, np.array(ms)
@@ -67,9 +71,11 @@ def test_inputs_in_box_and_plan_consistent(off_centre, planner):
 
 
 def test_solve_time_is_reported(off_centre):
-    """Every call reports its solve time (the speed itself is measured by bench/mpcc_step.py)."""
-    ms = off_centre[4]
-    assert np.all(np.isfinite(ms)) and np.all(ms > 0.0)
+    """Every call reports its own time in ms: within that call's wall time (the speed itself is measured
+    by bench/mpcc_step.py)."""
+    solve_ms, call_ms = off_centre[4].T
+    assert np.all(solve_ms > 0.0) and np.all(solve_ms <= call_ms), np.max(solve_ms - call_ms)
+    assert len(set(solve_ms.tolist())) > len(solve_ms) // 2          # measured per call, not a stale value
 
 
 def test_accelerates_from_5_to_v_ref(planner):

@@ -1,5 +1,6 @@
 """plcbf-eval quadrotor on one short trial: the files and rows of Table II, counted from the trials."""
 import json
+import time
 
 import numpy as np
 
@@ -9,9 +10,11 @@ from plcbf_ros.eval.quadrotor_eval import PAPER, methods_for, summarize, TrialRe
 
 def test_eval_one_short_trial(tmp_path, capsys):
     out = tmp_path / "t2"
+    t0 = time.perf_counter()
     assert main(["quadrotor", "--trials", "1", "--steps", "12", "--policies", "4", "--stop-variant", "4",
                  "--baselines", "mps,gatekeeper,backup_cbf,pcbf,mi_mpc", "--mi-mpc-policies", "4",
                  "--out", str(out)]) == 0
+    wall_ms = (time.perf_counter() - t0) * 1e3
     printed = capsys.readouterr().out
     # the plan first (7 rows x 1 trial), the output files last
     assert printed.startswith("plcbf-eval quadrotor: 7 rows, 7 episodes of up to 12 steps"), printed[:200]
@@ -31,10 +34,12 @@ def test_eval_one_short_trial(tmp_path, capsys):
         assert r["collisions"] == int(t[0]["failure"] == "collision")
         assert r["infeasible"] == int(t[0]["infeasible_steps"] > 0)
         assert r["fail_or_infeasible"] == int(t[0]["failure"] is not None or t[0]["infeasible_steps"] > 0)
-        assert r["ms_p50"] > 0
         # 12 steps from rest at the start: the robot cannot have reached the first waypoint (20 m away)
         assert t[0]["waypoint_index"] == 1
         assert np.hypot(t[0]["final_xy"][0] - 10.0, t[0]["final_xy"][1] - 10.0) < 5.0
+    # milliseconds per step of this run (p50 of the steps after the first): at least half of each row's
+    # steps took p50 or more, and all of them fit in the run's wall time
+    assert 0 < sum(r["ms_p50"] * ((r["steps"] - 1) // 2) for r in rows) <= wall_ms
     md = (out / "results.md").read_text()
     assert "PL-CBF | P=4 (5)" in md and f"{PAPER['PL-CBF:P=4'][0]}/100" in md
 

@@ -1,0 +1,164 @@
+"""plcbf-launch's child processes: started in their own sessions, watched while the episode runs,
+stopped in order, and what to report when one of them dies.
+
+``check_nodes`` raises ``NodeFailure`` when a child has exited while the episode still needs it: a
+filter or planner that exits at any time before it is stopped, a simulator that exits before it has
+written its summary (an episode it did not finish, not one that ended normally). ``signals_interrupt``
+turns SIGINT and SIGTERM to the launcher into ``Interrupted`` (main thread only), once: a second
+signal during the clean-up is noted and does not abort it.
+"""
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+NODE_MODULES = {"simulator": "plcbf_ros.nodes.simulator", "nominal_planner": "plcbf_ros.nodes.nominal_planner",
+                "safety_filter": "plcbf_ros.nodes.safety_filter"}
+
+# The filter first, while its inputs still flow: stopping the planner (or the simulator) first made the
+# filter log a stale nominal (ERROR) in its last moments, a false alarm at the end of every demo.
+STOP_ORDER = ("safety_filter", "nominal_planner", "simulator")
+
+
+def log_path(out: Path, name: str) -> Path:
+    return out / f"{name}.log"
+
+
+def start_node(name, args, env, out: Path):
+    """``python -m <node module> --ros-args <args>`` in its own session, output to out/<name>.log.
+    Returns (Popen, open log file)."""
+    log = open(log_path(out, name), "w")
+    cmd = [sys.executable, "-m", NODE_MODULES[name], "--ros-args", *args]
+    proc = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
+                            preexec_fn=_die_with_parent)
+    return proc, log
+
+
+def _die_with_parent() -> None:
+    """In the child before exec: SIGTERM when the launcher dies, even by SIGKILL (Linux prctl
+    PR_SET_PDEATHSIG; elsewhere nothing). The children run in their own sessions, so nothing else
+    would stop them."""
+    try:
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)      # 1 = PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
+def _signal_group(pid: int, sig) -> None:
+    try:
+        os.killpg(pid, sig)
+    except ProcessLookupError:        # already gone (and its group with it)
+        pass
+
+
+def stop_nodes(procs: dict, timeout: float = 8.0) -> dict:
+    """SIGINT each live process in STOP_ORDER and wait for it before the next (SIGKILL after ``timeout``);
+    a process that is already dead is only reaped. Returns {name: returncode} (negative: killed by that
+    signal)."""
+    for name in sorted(procs, key=lambda n: STOP_ORDER.index(n) if n in STOP_ORDER else len(STOP_ORDER)):
+        p, log = procs[name]
+        if p.poll() is None:
+            _signal_group(p.pid, signal.SIGINT)
+        try:
+            p.wait(timeout)
+        except subprocess.TimeoutExpired:
+            _signal_group(p.pid, signal.SIGKILL)
+            p.wait()
+        log.close()
+    return {n: p.returncode for n, (p, _) in procs.items()}
+
+
+def describe_exit(returncode) -> str:
+    """'killed by SIGKILL', 'exited with code 1', 'still running' (returncode None)."""
+    if returncode is None:
+        return "still running"
+    if returncode < 0:
+        return f"killed by {signal_name(-returncode)}"
+    return f"exited with code {returncode}"
+
+
+def signal_name(signum: int) -> str:
+    try:
+        return signal.Signals(signum).name
+    except ValueError:
+        return f"signal {signum}"
+
+
+class NodeFailure(RuntimeError):
+    """A child process the episode needs died, or did not become ready in time (``returncode`` None)."""
+
+    def __init__(self, process: str, message: str, returncode=None, log=None):
+        super().__init__(message)
+        self.process, self.returncode, self.log = process, returncode, log
+
+    def record(self) -> dict:
+        """The summary's view: process, exit_code (None when killed by a signal or still running), signal
+        (its name, None unless killed by one), message and log file."""
+        rc = self.returncode
+        return {"process": self.process, "exit_code": rc if rc is not None and rc >= 0 else None,
+                "signal": signal_name(-rc) if rc is not None and rc < 0 else None, "message": str(self),
+                "log": None if self.log is None else str(self.log)}
+
+
+def check_nodes(procs: dict, out: Path, sim_summary: Path) -> None:
+    """Raise NodeFailure for the first child that has exited while the episode needs it. The simulator
+    may exit once it has written ``sim_summary`` (the end of the episode); without it, its exit, even
+    with code 0, is a failure."""
+    for name, (p, _) in procs.items():
+        rc = p.poll()
+        if rc is None or (name == "simulator" and sim_summary.exists()):
+            continue
+        what = f"{name} {describe_exit(rc)}"
+        if name == "simulator":
+            what += f" before it wrote {sim_summary.name} (the episode did not finish)"
+        raise NodeFailure(name, f"{what}; see {log_path(out, name)}", rc, log_path(out, name))
+
+
+def not_ready(name: str, out: Path, what: str, waited_s: float) -> NodeFailure:
+    """A child that is alive but did not become ready within ``waited_s``."""
+    return NodeFailure(name, f"{name} {what} within {waited_s:.0f} s; see {log_path(out, name)}", None,
+                       log_path(out, name))
+
+
+class Interrupted(Exception):
+    """The launcher received SIGINT or SIGTERM."""
+
+    def __init__(self, signum: int):
+        super().__init__(signal_name(signum))
+        self.signum = signum
+
+
+@contextlib.contextmanager
+def signals_interrupt(signums=(signal.SIGINT, signal.SIGTERM)):
+    """While active (main thread only; elsewhere a no-op), the first of ``signums`` raises Interrupted;
+    ``disarm()`` (the yielded function) makes later ones only noted in ``seen`` (the clean-up must run
+    to its end). The previous handlers are restored on exit. Yields (disarm, seen)."""
+    seen: list = []
+    armed = [threading.current_thread() is threading.main_thread()]
+
+    def disarm():
+        armed[0] = False
+
+    if not armed[0]:
+        yield disarm, seen
+        return
+
+    def handler(signum, frame):
+        seen.append(signal_name(signum))
+        if armed[0]:
+            armed[0] = False
+            raise Interrupted(signum)
+
+    previous = {s: signal.signal(s, handler) for s in signums}
+    try:
+        yield disarm, seen
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
