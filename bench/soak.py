@@ -111,7 +111,7 @@ def ros_soak(params: str, minutes: float, rate: float, seed: int) -> dict:
     pub_s = drv.create_publisher(JointState, "state", 10)
     pub_o = drv.create_publisher(PointCloud2, "obstacles", 10)
     pub_n = drv.create_publisher(Float64MultiArray, "nominal_cmd", 10)
-    stats = {"sent": 0, "answered": 0, "lat": []}
+    stats = {"sent": 0, "answered": 0, "lat": [], "dropped": 0}
     drv.create_subscription(Float64MultiArray, "cmd", lambda msg: stats.__setitem__("answered", stats["answered"] + 1),
                             100)
 
@@ -120,6 +120,8 @@ def ros_soak(params: str, minutes: float, rate: float, seed: int) -> dict:
             for kv in st.values:
                 if kv.key == "node_latency_ms" and kv.value != "n/a":
                     stats["lat"].append(float(kv.value))
+                elif kv.key == "nominal_dropped":          # cumulative: skipped for a newer nominal (overload)
+                    stats["dropped"] = max(stats["dropped"], int(kv.value))
 
     drv.create_subscription(DiagnosticArray, "/diagnostics", on_diag, 100)
     rng = np.random.default_rng(seed)
@@ -156,7 +158,7 @@ def ros_soak(params: str, minutes: float, rate: float, seed: int) -> dict:
     for _ in range(50):                      # drain the last answers
         ex.spin_once(timeout_sec=0.01)
     out = {"ros_minutes": minutes, "rate_hz": rate, "sent": stats["sent"], "answered": stats["answered"],
-           "missed": stats["sent"] - stats["answered"],
+           "dropped": stats["dropped"], "missed": stats["sent"] - stats["answered"] - stats["dropped"],
            "rss_growth_pct": round(100.0 * (rows[-1]["rss_mb"] - rss_start) / rss_start, 2) if rows else 0.0}
     print("ros:", json.dumps(out), flush=True)
     ex.shutdown(timeout_sec=1.0)
