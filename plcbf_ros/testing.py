@@ -13,12 +13,18 @@ nominal plan/path in log-time order, and compares every command the node answere
 ``missing_outputs``, ``unmatched_nominal``, ``differences`` (one entry per differing command) and
 ``passed``; ``summary()`` is a readable diff. Errors (unreadable bag, missing topics, topics of other
 types, parameters that do not fit the bag) raise ReplayError, BagError or ConfigError.
+
+``replay_bag_ros`` plays the same bag into a live safety_filter node over ROS instead (by default one it
+spawns with the recorded parameters, sim time from the bag's /clock, each nominal waiting for its
+answer) and returns a :class:`~plcbf_ros.eval.replay_ros.RosReport`: the same fields, plus what the
+node did with the nominals it was sent (``sent_nominals``, ``answered``, ``dropped_by_node``,
+``status_mismatches``, ...). The node runs on a private localhost DDS domain (``domain_id``).
 """
 from __future__ import annotations
 
 from .eval.replay import Difference, Report, ReplayError  # noqa: F401  (re-exported for users)
 
-__all__ = ["replay_bag", "Report", "Difference", "ReplayError"]
+__all__ = ["replay_bag", "replay_bag_ros", "Report", "Difference", "ReplayError"]
 
 
 def replay_bag(bag, params=None, tol: float = 1e-9, overrides=None, max_policy_mismatches: int = 0,
@@ -37,3 +43,23 @@ def replay_bag(bag, params=None, tol: float = 1e-9, overrides=None, max_policy_m
     enable_x64()        # the filter (and the recorded node) run in float64
     return compare(bag, params, tol=tol, overrides=overrides, max_policy_mismatches=max_policy_mismatches,
                    max_missing=max_missing)
+
+
+def replay_bag_ros(bag, params=None, tol: float = 1e-9, overrides=None, spawn: bool = True, clock: bool = True,
+                   rate: float = 1.0, lockstep: bool = True, max_policy_mismatches: int = 0, max_missing: int = 0,
+                   domain_id=None, **options):
+    """Play ``bag`` into a safety_filter node over ROS and compare its answers with the recorded ones.
+
+    spawn: start the node with the bag's parameters (``params``, ``overrides`` as in replay_bag); False: a
+    node you started answers (on ROS_DOMAIN_ID, or ``domain_id``). clock: publish /clock from the bag (the
+    node's timeouts follow the bag's time; a node you start needs use_sim_time: true). lockstep: each
+    nominal waits for its answer before the replay plays on (False: strictly the recorded pace scaled by
+    ``rate``; then a stalled machine shows as dropped or differing commands). tol: as replay_bag (the node
+    runs the same float64 code; README: Recording and replay). ``options``: ready_timeout, answer_timeout,
+    log_dir, max_status_mismatches (plcbf_ros.eval.replay_ros.replay_ros).
+    """
+    from .eval.replay_ros import replay_ros
+
+    return replay_ros(bag, params, tol=tol, overrides=overrides, spawn=spawn, rate=rate, clock=clock,
+                      lockstep=lockstep, max_policy_mismatches=max_policy_mismatches, max_missing=max_missing,
+                      domain_id=domain_id, **options)
