@@ -92,7 +92,10 @@ def tire_forces(x, mu, p: VehicleParams):
     """(Fyf, Fxr, Fyr) at state x for friction mu.
 
     tan(alpha_f) = (q_f - tan d) / (1 + q_f tan d) with q_f = (V sin b + a r) / (V cos b), and
-    tan(alpha_r) = q_r: exact for slip angles below 90 deg (beyond that the car has long spun out).
+    tan(alpha_r) = q_r (alpha_r = atan(q_r) is within +-90 deg). alpha_f = atan(q_f) - d can pass 90 deg
+    (a spun-out car steering against the slide): there 1 + q_f tan d <= 0, the tyre is saturated (eq. 24:
+    |alpha_f| > alpha_sl) and its force is -Fy_max sgn(alpha_f) = -Fy_max sgn(q_f - tan d), not
+    -Fy_max sgn(tan(alpha_f)), whose sign is the opposite beyond 90 deg.
     """
     r, beta, V, delta, tau = x[3], x[4], x[5], x[6], x[7]
     Vs = 0.5 * (V + jnp.sqrt(V * V + 4.0 * p.v0 ** 2))
@@ -101,11 +104,14 @@ def tire_forces(x, mu, p: VehicleParams):
     q_f = (vy + p.a * r) / vx
     q_r = (vy - p.b * r) / vx
     td = jnp.tan(delta)
-    t_f = (q_f - td) / (1.0 + q_f * td)
+    num, den = q_f - td, 1.0 + q_f * td                     # tan(alpha_f) = num / den; den > 0 <=> |alpha_f| < 90 deg
+    front_ok = den > 0
+    t_f = num / jnp.where(front_ok, den, 1.0)
     Fxr = rear_longitudinal_force(tau, mu, p)
     Fymax_f = mu * p.Fz_f                                   # Fxf = 0
     Fymax_r = jnp.sqrt(jnp.maximum((mu * p.Fz_r) ** 2 - p.gamma * Fxr ** 2, 1e-9))   # >= 0.22 mu Fzr (gamma < 1)
-    return fiala_from_tan(t_f, p.Cc_f, Fymax_f), Fxr, fiala_from_tan(q_r, p.Cc_r, Fymax_r)
+    Fyf = jnp.where(front_ok, fiala_from_tan(t_f, p.Cc_f, Fymax_f), -Fymax_f * jnp.sign(num))
+    return Fyf, Fxr, fiala_from_tan(q_r, p.Cc_r, Fymax_r)
 
 
 def vehicle(p: VehicleParams | None = None, **overrides) -> ControlAffineModel:

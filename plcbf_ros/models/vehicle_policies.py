@@ -24,7 +24,8 @@ def _track(delta_des, tau_des, x, params):
 def _lateral_steer(x, target_y, params, mu):
     """Steering that drives py to target_y with a friction-limited lateral acceleration.
 
-    a_y = clip(kp e_y - kd v_y, +-a_frac mu g); r_des = a_y / V; delta = L r_des / V + k_r (r_des - r).
+    a_y = clip(kp e_y - kd v_y, +-a_frac mu g) with v_y = V sin(psi + beta); r_des = a_y / V;
+    delta = L r_des / V + k_r (r_des - r) - k_psi psi, with V floored at 1 m/s in both divisions.
     """
     py, psi, r, beta, V = x[1], x[2], x[3], x[4], x[5]
     Vs = jnp.maximum(V, 1.0)
