@@ -5,9 +5,9 @@ within the offline replay's tolerance (1e-9 per input; measured: max |du| 1.35e-
 1.2e-10 highway, 5.2e-12 quadrotor, the same as the offline replay of the current code gives), with
 the same selected policies and no nominal left unanswered. Each nominal waits for its answer
 (lockstep, the default), so a stall of this shared machine delays the replay but changes nothing the
-node sees (its clock is the bag's). The double integrator runs in CI (~17 s, the node's start-up
-included); ``PLCBF_REPLAY_ROS_ALL=1`` adds the highway (22-30 s) and the quadrotor (25-65 s: it compiles
-slowly).
+node sees (its clock is the bag's). All three bags run in CI: the double integrator ~17 s, the node's
+start-up included, the highway 22-30 s, the quadrotor 25-65 s (it compiles slowly);
+``PLCBF_REPLAY_ROS_QUICK=1`` keeps only the double integrator (a quick local run).
 """
 import json
 import os
@@ -27,8 +27,8 @@ from plcbf_ros.testing import replay_bag_ros  # noqa: E402
 REPO = Path(__file__).resolve().parents[2]
 DATA = REPO / "test" / "data"
 TOL = 1e-9
-ALL = os.environ.get("PLCBF_REPLAY_ROS_ALL", "") not in ("", "0")
-SLOW = pytest.mark.skipif(not ALL, reason="set PLCBF_REPLAY_ROS_ALL=1 (highway 22-30 s, quadrotor 25-65 s)")
+QUICK = os.environ.get("PLCBF_REPLAY_ROS_QUICK", "") not in ("", "0")
+SLOW = pytest.mark.skipif(QUICK, reason="PLCBF_REPLAY_ROS_QUICK=1: the highway and quadrotor bags are left out")
 
 
 def _recorded(bag):
