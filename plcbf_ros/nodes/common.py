@@ -121,6 +121,23 @@ def make_executor(kind: str = "single"):
     return SingleThreadedExecutor()
 
 
+UNREADABLE = "Unable to convert call argument"     # rclpy's take of a sample it cannot convert
+
+
+def spin_skipping_unreadable(ex, node) -> None:
+    """``ex.spin()``, except that a message rclpy cannot convert (a publisher killed while writing into
+    the shared-memory transport; the sample is consumed by then) is logged and skipped instead of ending
+    the node (nodes/lean_spin.py does the same for the lean loop). Any other error still propagates."""
+    while ex.context.ok():
+        try:
+            ex.spin_once(timeout_sec=0.1)
+        except RuntimeError as exc:
+            if UNREADABLE not in str(exc):
+                raise
+            node.get_logger().error(f"an unreadable message was skipped ({exc}): a publisher killed while "
+                                    "writing?", throttle_duration_sec=2.0)
+
+
 def spin_main(make_node, args=None, executor="single") -> int:
     """jazzy-style main: init, spin, catch Ctrl-C / external shutdown, destroy, try_shutdown.
 
@@ -141,7 +158,7 @@ def spin_main(make_node, args=None, executor="single") -> int:
         else:
             ex = make_executor(executor)
             ex.add_node(node)
-            ex.spin()
+            spin_skipping_unreadable(ex, node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except StartupError as exc:

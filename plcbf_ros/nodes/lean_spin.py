@@ -19,6 +19,12 @@ nothing arrived (or once the work is ``max_defer_s`` old). The safety filter pub
 at once and its diagnostics and markers this way, so the process that consumes the command is
 not competing with diagnostics serialisation for the CPU at the moment the command lands.
 
+Unreadable messages: a publisher killed while it wrote a message into the shared-memory transport can
+leave a sample that rclpy cannot convert (its ``take_message`` raises RuntimeError "Unable to convert
+call argument '0' ..."). That sample is consumed and skipped: ``take_errors`` counts them and the node's
+``lean_take_error(subscription, exc)``, if it has one, is told; the loop goes on (it took the filter
+down before).
+
 It spins exactly one node in the calling thread, stops on Ctrl-C (rclpy's SIGINT guard
 condition) and on context shutdown, and rebuilds the wait set when the node's entities change.
 """
@@ -59,6 +65,8 @@ class LeanSpinner:
         self.idle_delay_ns = int(idle_delay_s * 1e9)
         self.max_defer_s = max_defer_s
         self._pending = getattr(node, "lean_pending", None)
+        self._take_error = getattr(node, "lean_take_error", None)
+        self.take_errors = 0
         self._idle = getattr(node, "lean_idle", None)
         self._sigint = SignalHandlerGuardCondition(self.context)
         self._layout = None
@@ -147,7 +155,13 @@ class LeanSpinner:
     def _take_all(self, sub, handle, latest: bool, with_info: bool):
         last = None
         while True:
-            taken = handle.take_message(sub.msg_type, sub.raw)
+            try:
+                taken = self._take(sub, handle)
+            except RuntimeError as exc:      # an unreadable sample (see the module docstring): skip it
+                self.take_errors += 1
+                if self._take_error is not None:
+                    self._take_error(sub, exc)
+                break                         # the wait set wakes again if more is queued
             if taken is None:
                 break
             if latest:
@@ -156,6 +170,10 @@ class LeanSpinner:
                 self._deliver(sub, taken, with_info)
         if last is not None:
             self._deliver(sub, last, with_info)
+
+    @staticmethod
+    def _take(sub, handle):
+        return handle.take_message(sub.msg_type, sub.raw)
 
     def _deliver(self, sub, taken, with_info: bool):
         self.calls += 1

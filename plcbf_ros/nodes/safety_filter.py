@@ -388,8 +388,12 @@ class SafetyFilterBody:
         if self.cfg["overload_policy"] == "newest":
             handle = self._nominal_sub.handle
             while True:
-                with handle:
-                    taken = handle.take_message(Float64MultiArray, False)
+                try:
+                    with handle:
+                        taken = handle.take_message(Float64MultiArray, False)
+                except RuntimeError as exc:       # an unreadable sample (lean_spin.py): skip it, keep msg
+                    self.lean_take_error(self._nominal_sub, exc)
+                    break
                 if taken is None:
                     break
                 msg, skipped = taken[0], skipped + 1
@@ -465,6 +469,13 @@ class SafetyFilterBody:
         else:
             self._run_extras(d, u, latency, load)
 
+    def lean_take_error(self, sub, exc) -> None:
+        """A message rclpy could not convert (a publisher killed mid-write): skipped and counted."""
+        self.messages_unreadable = getattr(self, "messages_unreadable", 0) + 1
+        self.get_logger().error(f"an unreadable message on {sub.topic_name} was skipped ({exc}); "
+                                f"{self.messages_unreadable} so far (a publisher killed while writing?)",
+                                throttle_duration_sec=float(self.cfg["warn_throttle"]))
+
     # Deferred diagnostics (lean spin loop): run when no input is waiting, in arrival order.
     def lean_pending(self) -> bool:
         return bool(self._extras)
@@ -518,6 +529,7 @@ class SafetyFilterBody:
         values = {"status_code": int(status), "reason": status.reason,
                   "method": getattr(self.filter, "method", "pl_cbf"), "active": self.active,
                   "nominal_dropped": int(getattr(self, "nominal_dropped", 0)),
+                  "messages_unreadable": int(getattr(self, "messages_unreadable", 0)),
                   "clock_jumps": int(self.runtime.clock_jumps)}
         if self.runtime.last_clock_jump:
             values["last_clock_jump"] = self.runtime.last_clock_jump
