@@ -12,7 +12,8 @@ whether the compiled step was recompiled after warm-up (cache size unchanged).
 ROS: the safety_filter node in-process with a driver node (one executor, this process) publishing
 state, obstacles (changing) and nominal commands at ``--rate`` Hz for ``--ros-minutes``: prints per
 minute the commands sent / answered, p99 of the node's own latency (from /diagnostics) and the RSS;
-at the end missed commands (must be 0 at rates the node sustains) and the RSS growth.
+at the end missed commands (must be 0 at rates the node sustains; counted from the node's first answer,
+nominals lost during DDS discovery are reported as startup_unanswered) and the RSS growth.
 """
 from __future__ import annotations
 
@@ -140,7 +141,24 @@ def ros_soak(params: str, minutes: float, rate: float, seed: int) -> dict:
         ex.spin_once(timeout_sec=0.05)
         if time.monotonic() > deadline:
             raise SystemExit("ros: discovery timed out")
-    drv.create_timer(1.0 / rate, tick)
+    # Matched publishers are not yet matched readers: a nominal sent in the first instants of discovery can
+    # be lost on the wire (volatile). Probe until the node answers, let the probes settle with nothing in
+    # flight, then start the timer: the soak measures the node, not DDS discovery (as plcbf-launch's
+    # startup_unanswered).
+    deadline = time.monotonic() + 30.0
+    while stats["answered"] == 0:
+        tick()
+        settle = time.monotonic() + 0.05
+        while time.monotonic() < settle:
+            ex.spin_once(timeout_sec=0.005)
+        if time.monotonic() > deadline:
+            raise SystemExit("ros: no answer within 30 s")
+    settle = time.monotonic() + 0.5
+    while time.monotonic() < settle:
+        ex.spin_once(timeout_sec=0.005)
+    startup_unanswered = stats["sent"] - stats["answered"]
+    stats["sent"] = stats["answered"] = 0
+    timer = drv.create_timer(1.0 / rate, tick)
     rss_start, rows = rss_mb(), []
     t_end = time.monotonic() + 60.0 * minutes
     minute_end = time.monotonic() + 60.0
@@ -155,10 +173,12 @@ def ros_soak(params: str, minutes: float, rate: float, seed: int) -> dict:
             print(json.dumps(row), flush=True)
             sent0, ans0, stats["lat"] = stats["sent"], stats["answered"], []
             minute_end += 60.0
-    for _ in range(50):                      # drain the last answers
+    timer.cancel()                           # nothing more is sent; then the last answers arrive
+    for _ in range(50):
         ex.spin_once(timeout_sec=0.01)
     out = {"ros_minutes": minutes, "rate_hz": rate, "sent": stats["sent"], "answered": stats["answered"],
            "dropped": stats["dropped"], "missed": stats["sent"] - stats["answered"] - stats["dropped"],
+           "startup_unanswered": startup_unanswered,
            "rss_growth_pct": round(100.0 * (rows[-1]["rss_mb"] - rss_start) / rss_start, 2) if rows else 0.0}
     print("ros:", json.dumps(out), flush=True)
     ex.shutdown(timeout_sec=1.0)
