@@ -23,7 +23,7 @@ SCENARIO ?= highway
 DEMO_DURATION = $(if $(filter highway,$(SCENARIO)),14,$(if $(filter quadrotor,$(SCENARIO)),17.5,40))
 
 demo: $(STAMP)
-	$(PY) -m plcbf_ros.eval.launch $(SCENARIO) --duration $(DEMO_DURATION)
+	$(PY) -m plcbf_ros.launch $(SCENARIO) --duration $(DEMO_DURATION)
 
 test: $(STAMP)
 	$(PY) -m pytest -q test
@@ -38,31 +38,31 @@ bench: $(STAMP)
 	$(PY) bench/ros_latency.py
 
 table1: $(STAMP)
-	$(PY) -m plcbf_ros.eval.cli highway --trials 50 --vref-offline --out out/table1
-	$(PY) -m plcbf_ros.eval.cli highway --trials 50 --workers 2 --out out/table1 --plot
+	$(PY) -m plcbf_ros.experiments highway --trials 50 --vref-offline --out out/table1
+	$(PY) -m plcbf_ros.experiments highway --trials 50 --workers 2 --out out/table1 --plot
 
 # The closed-loop v_ref^max column of Table I (bisection over full closed loops on layouts 0-9; ~35 min on 2 cores)
 table1-vref: $(STAMP)
-	$(PY) -m plcbf_ros.eval.cli highway --trials 10 --workers 2 --sweep-vref --out out/table1
+	$(PY) -m plcbf_ros.experiments highway --trials 10 --workers 2 --sweep-vref --out out/table1
 
 # Table II: the baselines (MPS, gatekeeper, Backup CBF, PCBF with retrace; MI-MPC over 64 headings + nominal),
 # PL-CBF with P = 4..64 headings (+ the research code's +stop library at P = 64), 100 warehouse trials each,
 # into out/table2 (results.md, results.json, trials.json, quadrotor_fig3.png).
 table2: $(STAMP)
-	$(PY) -m plcbf_ros.eval.cli quadrotor --trials 100 --workers 2 --policies 4,8,16,32,64 --stop-variant 64 \
+	$(PY) -m plcbf_ros.experiments quadrotor --trials 100 --workers 2 --policies 4,8,16,32,64 --stop-variant 64 \
 		--baselines mps,gatekeeper,backup_cbf,pcbf,mi_mpc --out out/table2 --plot
 
 # Fig. 1: every filter's closed loops from the double-integrator slice (vx, vy) = (2, 0) against the HJ
-# viability kernel, and the library coverage (the paper's library vs + brake-and-swerve), into docs/
+# viability kernel, and the library coverage (the paper's library vs + brake-and-swerve), into docs/results/
 # (fig1.*, coverage.*, the kernel slice they share). The 4-D kernel is computed once into out/hj_kernel.
 fig1: $(STAMP)
-	$(PY) -m plcbf_ros.eval.cli safe-sets --out docs
-	$(PY) -m plcbf_ros.eval.cli coverage --out docs \
+	$(PY) -m plcbf_ros.experiments safe-sets --out docs/results
+	$(PY) -m plcbf_ros.experiments coverage --out docs/results \
 		--libraries config/double_integrator_library.yaml config/double_integrator_library_plus.yaml
 
-# The HJ kernel's grid-refinement study (docs/hj_grid_study.md; 51^4 takes ~10 min per radius on an idle VM)
+# The HJ kernel's grid-refinement study (docs/results/hj_grid_study.md; 51^4 takes ~10 min per radius on an idle VM)
 hj-study: $(STAMP)
-	$(PY) -m plcbf_ros.eval.hj_kernel --points 31,41,51,61 --radius 1.55,1.5 --min-points 51 --out docs
+	$(PY) -m plcbf_ros.experiments.safe_sets.hj_kernel --points 31,41,51,61 --radius 1.55,1.5 --min-points 51 --out docs/results
 
 clean:
 	rm -rf $(VENV) build *.egg-info

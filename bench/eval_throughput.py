@@ -29,8 +29,8 @@ def main() -> int:
 
     configure_cpu_runtime()
     enable_x64()
-    from plcbf_ros.core.config import resolve_path
-    from plcbf_ros.eval import batched_mc, quadrotor_eval as qe
+    from plcbf_ros.config import resolve_path
+    from plcbf_ros.experiments.quadrotor import batched as batched_mc, trial as qe
 
     config_dir = str(resolve_path("quadrotor.yaml", key="config").parent)
     jobs = [(args.method, args.fallback, t, args.seed, args.steps, 13.0) for t in range(args.trials)]

@@ -21,7 +21,6 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from plcbf_ros.precision import configure_cpu_runtime, enable_x64  # noqa: E402
 
@@ -43,7 +42,7 @@ def machine() -> dict:
 
 def scenario_inputs(name: str, overrides: dict):
     """(filter factory, list of (x, snapshot, u_nom, plan)) for a scenario."""
-    from plcbf_ros.core.config import load_filter
+    from plcbf_ros.config import load_filter
     from plcbf_ros.core.snapshot import make_snapshot
 
     if name == "double_integrator":

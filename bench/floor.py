@@ -18,12 +18,9 @@ import dataclasses
 import json
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from plcbf_ros.precision import configure_cpu_runtime, enable_x64  # noqa: E402
 

@@ -3,7 +3,7 @@
     .venv/bin/python bench/fuzz_node.py --messages 100000 [--scenario double_integrator|highway|quadrotor]
                                         [--seed S] [--node-param key:=value ...] [--out DIR]
 
-The node runs as its own process with the scenario's parameters file (``plcbf_ros.eval.launch``:
+The node runs as its own process with the scenario's parameters file (``plcbf_ros.launch.cli``:
 ``filter_args``, ``isolated_env``, the launcher's node start / stop; its own DDS domain on localhost). This
 process drives its inputs with well-typed but hostile messages: NaN / Inf, huge and tiny values, wrong sizes and names,
 malformed clouds (short data, small point_step or row_step, missing / repeated fields, wrong datatypes or
@@ -32,13 +32,11 @@ import argparse
 import collections
 import json
 import os
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 REPO = Path(__file__).resolve().parents[1]
 TOPICS = ("state", "obstacles", "friction", "plan", "path", "nominal")
@@ -53,8 +51,8 @@ class Target:
     """What the fuzzer needs to know about the filtered model, read from the scenario's parameters file."""
 
     def __init__(self, scenario: str, params=None):
-        from plcbf_ros.core.config import load_yaml, node_parameters, resolve_path
-        from plcbf_ros.eval.launch import _input_box
+        from plcbf_ros.config import load_yaml, node_parameters, resolve_path
+        from plcbf_ros.launch.cli import _input_box
         from plcbf_ros.models import make_model
         from plcbf_ros.scenarios import get_scenario
 
@@ -613,13 +611,8 @@ def _wait_until(cond, driver: Driver, proc, limit_s: float) -> bool:
 
 
 def node_process_api():
-    """(start, stop) of the launcher's node processes: ``launch._start`` / ``_stop``, or their newer home
-    ``launch_children.start_node`` / ``stop_nodes`` (the launcher is being split up)."""
-    from plcbf_ros.eval import launch
-
-    if hasattr(launch, "_start") and hasattr(launch, "_stop"):
-        return launch._start, launch._stop
-    from plcbf_ros.eval.launch_children import start_node, stop_nodes
+    """(start, stop) of the launcher's node processes (plcbf_ros.launch.children)."""
+    from plcbf_ros.launch.children import start_node, stop_nodes
 
     return start_node, stop_nodes
 
@@ -630,7 +623,7 @@ def run_fuzz(scenario: str = "double_integrator", messages: int = 100_000, seed:
     """Start the node, send ``messages`` fuzzed messages, check every answer; returns the report dict."""
     import rclpy
 
-    from plcbf_ros.eval.launch import filter_args, isolated_env
+    from plcbf_ros.launch.cli import filter_args, isolated_env
 
     start_node, stop_nodes = node_process_api()
     target = Target(scenario, params)

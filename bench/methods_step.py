@@ -22,8 +22,6 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from plcbf_ros.precision import configure_cpu_runtime, enable_x64  # noqa: E402
 
@@ -59,7 +57,7 @@ def main(argv=None) -> int:
     from filter_step import machine, scenario_inputs
 
     _, inputs = scenario_inputs(args.scenario, {})
-    from plcbf_ros.core.config import load_filter
+    from plcbf_ros.config import load_filter
 
     cfg = Path(__file__).resolve().parents[1] / "config" / {"double_integrator": "double_integrator.yaml",
                                                              "highway": "highway.yaml",

@@ -35,7 +35,6 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
 WORLD_PERIOD_S = 0.05
 SUSTAINED = 0.99
@@ -53,7 +52,7 @@ class FloodTarget:
         from sensor_msgs.msg import JointState, PointCloud2
         from std_msgs.msg import Float64, Float64MultiArray
 
-        from plcbf_ros.eval.launch import filter_args
+        from plcbf_ros.launch.cli import filter_args
         from plcbf_ros.nodes.common import qos_by_name
         from plcbf_ros.scenarios import get_scenario
 

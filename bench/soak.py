@@ -20,13 +20,11 @@ from __future__ import annotations
 import argparse
 import json
 import resource
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from plcbf_ros.precision import configure_cpu_runtime, enable_x64  # noqa: E402
 
@@ -54,7 +52,7 @@ def random_obstacles(rng, cap: int) -> np.ndarray:
 
 
 def core_soak(params: str, steps: int, window: int, warmup: int, seed: int) -> dict:
-    from plcbf_ros.core.config import load_filter
+    from plcbf_ros.config import load_filter
     from plcbf_ros.core.snapshot import make_snapshot
 
     filt = load_filter(params)

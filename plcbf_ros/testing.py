@@ -8,7 +8,7 @@
 ``replay_bag`` rebuilds the filter from the parameters ``plcbf-launch`` recorded in the bag (or
 ``params``, a safety_filter parameters file), feeds it the recorded state, obstacles, friction and
 nominal plan/path in log-time order, and compares every command the node answered with status ok
-(from its /diagnostics) with the replayed one. The :class:`~plcbf_ros.eval.replay.Report` gives
+(from its /diagnostics) with the replayed one. The :class:`~plcbf_ros.replay.offline.Report` gives
 ``compared``, ``max_abs_error`` (max |du| over inputs and commands), ``policy_mismatches``,
 ``missing_outputs``, ``unmatched_nominal``, ``differences`` (one entry per differing command) and
 ``passed``; ``summary()`` is a readable diff. Errors (unreadable bag, missing topics, topics of other
@@ -16,13 +16,13 @@ types, parameters that do not fit the bag) raise ReplayError, BagError or Config
 
 ``replay_bag_ros`` plays the same bag into a live safety_filter node over ROS instead (by default one it
 spawns with the recorded parameters, sim time from the bag's /clock, each nominal waiting for its
-answer) and returns a :class:`~plcbf_ros.eval.replay_ros.RosReport`: the same fields, plus what the
+answer) and returns a :class:`~plcbf_ros.replay.over_ros.RosReport`: the same fields, plus what the
 node did with the nominals it was sent (``sent_nominals``, ``answered``, ``dropped_by_node``,
 ``status_mismatches``, ...). The node runs on a private localhost DDS domain (``domain_id``).
 """
 from __future__ import annotations
 
-from .eval.replay import Difference, Report, ReplayError  # noqa: F401  (re-exported for users)
+from .replay.offline import Difference, Report, ReplayError  # noqa: F401  (re-exported for users)
 
 __all__ = ["replay_bag", "replay_bag_ros", "Report", "Difference", "ReplayError"]
 
@@ -37,7 +37,7 @@ def replay_bag(bag, params=None, tol: float = 1e-9, overrides=None, max_policy_m
     ``{"alpha": 2.0}`` to see which commands a parameter change would alter. The max_* arguments are
     the mismatches ``passed`` tolerates.
     """
-    from .eval.replay import compare
+    from .replay.offline import compare
     from .precision import enable_x64
 
     enable_x64()        # the filter (and the recorded node) run in float64
@@ -56,9 +56,9 @@ def replay_bag_ros(bag, params=None, tol: float = 1e-9, overrides=None, spawn: b
     nominal waits for its answer before the replay plays on (False: strictly the recorded pace scaled by
     ``rate``; then a stalled machine shows as dropped or differing commands). tol: as replay_bag (the node
     runs the same float64 code; README: Recording and replay). ``options``: ready_timeout, answer_timeout,
-    log_dir, max_status_mismatches (plcbf_ros.eval.replay_ros.replay_ros).
+    log_dir, max_status_mismatches (plcbf_ros.replay.over_ros.replay_ros).
     """
-    from .eval.replay_ros import replay_ros
+    from .replay.over_ros import replay_ros
 
     return replay_ros(bag, params, tol=tol, overrides=overrides, spawn=spawn, rate=rate, clock=clock,
                       lockstep=lockstep, max_policy_mismatches=max_policy_mismatches, max_missing=max_missing,

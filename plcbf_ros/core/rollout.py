@@ -18,7 +18,7 @@ import jax.numpy as jnp
 
 from . import constraints
 from ..models.base import ControlAffineModel, Env
-from .policies import PolicyContext
+from .registry import PolicyContext
 from .snapshot import Snapshot
 
 INTEGRATORS = ("euler", "rk2", "rk4", "exact")
@@ -325,7 +325,7 @@ def value_and_gradient(model, fn, params, x0, env, ctx, snapshot, cp, dt, steps,
 
     ``params`` is one policy's parameter dict (unstacked).
     """
-    from .policies import PolicyGroup
+    from .registry import PolicyGroup
 
     group = PolicyGroup("single", fn, (0,))
     stacked = {k: jnp.asarray(v)[None] for k, v in params.items()}

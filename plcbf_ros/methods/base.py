@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..core.constraints import ConstraintParams, make_constraint_params
-from ..core.policies import Library, PolicyContext
+from ..core.registry import Library, PolicyContext
 from ..core.rollout import INTEGRATORS
 from ..core.snapshot import Snapshot, make_snapshot
 from ..models.base import ControlAffineModel, Env

@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 
 from ..core import constraints
-from ..core.policies import PolicyGroup
+from ..core.registry import PolicyGroup
 from ..core.rollout import batched_values
 from ..core.status import Status
 from .base import FilterInfo, FilterParams, FilterSpec, _all_finite, _context

@@ -1,9 +1,11 @@
 """Models, one file each: a model is data plus pure functions (base.ControlAffineModel).
 
-  double_integrator.py  planar double integrator (paper eq. 21) and its policies
-  vehicle.py            8-state Fiala-tire vehicle (eqs. 22-25); vehicle_policies.py its policies
-  quadrotor.py          linear 12-state quadrotor (Sec. VI-C); quadrotor_policies.py its policies
-  unicycle.py           kinematic unicycle of a Twist-commanded mobile base and its policies
+  double_integrator.py  planar double integrator (paper eq. 21)
+  vehicle.py            8-state Fiala-tire vehicle (eqs. 22-25)
+  quadrotor.py          linear 12-state quadrotor (Sec. VI-C)
+  unicycle.py           kinematic unicycle of a Twist-commanded mobile base
+
+Dynamics only; each model's fallback policies are in plcbf_ros.policies.
 """
 from __future__ import annotations
 

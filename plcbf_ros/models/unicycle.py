@@ -4,8 +4,8 @@
 
 Control affine with f = 0 and g(x) = [[cos yaw, 0], [sin yaw, 0], [0, 1]] (paper eq. 1). The model
 assumes the base tracks a velocity command within one control period (a base with slow velocity
-loops needs its acceleration limits modelled instead: the double integrator's form). Its policies:
-``stop`` (u = 0: the base halts where it is, safe wherever it starts safe) and ``arc`` (a constant
+loops needs its acceleration limits modelled instead: the double integrator's form). Its policies
+(policies/unicycle.py): ``stop`` (u = 0: the base halts where it is, safe wherever it starts safe) and ``arc`` (a constant
 forward speed and turn rate, e.g. swerve left / right); the generic ``nominal`` and
 ``constant_input`` apply too. Twist <-> u mapping: ros/twist.py and the twist_adapter node.
 """
@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from ..core.policies import register_policy
 from .base import ControlAffineModel
 
 
@@ -41,15 +40,3 @@ def unicycle(v_max: float = 1.0, v_min: float = -0.3, omega_max: float = 1.5) ->
         u_max=(float(v_max), float(omega_max)),
         position_indices=(0, 1),
     )
-
-
-@register_policy("stop", schema={}, models=("unicycle",))
-def unicycle_stop(x, k, params, ctx):
-    """pi_stop = [0, 0]: a velocity-commanded base halts within the control period."""
-    return jnp.zeros(2, dtype=x.dtype)
-
-
-@register_policy("arc", schema={"v": "scalar", "omega": "scalar"}, models=("unicycle",))
-def unicycle_arc(x, k, params, ctx):
-    """A constant forward speed and turn rate (a circular arc of radius v / omega)."""
-    return jnp.stack([params["v"], params["omega"]]).astype(x.dtype)

@@ -68,7 +68,7 @@ def overrides_from_file(path, node_name: str) -> list:
     """
     from rclpy.parameter import Parameter
 
-    from ..core.config import load_yaml, node_parameters
+    from ..config import load_yaml, node_parameters
 
     flat: dict = {}
     _flatten("", node_parameters(load_yaml(path), node_name, str(path)), flat)

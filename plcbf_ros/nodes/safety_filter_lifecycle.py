@@ -23,7 +23,7 @@ from rclpy.lifecycle import TransitionCallbackReturn
 from rclpy.lifecycle.publisher import LifecyclePublisher
 
 from .common import StartupError
-from .safety_filter import SafetyFilterBody
+from .safety_filter_body import SafetyFilterBody
 
 SUCCESS, FAILURE = TransitionCallbackReturn.SUCCESS, TransitionCallbackReturn.FAILURE
 

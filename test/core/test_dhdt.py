@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from plcbf_ros.core.config import load_filter
+from plcbf_ros.config import load_filter
 from plcbf_ros.core.snapshot import make_snapshot
 from plcbf_ros.models import Env
 from plcbf_ros.scenarios.closed_loop import run_episode

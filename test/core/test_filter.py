@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from plcbf_ros.core.config import load_filter
+from plcbf_ros.config import load_filter
 from plcbf_ros.core.snapshot import make_snapshot
 from plcbf_ros.core.status import Status
 from plcbf_ros.scenarios.double_integrator import GoToGoalPlanner

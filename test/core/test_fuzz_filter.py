@@ -11,7 +11,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from plcbf_ros.core.config import load_filter
+from plcbf_ros.config import load_filter
 from plcbf_ros.core.snapshot import make_snapshot
 from plcbf_ros.core.status import Status
 

@@ -17,7 +17,7 @@ import math
 import numpy as np
 import pytest
 
-from plcbf_ros.core.config import load_filter
+from plcbf_ros.config import load_filter
 from plcbf_ros.core.snapshot import make_snapshot
 
 import highway_reference as R
@@ -193,7 +193,7 @@ def resolved(fd, value, H, extra=0.0):
 def test_reference_constants_are_the_documented_ones(shipped):
     """The reference's vehicle constants (parameters.md) and policy gains are what the library uses: were
     one changed in the library, the reference would have to follow."""
-    from plcbf_ros.core.policies import POLICY_TYPES
+    from plcbf_ros.core.registry import POLICY_TYPES
     from plcbf_ros.models.vehicle import VehicleParams
 
     filt, cfg, _ = shipped

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from plcbf_ros.core import constraints
-from plcbf_ros.core.config import ConfigError, load_filter
+from plcbf_ros.config import ConfigError, load_filter
 from plcbf_ros.core.snapshot import make_snapshot
 
 CFG = Path(__file__).resolve().parents[2] / "config" / "quadrotor.yaml"

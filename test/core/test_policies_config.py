@@ -6,11 +6,13 @@ import numpy as np
 import pytest
 import yaml
 
-from plcbf_ros.core import policies
-from plcbf_ros.core.config import ConfigError, build_filter, load_filter
+import plcbf_ros.policies  # noqa: F401  (registers every policy type)
+from plcbf_ros.core import registry as policies
+from plcbf_ros.config import ConfigError, build_filter, load_filter
 from plcbf_ros.models import make_model
-from plcbf_ros.models.double_integrator import di_go_to_goal, di_stop, double_integrator
-from plcbf_ros.core.policies import PolicyContext, PolicyType, build_library
+from plcbf_ros.models.double_integrator import double_integrator
+from plcbf_ros.policies.double_integrator import di_go_to_goal, di_stop
+from plcbf_ros.core.registry import PolicyContext, PolicyType, build_library
 from plcbf_ros.core.snapshot import make_snapshot
 
 LIB = [

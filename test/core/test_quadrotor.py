@@ -9,9 +9,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from plcbf_ros.core.config import ConfigError, build_filter, load_filter
+from plcbf_ros.config import ConfigError, build_filter, load_filter
 from plcbf_ros.models import make_model
-from plcbf_ros.core.policies import PolicyContext, build_library, resolve_policy_type
+import plcbf_ros.policies  # noqa: F401  (registers every policy type)
+from plcbf_ros.core.registry import PolicyContext, build_library, resolve_policy_type
 from plcbf_ros.models.base import zoh_matrices
 from plcbf_ros.models.quadrotor import QuadrotorParams, STATE_NAMES, linear_matrices, quadrotor, wrench_matrix
 from plcbf_ros.core.snapshot import make_snapshot

@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 
 from plcbf_ros.core import rollout as rollout_mod
-from plcbf_ros.core.config import build_filter
+from plcbf_ros.config import build_filter
 from plcbf_ros.core.constraints import make_constraint_params
 from plcbf_ros.models import default_env
 from plcbf_ros.models.double_integrator import double_integrator
-from plcbf_ros.core.policies import POLICY_TYPES, PolicyContext
+from plcbf_ros.core.registry import POLICY_TYPES, PolicyContext
 from plcbf_ros.core.snapshot import make_snapshot
 
 A_MAX = 0.5
@@ -268,7 +268,7 @@ def test_sampled_condition_matches_numpy_held_step(sampled_filt, plan_id):
 
 
 def test_sampled_condition_config_errors():
-    from plcbf_ros.core.config import ConfigError
+    from plcbf_ros.config import ConfigError
 
     with pytest.raises(ConfigError, match="alpha"):
         build_filter(dict(config("rk4"), gradient="lie", cbf_condition="sampled", alpha=25.0))   # alpha dt > 1

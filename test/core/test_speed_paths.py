@@ -21,11 +21,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from plcbf_ros.core.config import ConfigError, load_filter
+from plcbf_ros.config import ConfigError, load_filter
 from plcbf_ros.core.constraints import FAR, constraint_terms, h as h_fn, make_constraint_params
 from plcbf_ros.methods.pl_cbf import BACKTRACK
 from plcbf_ros.models import default_env
-from plcbf_ros.core.policies import SINGLE_GROUP_MAX, PolicyContext, build_library
+import plcbf_ros.policies  # noqa: F401  (registers every policy type)
+from plcbf_ros.core.registry import SINGLE_GROUP_MAX, PolicyContext, build_library
 from plcbf_ros.core.rollout import batched_values, library_values_and_step_derivatives
 from plcbf_ros.core.snapshot import Snapshot, make_snapshot
 from plcbf_ros.core.status import Status

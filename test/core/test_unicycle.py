@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from plcbf_ros.core.config import ConfigError, load_filter
+from plcbf_ros.config import ConfigError, load_filter
 from plcbf_ros.core.snapshot import make_snapshot
 from plcbf_ros.models import make_model
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy.optimize import linprog, minimize
 
-from plcbf_ros.core.config import load_filter
+from plcbf_ros.config import load_filter
 from plcbf_ros.core.snapshot import make_snapshot
 from plcbf_ros.core.status import Status
 from plcbf_ros.methods.backup_cbf import BackupCBFFilter

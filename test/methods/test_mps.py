@@ -14,7 +14,7 @@ from plcbf_ros.precision import enable_x64
 
 enable_x64()
 
-from plcbf_ros.core.config import ConfigError, load_filter  # noqa: E402
+from plcbf_ros.config import ConfigError, load_filter  # noqa: E402
 from plcbf_ros.core.snapshot import make_snapshot  # noqa: E402
 from plcbf_ros.core.status import Status  # noqa: E402
 

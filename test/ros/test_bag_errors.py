@@ -12,7 +12,8 @@ import pytest
 
 from mcap.writer import Writer  # noqa: E402
 
-from plcbf_ros.eval import replay as rp  # noqa: E402
+from plcbf_ros.replay import cli as replay_cli  # noqa: E402
+from plcbf_ros.replay import offline as rp  # noqa: E402
 from plcbf_ros.ros.bag import BagWriter, copy_bag, read_bag, read_metadata  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[2]
@@ -20,7 +21,7 @@ GOLDEN = REPO / "test" / "data" / "double_integrator.mcap"
 
 
 def _error(capsys, bag) -> str:
-    assert rp.main([str(bag)]) == 2
+    assert replay_cli.main([str(bag)]) == 2
     captured = capsys.readouterr()
     assert captured.out == "" and captured.err.count("\n") == 1, captured
     assert captured.err.startswith("plcbf-replay: error: ") and "Traceback" not in captured.err
@@ -121,7 +122,7 @@ def test_foreign_encoding_with_the_right_type_names(tmp_path, capsys):
         w.finish()
     err = _error(capsys, bag)
     assert "records no filter parameters" in err
-    assert rp.main([str(bag), "--params", "double_integrator.yaml"]) == 2
+    assert replay_cli.main([str(bag), "--params", "double_integrator.yaml"]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "is not a ROS 2 channel" in err and "'json'" in err
 
@@ -130,7 +131,7 @@ def test_command_line_exit_code_and_no_traceback(tmp_path):
     """The installed entry point's path (a fresh interpreter), on a truncated bag."""
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(GOLDEN.read_bytes()[:5000])
-    proc = subprocess.run([sys.executable, "-m", "plcbf_ros.eval.replay", str(cut)], cwd=REPO,
+    proc = subprocess.run([sys.executable, "-m", "plcbf_ros.replay.offline", str(cut)], cwd=REPO,
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2, proc.stderr
     assert proc.stdout == "" and proc.stderr.count("\n") == 1 and "Traceback" not in proc.stderr

@@ -30,7 +30,7 @@ def _pytest(hidden, *args, opt_out=False):
 
 
 def test_missing_rclpy_fails_the_session_naming_it_and_the_install_command():
-    code, out = _pytest(["rclpy"], "--collect-only", "test/ros/test_lean_spin.py")
+    code, out = _pytest(["rclpy"], "--collect-only", "test/nodes/test_lean_spin.py")
     assert code == USAGE_ERROR, out
     assert "need packages that do not import: rclpy" in out, out
     assert "pip install 'ros-jazzy-rclpy[fastrtps]'" in out and "make venv" in out, out
@@ -47,7 +47,7 @@ def test_missing_bag_readers_are_named_with_their_pip_packages():
 
 
 def test_opt_out_skips_what_imports_the_missing_package_and_says_so():
-    code, out = _pytest(["rclpy"], "--collect-only", "test/ros/test_lean_spin.py", "test/ros/test_runtime_modes.py",
+    code, out = _pytest(["rclpy"], "--collect-only", "test/nodes/test_lean_spin.py", "test/runtime/test_runtime_modes.py",
                         opt_out=True)
     assert code == 0, out
     assert "rclpy is not installed (PLCBF_TESTS_WITHOUT_ROS=1)" in out, out     # the lean loop's module
@@ -59,8 +59,8 @@ def test_opt_out_skips_what_imports_the_missing_package_and_says_so():
 @pytest.mark.parametrize("args, needed", [
     (["test/core"], False), (["test/core/test_qp.py::test_closed_form_kkt_multiplier"], False),
     (["test/methods", "test/scenarios/test_mpcc.py"], False),
-    (["test"], True), ([], True), (["test/ros/test_runtime.py"], True), (["test/bench"], True),
-    (["test/core", "test/ros/test_lean_spin.py"], True),
+    (["test"], True), ([], True), (["test/runtime/test_runtime.py"], True), (["test/bench"], True),
+    (["test/core", "test/nodes/test_lean_spin.py"], True),
 ])
 def test_only_a_selection_beyond_the_ros_free_folders_needs_ros(args, needed):
     assert required_packages.selection_needs_ros(args, REPO) is needed

@@ -8,10 +8,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from plcbf_ros.core.config import load_filter, load_library_entries
-from plcbf_ros.core.policies import POLICY_TYPES, PolicyContext
+from plcbf_ros.config import load_filter, load_library_entries
+from plcbf_ros.core.registry import POLICY_TYPES, PolicyContext
 from plcbf_ros.models.vehicle import VehicleParams
-from plcbf_ros.eval.highway_eval import count_fallbacks
+from plcbf_ros.experiments.trials import count_fallbacks
 from plcbf_ros.scenarios.closed_loop import run_episode
 from plcbf_ros.scenarios.highway import HighwayWorld, sample_layout
 from plcbf_ros.scenarios.mpcc import MPCCPlanner

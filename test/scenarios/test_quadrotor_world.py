@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from plcbf_ros.core.config import load_filter
+from plcbf_ros.config import load_filter
 from plcbf_ros.core.status import Status
 from plcbf_ros.scenarios.closed_loop import run_episode
 from plcbf_ros.scenarios.quadrotor import (WarehouseWorld, WaypointPlanner, propagate, sample_dynamic_obstacles)

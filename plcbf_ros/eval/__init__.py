@@ -1,1 +1,0 @@
-"""Command-line programs (demo, evaluation) built on the ROS-free core and scenarios."""

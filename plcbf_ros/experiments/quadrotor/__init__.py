@@ -1,0 +1,1 @@
+"""Table II and Fig. 3: the warehouse quadrotor (paper Sec. VI-C)."""

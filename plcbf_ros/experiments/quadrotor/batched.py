@@ -1,0 +1,85 @@
+"""Batched Monte Carlo of the warehouse quadrotor (Table II): every trial of a row in one vmapped filter call.
+
+Per control step, each trial's world (obstacle motion, 13 m sensing) and waypoint planner advance on
+the host exactly as ``closed_loop.run_episode`` does for one trial (NumPy, cheap), and the filters of
+all trials run as ONE jitted, vmapped step (batch_loop.batched_step with per-robot snapshots and
+paths): the per-step dispatch and scan overhead that dominates a single 12-state step is paid once per
+batch instead of once per trial. A trial that collides is frozen (its row is still computed, its
+result no longer changes). Results are TrialResults, the same as the per-trial runner's, so the table
+code is shared; ``ms`` holds the batch step time divided by the batch size (the amortised cost).
+"""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def run_row(method: str, fallback: str, trials, seed: int, steps: int, sensing: float, config_dir) -> list:
+    """TrialResults of trials ``trials`` (iterable of ints) of one Table II row, batched."""
+    from ...core.snapshot import make_snapshot
+    from ...core.status import Status
+    from ...scenarios.quadrotor import WarehouseWorld, WaypointPlanner
+    from ...methods.batch import PerRobot, batched_step
+    from .trial import TrialResult, filter_for
+
+    trials = list(trials)
+    filt = filter_for(method, fallback, Path(config_dir))
+    spec = filt.spec
+    B, cap, pos = len(trials), spec.max_obstacles, list(spec.model.position_indices)
+    worlds = [WarehouseWorld.sampled(np.random.default_rng([seed, t]), sensing_range=sensing) for t in trials]
+    planners = [WaypointPlanner(waypoints=w.waypoints) for w in worlds]
+    X = np.stack([np.array(w.x0, float) for w in worlds])
+    init, step = batched_step(filt)
+    state = init(B)
+    done = np.zeros(B, bool)                    # collided: frozen
+    n_steps = np.zeros(B, int)
+    lost = np.zeros(B, int)
+    qp_fb = np.zeros(B, int)
+    first_lost = np.full(B, -1)
+    min_clear = np.array([w.clearance(x, 0.0) for w, x in zip(worlds, X)])
+    failure = [None if c >= 0 else "collision" for c in min_clear]
+    max_sensed, dropped, nearest = np.zeros(B, int), np.zeros(B, int), np.full(B, np.inf)
+    ms = []
+    U_nom = np.zeros((B, spec.model.m))
+    snaps, paths, path_lens = [None] * B, np.zeros((B, spec.max_path, len(pos))), np.zeros(B, np.int32)
+    for k in range(steps):
+        t = k * worlds[0].dt
+        for b in np.flatnonzero(~done):
+            w, x = worlds[b], X[b]
+            U_nom[b] = planners[b].command(x, t, w.friction(x))
+            paths[b], path_lens[b] = filt._path_arrays(planners[b].path)
+            obs = w.visible_obstacles(x, t)
+            snaps[b] = make_snapshot(obs, w.friction(x), cap, reference_position=x[pos])
+            max_sensed[b] = max(max_sensed[b], int(np.sum(w.sensed_mask(x, t))))
+            if len(obs) > cap:
+                d = np.sort(np.hypot(obs[:, 0] - x[0], obs[:, 1] - x[1]) - obs[:, 6])
+                dropped[b] += 1
+                nearest[b] = min(nearest[b], float(d[cap]))
+        snap = type(snaps[0])(*(np.stack(leaf) for leaf in zip(*snaps)))
+        t0 = time.perf_counter()
+        U, H, status, state = step(state, X, U_nom, PerRobot(snap, paths, path_lens))
+        U, H, status = np.asarray(U), np.asarray(H), np.asarray(status)
+        ms.append((time.perf_counter() - t0) * 1e3 / B)
+        for b in np.flatnonzero(~done):
+            no_cert = not np.any(H[b] > 0)
+            lost[b] += no_cert
+            if no_cert and first_lost[b] < 0:
+                first_lost[b] = k
+            qp_fb[b] += (not no_cert) and int(status[b]) == int(Status.QP_INFEASIBLE)
+            X[b] = worlds[b].step(X[b], U[b])
+            n_steps[b] += 1
+            c = worlds[b].clearance(X[b], t + worlds[b].dt)
+            min_clear[b] = min(min_clear[b], c)
+            reason = worlds[b].failure(X[b], t + worlds[b].dt)
+            if reason is not None:
+                failure[b] = failure[b] or reason
+                done[b] = True
+        if done.all():
+            break
+    step_ms = [float(v) for v in ms[1:]]           # the first call compiles
+    return [TrialResult(method, fallback, t, failure[b], int(lost[b]), int(qp_fb[b]), int(n_steps[b]), step_ms,
+                        float(min_clear[b]), [float(v) for v in X[b][:2]], int(planners[b].wp_idx),
+                        int(max_sensed[b]), int(dropped[b]), float(nearest[b]), int(first_lost[b]))
+            for b, t in enumerate(trials)]

@@ -1,0 +1,190 @@
+"""Table II of the paper (warehouse quadrotor): PL-CBF with P headings vs the baselines.
+
+Each trial samples the 45 dynamic obstacles of one warehouse (scenarios.quadrotor, seeded by
+[seed, trial]); every method runs the same trials with the same world, the waypoint nominal planner
+and the filter functions the ROS node uses, for 350 steps (17.5 s) or until the first collision.
+Sensing is enforced (13 m). A trial fails on collision (true geometry, airframe radius 1.0 m). It is
+counted ``infeasible`` when at some step no policy was certified (every H_T <= 0: the certificate was
+lost), whether or not it then collided; the paper's "Collision/Infeasible" column is
+``fail_or_infeasible``. Steps with a certified policy but an infeasible CBF-QP are ``qp_fallback``
+(the policy's own control is applied, Alg. 1).
+
+Methods (``method:fallback`` strings of results.json):
+  PL-CBF:P=<n>       P headings + the waypoint nominal (|Pi| = P + 1, the paper's rows)
+  PL-CBF+stop:P=<n>  P headings + stop + nominal (|Pi| = P + 2, the research code's library)
+  PCBF:retrace       the single retrace fallback (paper Sec. II-B: the same machinery, one policy)
+  MPS:retrace, gatekeeper:retrace, Backup CBF:retrace
+                     the switching and Backup CBF baselines with the same retrace fallback
+                     (config/quadrotor_baseline_library.yaml; gatekeeper's nominal phase: the waypoint nominal)
+  MI-MPC:P=<n>       mixed-integer MPC choosing one of the P headings + nominal (the paper: P = 64)
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+
+from .trial import BASELINES, TrialResult, init_worker, run_trial
+from ..campaign import (JobFailure, Progress, TrialStream, engine_from_args, failures_markdown, run_jobs,
+                   split_failures)
+
+# Paper Table II (collision or infeasible / 100; ms per step on an Apple M4)
+PAPER = {"MPS:retrace": (77, 5.605), "gatekeeper:retrace": (68, 32.257), "Backup CBF:retrace": (74, 96.621),
+         "PCBF:retrace": (79, 15.474),
+         "MI-MPC:P=64": (73, 688.230), "PL-CBF:P=4": (8, 15.043), "PL-CBF:P=8": (6, 15.503),
+         "PL-CBF:P=16": (5, 16.989), "PL-CBF:P=32": (3, 19.886), "PL-CBF:P=64": (0, 27.986)}
+def methods_for(policies, stop_variant, baselines=("pcbf",), mi_mpc_policies: int = 64) -> list:
+    """Table rows: the baselines (in the paper's order), then PL-CBF with each P (and the +stop variant)."""
+    from ..rows import DISPLAY
+
+    unknown = [b for b in baselines if b not in BASELINES]
+    if unknown:
+        raise SystemExit(f"--baselines: unknown {unknown} (known: {list(BASELINES)})")
+    out = [(DISPLAY[b], f"P={mi_mpc_policies}" if b == "mi_mpc" else "retrace") for b in BASELINES if b in baselines]
+    out += [("PL-CBF", f"P={p}") for p in policies]
+    out += [("PL-CBF+stop", f"P={p}") for p in stop_variant]
+    return out
+
+
+def _parallel(jobs, config_dir, workers, progress, engine=None, stream=None):
+    # sorted by method so each worker reuses its compiled filter; results (or JobFailures) in job order
+    return run_jobs(run_trial, jobs, init_worker, (config_dir,), workers or 1, progress,
+                    sort_key=lambda j: (j[0], j[1], j[2]), engine=engine, stream=stream)
+
+
+def failure_record(f: JobFailure) -> dict:
+    """trials.json entry of a job that produced no result (worker died / raised on every attempt)."""
+    method, fallback, trial, *_ = f.job
+    return {"method": method, "fallback": fallback, "trial": trial, "error": f.error, "attempts": f.attempts}
+
+
+def summarize(results: list, methods, failed=()) -> list:
+    """One row per method; ``failed`` (JobFailures) adds each row's ``errors`` (trials without a result)."""
+    rows = []
+    for method, fallback in methods:
+        rs = sorted((r for r in results if r.method == method and r.fallback == fallback), key=lambda r: r.trial)
+        if not rs:
+            continue
+        errors = sum(f.job[0] == method and f.job[1] == fallback for f in failed)
+        ms = np.concatenate([np.asarray(r.ms) for r in rs if r.ms]) if any(r.ms for r in rs) else np.zeros(1)
+        rows.append({
+            "method": method, "fallback": fallback, "trials": len(rs),
+            "policies": None if not fallback.startswith("P=") else int(fallback[2:]) + (2 if "+stop" in method else 1),
+            "failures": sum(r.failure is not None for r in rs),
+            "collisions": sum(r.failure == "collision" for r in rs),
+            "infeasible": sum(r.infeasible_steps > 0 for r in rs),
+            "fail_or_infeasible": sum((r.failure is not None) or r.infeasible_steps > 0 for r in rs),
+            "qp_fallback": sum(r.qp_fallback_steps > 0 for r in rs),
+            "infeasible_steps": int(sum(r.infeasible_steps for r in rs)),
+            "qp_fallback_steps": int(sum(r.qp_fallback_steps for r in rs)),
+            "steps": int(sum(r.steps for r in rs)),
+            "min_clearance_p5": float(np.percentile([r.min_clearance for r in rs], 5)),
+            "mean_waypoint_index": float(np.mean([r.waypoint_index for r in rs])),
+            "max_sensed": int(max(r.max_sensed for r in rs)),
+            "dropped_steps": int(sum(r.dropped_steps for r in rs)),
+            "nearest_dropped_m": float(min(r.nearest_dropped for r in rs)),
+            "failed_trials": [r.trial for r in rs if r.failure is not None],
+            "ms_p50": float(np.percentile(ms, 50)), "ms_mean": float(np.mean(ms)), "ms_p99": float(np.percentile(ms, 99)),
+            "errors": errors,
+        })
+    return rows
+
+
+def table_markdown(rows) -> str:
+    lines = ["| Algorithm | Fallback (\\|Pi\\|) | Collision | Infeasible trials (certificate lost; steps) | "
+             "Collision or infeasible | QP-fallback trials | paper: coll./inf. | Time p50 / mean [ms] | paper [ms] |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        key = f"{r['method']}:{r['fallback']}"
+        paper = PAPER.get(key)
+        n = r["trials"]
+        fb = r["fallback"] + (f" ({r['policies']})" if r["policies"] else "")
+        lines.append(f"| {r['method']} | {fb} | {r['collisions']}/{n} | {r['infeasible']}/{n} ({r['infeasible_steps']}/"
+                     f"{r['steps']}) | {r['fail_or_infeasible']}/{n} ({100.0 * r['fail_or_infeasible'] / n:.1f}%) | "
+                     f"{r['qp_fallback']}/{n} | {'' if paper is None else f'{paper[0]}/100'} | "
+                     f"{r['ms_p50']:.3f} / {r['ms_mean']:.3f} | {'' if paper is None else f'{paper[1]:.3f}'} |")
+    return "\n".join(lines) + "\n"
+
+
+def _batched(methods, jobs, config_dir) -> list:
+    """Every row's trials in one vmapped closed loop per row (eval/batched_mc.py), in this process."""
+    import time as _time
+
+    from ...methods.batch import BATCHED_METHODS
+    from .batched import run_row
+    from ..rows import method_key
+
+    out = []
+    for m, fb in methods:
+        if method_key(m) not in BATCHED_METHODS:
+            raise SystemExit(f"--batched: row {m}:{fb} has no batched step (batched: {list(BATCHED_METHODS)}); "
+                             "leave it out with --methods or --baselines")
+        trials = [j[2] for j in jobs if (j[0], j[1]) == (m, fb)]
+        seed, steps, sensing = next(j[3:] for j in jobs if (j[0], j[1]) == (m, fb))
+        t0 = _time.perf_counter()
+        rs = run_row(m, fb, trials, seed, steps, sensing, config_dir)
+        print(f"  {m}:{fb}: {len(rs)} trials batched in {_time.perf_counter() - t0:.1f} s, "
+              f"{sum(r.failure is not None for r in rs)} failed", flush=True)
+        out += rs
+    return out
+
+
+def main_quadrotor(args) -> int:
+    from ...config import resolve_path
+
+    config_dir = str(resolve_path("quadrotor.yaml", key="config").parent)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    policies = [int(v) for v in str(args.policies).split(",") if v]
+    stop_variant = [int(v) for v in str(args.stop_variant).split(",") if v]
+    for p in policies + stop_variant:
+        if p < 1:
+            raise SystemExit(f"--policies: every P must be >= 1, got {p}")
+    from ..rows import select
+
+    baselines = [b for b in str(args.baselines).split(",") if b]
+    methods = select(methods_for(policies, stop_variant, baselines, int(args.mi_mpc_policies)), args.methods)
+    first = int(getattr(args, "first_trial", 0))
+    mi_trials = args.trials if args.mi_mpc_trials is None else min(args.trials, int(args.mi_mpc_trials))
+    jobs = [(m, fb, t, args.seed, args.steps, float(args.sensing_range)) for (m, fb) in methods
+            for t in range(first, first + (mi_trials if m == "MI-MPC" else args.trials))]
+    engine = engine_from_args(args)
+    where = engine.describe() if engine is not None else f"{args.workers or 1} worker(s)"
+    print(f"plcbf-eval quadrotor: {len(methods)} rows, {len(jobs)} episodes of up to {args.steps} steps, "
+          f"{where}, results in {out}/", flush=True)
+
+    def describe(r):
+        tag = "ok" if r.failure is None else r.failure
+        return f"{r.method}:{r.fallback} trial {r.trial:3d} -> {tag} lost {r.infeasible_steps:3d}"
+
+    if getattr(args, "batched", False):
+        results, failed = _batched(methods, jobs, config_dir), []
+    else:
+        progress = Progress(len(jobs), describe)
+        stream = TrialStream(out / "trials.jsonl", TrialResult, resume=getattr(args, "resume", False))
+        try:
+            results, failed = split_failures(_parallel(jobs, config_dir, args.workers, progress, engine, stream))
+        finally:
+            stream.close()
+            progress.close()
+    rows = summarize(results, methods, failed)
+    (out / "results.json").write_text(json.dumps(rows, indent=2))
+    (out / "trials.json").write_text(json.dumps([dataclasses.asdict(r) | {"ms": None} for r in results] +
+                                                [failure_record(f) for f in failed], indent=1))
+    sensing = "none (every obstacle known, as the research code)" if not np.isfinite(args.sensing_range) else \
+        f"{args.sensing_range:g} m enforced"
+    md = (f"Warehouse quadrotor, {args.trials} trials ({first}..{first + args.trials - 1}, seed {args.seed}, {args.steps} steps of 0.05 s, sensing range "
+          f"{sensing}, {f'workers {args.workers or 1}' if engine is None else engine.describe()})\n\n"
+          + table_markdown(rows) + failures_markdown(failed))
+    (out / "results.md").write_text(md)
+    print(md)
+    print(f"wrote {out / 'results.md'}, {out / 'results.json'}, {out / 'trials.json'}")
+    if args.plot and policies:
+        from .plot import plot_fig3
+
+        plot_fig3(out / "quadrotor_fig3.png", Path(config_dir), args.seed, args.plot_trial, max(policies),
+                  steps=args.steps, sensing_range=float(args.sensing_range))
+        print(f"plot: {out / 'quadrotor_fig3.png'}")
+    return 0

@@ -1,0 +1,70 @@
+"""Fallback policies of the highway vehicle (paper Sec. VI-B): stop, lane change, nominal/lane keep.
+
+All act through the input rates [delta_dot, tau_dot] as first-order tracking of a steering and a
+torque target (k_delta, k_tau), saturated by the input box.
+"""
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+from ..core.registry import register_policy
+
+G = 9.81
+WHEELBASE = 2.8          # a + b of the reference vehicle
+R_WHEEL = 0.35
+MASS = 2500.0
+DELTA_MAX = 0.3490658503988659    # 20 deg
+
+
+def _track(delta_des, tau_des, x, params):
+    return jnp.stack([params["k_delta"] * (jnp.clip(delta_des, -DELTA_MAX, DELTA_MAX) - x[6]),
+                      params["k_tau"] * (tau_des - x[7])])
+
+
+def _lateral_steer(x, target_y, params, mu):
+    """Steering that drives py to target_y with a friction-limited lateral acceleration.
+
+    a_y = clip(kp e_y - kd v_y, +-a_frac mu g) with v_y = V sin(psi + beta); r_des = a_y / V;
+    delta = L r_des / V + k_r (r_des - r) - k_psi psi, with V floored at 1 m/s in both divisions.
+    """
+    py, psi, r, beta, V = x[1], x[2], x[3], x[4], x[5]
+    Vs = jnp.maximum(V, 1.0)
+    v_lat = V * jnp.sin(psi + beta)
+    a_lim = params["a_frac"] * mu * G
+    a_y = jnp.clip(params["kp"] * (target_y - py) - params["kd"] * v_lat, -a_lim, a_lim)
+    r_des = a_y / Vs
+    return WHEELBASE * r_des / Vs + params["k_r"] * (r_des - r) - params["k_psi"] * psi
+
+
+LATERAL = {"kp": "scalar", "kd": "scalar", "a_frac": "scalar", "k_r": "scalar", "k_psi": "scalar",
+           "k_delta": "scalar", "k_tau": "scalar"}
+LATERAL_DEFAULTS = {"kp": 4.0, "kd": 3.0, "a_frac": 1.2, "k_r": 0.3, "k_psi": 0.2, "k_delta": 20.0, "k_tau": 20.0}
+
+
+@register_policy("brake", schema={"tau_brake": "scalar", "k_delta": "scalar", "k_tau": "scalar"},
+                 models=("vehicle",), defaults={"tau_brake": -4000.0, "k_delta": 8.0, "k_tau": 20.0})
+def vehicle_brake(x, k, params, ctx):
+    """pi_stop: maximum braking torque (friction-limited by eq. 25 in the model), wheel straight."""
+    return _track(0.0, params["tau_brake"], x, params)
+
+
+@register_policy("lane_change", schema={"target_y": "scalar", **LATERAL}, models=("vehicle",),
+                 defaults=LATERAL_DEFAULTS)
+def vehicle_lane_change(x, k, params, ctx):
+    """pi_left / pi_right: change to the lane centred at target_y; zero torque holds the speed."""
+    return _track(_lateral_steer(x, params["target_y"], params, ctx.mu), 0.0, x, params)
+
+
+@register_policy("plan_or_lane_keep", schema={"lane_width": "scalar", "v_ref": "scalar", "k_v": "scalar",
+                                              "hold_last": "scalar", **LATERAL},
+                 models=("vehicle",), defaults={**LATERAL_DEFAULTS, "lane_width": 4.0, "v_ref": 10.0, "k_v": 1.0,
+                                                "hold_last": 1.0})
+def vehicle_nominal(x, k, params, ctx):
+    """pi_nom: the planner's plan (open loop, see ``nominal``) when one was received; otherwise
+    lane keeping: hold the nearest lane centre and track v_ref (torque from a speed P-loop)."""
+    idx = jnp.clip(k, 0, jnp.maximum(ctx.plan_len - 1, 0))
+    u_plan = jnp.where((k >= ctx.plan_len) & (params["hold_last"] < 0.5), 0.0, ctx.plan[idx])
+    lane_y = params["lane_width"] * jnp.round(x[1] / params["lane_width"])
+    tau_des = params["k_v"] * (params["v_ref"] - x[5]) * MASS * R_WHEEL
+    u_keep = _track(_lateral_steer(x, lane_y, params, ctx.mu), tau_des, x, params)
+    return jnp.where(ctx.has_plan, u_plan, u_keep)

@@ -1,0 +1,275 @@
+"""plcbf-launch's words and pictures, without processes: the progress line, the closing summary, the
+command accounting (missed / dropped nominals), the exit status, the filter's --ros-args (config_dir),
+and run.png's series, legends and intervention zoom."""
+import io
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from plcbf_ros.launch import run_plot as plots
+from plcbf_ros.launch.cli import EXIT_COLLIDED, EXIT_FAILED, EXIT_OK, exit_status, filter_args
+from plcbf_ros.launch.report import Progress, command_accounting, progress_line, status_counts, summary_lines
+from plcbf_ros.scenarios.double_integrator import DoubleIntegratorWorld
+from plcbf_ros.scenarios.highway import HighwayWorld
+
+SUMMARY = {"collided": False, "goal_reached": None, "steps": 280, "min_clearance_m": 0.16, "commands": 294,
+           "interventions": 31, "filter_ms_p50": 1.5, "filter_ms_p99": 9.8, "e2e_ms_p99": None,
+           "missed_commands": 0, "status_counts": {"0 ok": 291, "13 stale nominal": 3}}
+
+
+def test_summary_prints_goal_only_where_the_scenario_has_one():
+    text = "\n".join(summary_lines(SUMMARY))
+    assert "goal_reached" not in text                       # the highway: no goal
+    assert "intervening=31/294 commands" in text and "e2e p99 n/a ms" in text
+    assert "status: 0 ok x291, 13 stale nominal x3" in text
+    assert "goal_reached=True" in "\n".join(summary_lines(dict(SUMMARY, goal_reached=True)))
+
+
+def test_status_counts_name_every_code():
+    diags = [{"status_code": "0", "cmd": "0,0"}, {"status_code": "0", "cmd": "0,0"},
+             {"status_code": "13", "cmd": "0,0"}, {"status_code": "14"}]      # the last: a status tick, no command
+    assert status_counts(diags) == {"0 ok": 2, "13 stale nominal": 1}
+
+
+class _Tty(io.StringIO):
+    def isatty(self):
+        return True
+
+
+def test_progress_rewrites_on_a_terminal_and_prints_lines_in_a_log():
+    log = io.StringIO()
+    p = Progress(log)
+    p.show("a")
+    p.show("b")
+    p.end()
+    assert log.getvalue() == "a\nb\n"                       # no carriage returns running together
+    tty = _Tty()
+    p = Progress(tty)
+    p.show("a")
+    p.show("b")
+    p.end()
+    assert tty.getvalue() == "\ra\rb\n"
+
+
+def test_progress_line_uses_the_diagnostics_words():
+    line = progress_line("highway", 3.0, 20, 5, {"selected_policy": "stop", "intervening": "False"})
+    assert "selected_policy stop" in line and "intervening False" in line
+    assert "waiting for the first command" in progress_line("highway", 1.0, 1, 0, None)
+
+
+def test_filter_args_pass_the_params_folder_as_config_dir(tmp_path):
+    params = tmp_path / "cfg" / "p.yaml"
+    params.parent.mkdir()
+    params.write_text("/**/safety_filter:\n  ros__parameters:\n    model: double_integrator\n")
+    assert filter_args(params) == ["--params-file", str(params), "-p", f"config_dir:={params.parent}"]
+    params.write_text("/**/safety_filter:\n  ros__parameters:\n    config_dir: /x\n")
+    assert filter_args(params) == ["--params-file", str(params)]       # the file's own config_dir wins
+
+
+def _diag(code, sel, cmd, nominal=None, H=1.0, intervening="True"):
+    d = {"status_code": code, "selected_policy": sel, "cmd": cmd, f"H.{sel}": repr(H), "intervening": intervening}
+    if nominal is not None:
+        d["nominal"] = nominal
+    return d
+
+
+def test_command_series_scales_each_input_by_its_half_width():
+    box = (["delta_dot", "tau_dot"], np.array([-0.5, -2000.0]), np.array([0.5, 2000.0]))
+    diags = [_diag("0", "stop", "0.25,1000.0", "0.0,0.0", H=2.0), {"status_code": "0"},     # a status tick
+             _diag("0", "left", "0.0,0.0", "0.0,0.0", H=3.0, intervening="False"),
+             _diag("13", "stop", "0.0,-1.0")]                                              # timer fallback: left out
+    s = plots.command_series(diags, box)
+    np.testing.assert_allclose(s["scaled"], [[0.5, 0.5], [0.0, 0.0]])
+    np.testing.assert_allclose(s["H"], [2.0, 3.0])
+    assert s["selected"] == ["stop", "left"] and list(s["intervening"]) == [True, False]
+
+
+def _style(artist):
+    import matplotlib.colors as mcolors
+
+    color = artist.get_edgecolor() if hasattr(artist, "get_edgecolor") else artist.get_color()
+    return (type(artist).__name__, mcolors.to_hex(color, keep_alpha=False), str(artist.get_linestyle()))
+
+
+def _legend_texts(fig):
+    return {t.get_text() for ax in fig.axes if ax.get_legend() for t in ax.get_legend().get_texts()}
+
+
+@pytest.mark.parametrize("world", [DoubleIntegratorWorld(), HighwayWorld()], ids=["double_integrator", "highway"])
+def test_run_png_has_a_legend_for_every_mark(tmp_path, monkeypatch, world):
+    figs = []
+    monkeypatch.setattr(plots.plt, "close", figs.append)
+    n = len(world.state_names)
+    traj = np.zeros((5, n))
+    diags = [_diag("0", "stop", "0.1,0.0", "0.0,0.0")] * 5
+    plots.plot_run(tmp_path / "run.png", world, traj, diags, clearance=[1.0] * 5,
+                   input_box=(["a", "b"], np.array([-1.0, -1.0]), np.array([1.0, 1.0])))
+    assert (tmp_path / "run.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    (fig,) = figs
+    texts = _legend_texts(fig)
+    for ax in fig.axes:      # every mark is in the legend, or drawn like one that is (the second road edge)
+        artists = list(ax.patches) + list(ax.lines)
+        styles = {_style(a) for a in artists if a.get_label() in texts}
+        missing = [a for a in artists if a.get_label() not in texts and _style(a) not in styles]
+        assert not missing, (ax.get_title(), [_style(a) for a in missing])
+    assert "obstacle + robot radius (robot centre stays outside)" in texts
+    assert {"H_T of selected_policy (left axis)", "true clearance (right axis)"} <= texts
+    assert all(ax.get_xlabel() in ("time [s]", "x [m]") for ax in fig.axes if ax.get_ylabel() != "true clearance [m] (simulator)")
+
+
+def test_summary_prints_dropped_beside_missed_and_the_failure_first():
+    text = "\n".join(summary_lines(dict(SUMMARY, nominals_dropped=7)))
+    assert "missed=0 dropped=7" in text
+    assert "dropped=0" in "\n".join(summary_lines(SUMMARY))             # an older summary: no key
+    failure = {"process": "simulator", "signal": "SIGKILL", "exit_code": None, "episode_time_s": 1.25,
+               "commands_answered": 26, "message": "simulator killed by SIGKILL before it wrote sim_summary.json"}
+    lines = summary_lines(dict(SUMMARY, failure=failure, collided=None))
+    assert lines[0] == ("  FAILED: simulator killed by SIGKILL before it wrote sim_summary.json "
+                        "(episode time 1.25 s, 26 commands answered)")
+    assert "collided=unknown (no simulator summary)" in lines[1]
+    lines = summary_lines(dict(SUMMARY, interrupted=True, interrupted_by="SIGTERM"))
+    assert lines[0].startswith("  interrupted by SIGTERM")
+
+
+def test_exit_status_tells_a_collision_a_failed_node_and_a_signal_apart():
+    assert exit_status(dict(SUMMARY, failure=None, interrupted=False)) == EXIT_OK == 0
+    assert exit_status(dict(SUMMARY, collided=True, failure=None)) == EXIT_COLLIDED == 1
+    assert exit_status(dict(SUMMARY, collided=None, failure={"process": "safety_filter"})) == EXIT_FAILED == 3
+    assert exit_status(dict(SUMMARY, interrupted=True, interrupted_by="SIGTERM")) == 143
+    assert exit_status(dict(SUMMARY, interrupted=True, interrupted_by="SIGINT")) == 130
+
+
+# ---------------------------------------------------------------- command accounting (missed vs dropped)
+
+def _answer(cumulative, now):
+    return {"status_code": "0", "cmd": "0,0", "nominal_dropped": str(cumulative), "nominal_dropped_now": str(now)}
+
+
+def test_drops_at_the_first_answer_are_not_counted_twice():
+    """2 nominals sent before the filter matched the planner, 3 queued behind its first answer (dropped
+    there), then 10 answers of which two skipped 1 and 3 older nominals, and 1 nominal lost: 1 missed."""
+    diags = [_answer(3, 3)] + [_answer(3, 0)] * 4 + [_answer(4, 1)] + [_answer(4, 0)] * 3 + [_answer(7, 3)] \
+        + [_answer(7, 0)]
+    nominals = 2 + 3 + 1 + (9 + 1 + 3) + 1          # startup, first answer, later answers + their drops, lost
+    out = command_accounting(nominals, cmds=10, startup_unanswered=2 + 3, diags=diags)
+    assert out == {"nominals_dropped": 7, "timer_commands": 0, "missed_commands": 1}
+
+
+def test_an_older_filter_without_the_keys_counts_no_drops():
+    diags = [{"status_code": "0", "cmd": "0,0"}] * 95 + [{"status_code": "13", "cmd": "0,0"}]
+    out = command_accounting(100, cmds=96, startup_unanswered=3, diags=diags)
+    # the recorder's formula: no drop, and no way to tell the status timer's commands from answers
+    assert out == {"nominals_dropped": 0, "timer_commands": 0, "missed_commands": 100 - 3 - 96}
+
+
+@st.composite
+def _traces(draw):
+    """A run as the filter serves it, with the truth: nominals lost before the filter matched the planner,
+    k queued behind its first answer (dropped there; 0 for an older filter, which answers each), then
+    events: an answer that skipped d older queued nominals (d = 0 for an older filter), a nominal lost on
+    the way, a status-timer fallback (a cmd that answers nothing; only with a newer filter, whose answers
+    carry nominal_dropped_now), a status-only diagnostic."""
+    newer = draw(st.booleans())
+    lost_at_startup = draw(st.integers(0, 4))
+    first_drops = draw(st.integers(0, 4)) if newer else 0
+    drop = st.integers(0, 3) if newer else st.just(0)
+    kinds = [st.tuples(st.just("answer"), drop), st.just(("lost", 0)), st.just(("status", 0))]
+    if newer:
+        kinds.append(st.just(("timer", 0)))
+    events = draw(st.lists(st.one_of(*kinds), max_size=40))
+    return newer, lost_at_startup, first_drops, events
+
+
+@settings(max_examples=200, deadline=None)
+@given(_traces())
+def test_missed_counts_exactly_the_nominals_that_got_no_answer_and_no_reported_drop(trace):
+    newer, lost_at_startup, first_drops, events = trace
+    total = first_drops
+    keys = (lambda now: {"nominal_dropped": str(total), "nominal_dropped_now": str(now)}) if newer else (lambda now: {})
+    diags = [{"status_code": "0", "cmd": "0,0"} | keys(first_drops)]
+    nominals = lost_at_startup + first_drops + 1
+    cmds, lost_later = 1, 0
+    for kind, d in events:
+        if kind == "answer":
+            total += d
+            nominals += d + 1
+            cmds += 1
+            diags.append({"status_code": "0", "cmd": "0,0"} | keys(d))
+        elif kind == "lost":
+            nominals += 1
+            lost_later += 1
+        elif kind == "timer":
+            cmds += 1
+            diags.append({"status_code": "13", "cmd": "0,0", "nominal_dropped": str(total)})
+        else:
+            diags.append({"status_code": "0"} | ({"nominal_dropped": str(total)} if newer else {}))
+    # the recorder: every nominal pending when the first cmd arrived, but the one it answered
+    out = command_accounting(nominals, cmds, lost_at_startup + first_drops, diags)
+    assert out["missed_commands"] == lost_later
+    assert out["nominals_dropped"] == total
+    assert out["timer_commands"] == sum(kind == "timer" for kind, _ in events)
+
+
+# ---------------------------------------------------------------- run.png: the intervention zoom
+
+def test_intervention_window_spans_the_changes_with_a_margin():
+    t = np.arange(400) * 0.05
+    on = (t >= 5.0) & (t <= 7.0)
+    assert plots.intervention_window(t, on, 19.95) == pytest.approx((4.0, 8.0))          # margin: at least 1 s
+    on = (t >= 2.0) & (t <= 12.0)
+    assert plots.intervention_window(t, on, 19.95) == pytest.approx((0.5, 13.5))         # 15 % of 10 s
+    on = t >= 19.0
+    assert plots.intervention_window(t, on, 19.95) == pytest.approx((18.0, 19.95))       # clipped to the run
+    assert plots.intervention_window(t, np.zeros(400, bool), 19.95) is None
+
+
+def test_intervening_runs_cover_each_changed_command():
+    t = np.arange(6) * 0.1
+    runs = plots.intervening_runs(t, np.array([False, True, True, False, True, True]), 0.1)
+    np.testing.assert_allclose(runs, [(0.05, 0.25), (0.35, 0.55)])
+    assert plots.intervening_runs(t, np.zeros(6, bool), 0.1) == []
+
+
+def _figure(tmp_path, monkeypatch, diags, world=None, note=None):
+    figs = []
+    monkeypatch.setattr(plots.plt, "close", figs.append)
+    world = world or DoubleIntegratorWorld()
+    traj = np.zeros((len(diags), len(world.state_names)))
+    plots.plot_run(tmp_path / "run.png", world, traj, diags, clearance=[1.0] * len(diags),
+                   input_box=(["ax", "ay"], np.array([-0.5, -0.5]), np.array([0.5, 0.5])), note=note)
+    (fig,) = figs
+    return fig
+
+
+def test_run_png_zooms_on_the_window_where_the_filter_intervened(tmp_path, monkeypatch):
+    changed = set(range(100, 120))             # t = 5.0 .. 5.95 s of a 20 s run
+    diags = [dict(_diag("0", "stop", "0.25,0.0" if k in changed else "0.0,0.0", "0.0,0.0",
+                        intervening=str(k in changed)), _t=k * 0.05) for k in range(400)]
+    fig = _figure(tmp_path, monkeypatch, diags)
+    assert fig._suptitle.get_text().startswith("the filter intervened on 20 of 400 commands, between t = 5.00 and 5.95 s")
+    zoom = {ax.get_title(): ax for ax in fig.axes if ax.get_title().startswith("zoom:")}
+    assert set(zoom) == {"zoom: selected_policy, changed commands in red", "zoom: intervention per input",
+                         "zoom: certificate and true clearance"}
+    for ax in zoom.values():
+        assert ax.get_xlim() == pytest.approx((4.0, 6.95))
+    # intervention normalised by the half-width (0.25 / 0.5), the zoom's y-range fitted to it
+    lo, hi = zoom["zoom: intervention per input"].get_ylim()
+    assert lo < 0.0 and 0.5 < hi < 0.6
+    # the selected_policy panels mark the changed steps: one band over the 20 changed commands
+    bands = [p for p in zoom["zoom: selected_policy, changed commands in red"].patches
+             if p.get_label() == "steps where the filter changed the command"]
+    assert len(bands) == 1
+    full = next(ax for ax in fig.axes if ax.get_title().startswith("selected_policy"))
+    (red,) = [ln for ln in full.lines if ln.get_label() == "intervening True (command changed)"]
+    np.testing.assert_allclose(red.get_xdata(), [k * 0.05 for k in sorted(changed)])
+
+
+def test_run_png_says_when_the_filter_never_intervened(tmp_path, monkeypatch):
+    diags = [dict(_diag("0", "stop", "0.0,0.0", "0.0,0.0", intervening="False"), _t=k * 0.05) for k in range(50)]
+    fig = _figure(tmp_path, monkeypatch, diags)
+    assert fig._suptitle.get_text() == "the filter never intervened: none of the 50 commands was changed (no zoom row)"
+    assert not [ax for ax in fig.axes if ax.get_title().startswith("zoom:")]
+    fig = _figure(tmp_path, monkeypatch, diags, note="run FAILED: simulator killed by SIGKILL")
+    assert fig._suptitle.get_text().splitlines()[1] == "run FAILED: simulator killed by SIGKILL"

@@ -1,0 +1,81 @@
+"""The replay's input realignment: the node may answer a nominal with a state the recorder got after it.
+
+Synthetic bags: the node's answers are computed here with the shipped double-integrator filter from a
+known state, and the bag's message order is chosen, so what the replay must report is known.
+"""
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+
+from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
+
+from plcbf_ros.core.snapshot import make_snapshot  # noqa: E402
+from plcbf_ros.launch.metadata import RUN_METADATA, run_metadata  # noqa: E402
+from plcbf_ros.replay import offline as rp  # noqa: E402
+from plcbf_ros.ros import conversions as conv  # noqa: E402
+from plcbf_ros.ros.bag import BagWriter  # noqa: E402
+
+CONFIG = Path(__file__).resolve().parents[2] / "config"
+NAMES = ["px", "py", "vx", "vy"]
+OBSTACLE = np.array([[0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]])
+X_OLD, X_NEW = np.array([-5.0, 0.2, 1.5, 0.0]), np.array([-4.0, 0.1, 1.2, 0.0])   # both make it intervene
+U_NOM = np.array([0.5, 0.0])
+
+
+def _bag(tmp_path, filt, used_state, order):
+    """``order``: the messages as the recorder logged them; the answer is computed from ``used_state``."""
+    cfg = tmp_path / "cfg"
+    cfg.mkdir(exist_ok=True)
+    shutil.copy(CONFIG / "double_integrator.yaml", cfg / "params.yaml")
+    shutil.copy(CONFIG / "double_integrator_library.yaml", cfg / "double_integrator_library.yaml")
+    u, info = filt.step(used_state, make_snapshot(OBSTACLE, 1.0, filt.spec.max_obstacles), U_NOM)
+    values = {"status_code": int(info.status), "nominal": U_NOM, "cmd": np.asarray(u),
+              "selected_policy": filt.policy_names[int(info.selected)]}
+    msgs = {"old": ("/state", conv.joint_state_from_state(X_OLD, NAMES, None)),
+            "new": ("/state", conv.joint_state_from_state(X_NEW, NAMES, None)),
+            "nominal": ("/nominal_cmd", conv.command_to_msg(U_NOM)),
+            "answer": ("/diagnostics", DiagnosticArray(status=[conv.diagnostic_status(
+                "safety_filter: PL-CBF safety filter", "/sf", 0, "ok", values)]))}
+    path = tmp_path / "run.mcap"
+    with BagWriter(path) as bag:
+        bag.add_metadata(RUN_METADATA, run_metadata("double_integrator", cfg / "params.yaml", -1))
+        bag.write_msg("/obstacles", conv.obstacles_to_cloud(OBSTACLE, "map", None), 1)
+        for t, name in enumerate(order, start=2):
+            bag.write_msg(*msgs[name], t)
+    return path, np.asarray(u)
+
+
+def test_the_two_states_give_different_commands(di_shipped):
+    snap = make_snapshot(OBSTACLE, 1.0, di_shipped.spec.max_obstacles)
+    u_old, u_new = (np.asarray(di_shipped.step(x, snap, U_NOM)[0]) for x in (X_OLD, X_NEW))
+    assert np.max(np.abs(u_old - U_NOM)) > 1e-3 and np.max(np.abs(u_old - u_new)) > 1e-3
+
+
+def test_in_order_bag_needs_no_realignment(tmp_path, di_shipped):
+    bag, _ = _bag(tmp_path, di_shipped, X_OLD, ["old", "nominal", "answer", "new"])
+    report = rp.compare(bag)
+    assert report.passed and report.compared == 1 and report.realigned == 0
+
+
+def test_state_logged_after_the_nominal_is_realigned(tmp_path, di_shipped):
+    """The node had the new state before the nominal; the recorder logged it after."""
+    bag, _ = _bag(tmp_path, di_shipped, X_NEW, ["old", "nominal", "new", "answer"])
+    report = rp.compare(bag)
+    assert report.passed and report.compared == 1 and report.realigned == 1, report.summary()
+
+
+def test_a_state_the_bag_never_had_is_a_difference(tmp_path, di_shipped):
+    bag, u = _bag(tmp_path, di_shipped, np.array([-4.5, 0.3, 1.8, 0.0]), ["old", "nominal", "new", "answer"])
+    report = rp.compare(bag)
+    assert not report.passed and report.realigned == 0 and len(report.differences) == 1
+    assert report.differences[0].recorded_cmd == pytest.approx(list(u))
+
+
+def test_answer_logged_before_its_nominal_is_still_compared(tmp_path, di_shipped):
+    """A busy recorder serves its subscriptions in its own order: the answer can be logged first."""
+    bag, _ = _bag(tmp_path, di_shipped, X_OLD, ["old", "answer", "nominal", "new"])
+    report = rp.compare(bag)
+    assert report.passed and report.compared == 1 and report.unmatched_nominal == 0, report.summary()
