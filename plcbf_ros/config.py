@@ -12,23 +12,16 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from .methods.base import QP_BACKENDS, FilterSpec, make_params
-from . import methods
+from . import methods, parameters
+from .methods.base import FilterSpec, make_params
 from .models import make_model
+from .parameters import ConfigError
 from .policies import build_library
-from .core.rollout import INTEGRATORS
 
-FILTER_KEYS = {
-    "method": str, "model": str, "model_params": dict, "library_file": str, "library": list, "horizon": float, "dt": float,
-    "integrator": str, "alpha": float, "qp_backend": str, "qp_solver": str, "robot_radius": float,
-    "max_obstacles": int, "max_plan": int, "halfplanes": list, "state_lower": list, "state_upper": list,
-    "fallback_command": list, "unroll": int, "max_path": int, "library_count": int, "tangent_layout": str, "verify_step": bool, "rollout_output": str, "obstacle_box": list, "gradient": str, "policy_hold": str,
-    "barrier_margin": float, "cbf_condition": str,
-}
-
-
-class ConfigError(ValueError):
-    """A configuration error; the message names the offending key."""
+# The key tables, views of the one parameter table (parameters.SCHEMA): filter keys {name: type}, and the
+# node's own keys (topics, QoS, timeouts, ...), which the core ignores.
+FILTER_KEYS = parameters.filter_keys()
+NODE_ONLY_KEYS = frozenset(parameters.names("node"))
 
 
 def _search_dirs(base_dir):
@@ -96,21 +89,6 @@ def load_library_entries(path) -> list:
     return data["policies"]
 
 
-def _typed(cfg, key, typ, default):
-    val = cfg.get(key, default)
-    if typ is float:
-        if isinstance(val, bool) or not isinstance(val, (int, float)):
-            raise ConfigError(f"{key}: must be a number, got {val!r}")
-        return float(val)
-    if typ is int:
-        if isinstance(val, bool) or not isinstance(val, int):
-            raise ConfigError(f"{key}: must be an integer, got {val!r}")
-        return val
-    if not isinstance(val, typ):
-        raise ConfigError(f"{key}: must be a {typ.__name__}, got {val!r}")
-    return val
-
-
 def override_count(entries, count: int, key: str = "library") -> list:
     """A copy of the library entries with ``count`` set on every entry that has one (library_count)."""
     if isinstance(count, bool) or not isinstance(count, int) or count < 1:
@@ -127,116 +105,91 @@ def build_filter(cfg: dict, base_dir=None, extra_keys=()):
     """Validate a filter configuration mapping and build the filter of its ``method`` (default pl_cbf:
     a SafetyFilter; see plcbf_ros.methods).
 
-    Keys: model, model_params, library_file | library, horizon [s], dt [s], integrator, alpha,
-    qp_backend, qp_solver, robot_radius, max_obstacles, max_plan, halfplanes (flat list of
-    [nx, ny, nz, offset] quadruples), state_lower/state_upper (n values, null for none),
-    fallback_command (m values), unroll, and the keys of FILTER_KEYS documented in the README
-    (library_count, max_path, tangent_layout, verify_step, rollout_output, obstacle_box, gradient,
-    policy_hold, barrier_margin, cbf_condition). Unknown keys are errors unless listed in extra_keys.
+    Every key of parameters.SCHEMA (kinds 'filter' and 'method') is checked there, one check per key,
+    and absent keys take its default; here: unknown keys (errors unless listed in extra_keys), keys of
+    another method (accepted at their default only, so a node that declares every parameter can pass them
+    all), and what spans keys (horizon >= dt, the library, list lengths by the model's sizes).
     """
     if not isinstance(cfg, dict):
         raise ConfigError("filter configuration must be a mapping")
-    method = _typed(cfg, "method", str, "pl_cbf")
-    if method not in methods.METHODS:
-        raise ConfigError(f"method: unknown '{method}' (known: {sorted(methods.METHODS)})")
-    known = set(FILTER_KEYS) | methods.all_method_keys() | set(extra_keys)
+    own_keys = set(parameters.names("filter")) | set(parameters.names("method"))
+    known = own_keys | set(extra_keys)
     unknown = set(cfg) - known
     if unknown:
         key = sorted(unknown)[0]
         near = difflib.get_close_matches(key, sorted(known | NODE_ONLY_KEYS), n=1, cutoff=0.75)
         hint = f"; did you mean '{near[0]}'?" if near else ""
         raise ConfigError(f"{key}: unknown parameter{hint} (filter parameters: {sorted(FILTER_KEYS)}; method "
-                          f"parameters: {sorted(methods.all_method_keys())}; node parameters: {sorted(extra_keys)})")
-    own = methods.method_keys(method)
-    for key in sorted(set(cfg) & (methods.all_method_keys() | set(methods.PL_CBF_ONLY_KEYS))):
-        if key in own or (key in methods.PL_CBF_ONLY_KEYS and (method in ("pl_cbf", "pcbf")
-                                                               or cfg[key] == methods.PL_CBF_ONLY_KEYS[key])):
-            continue      # a PL-CBF-only key at its default (-p verify_step:=false) is harmless
-        raise ConfigError(f"{key}: does not apply to method '{method}' (its own keys: {sorted(own) or 'none'})")
-    options = {methods.short_name(method, key): _typed(cfg, key, typ, default)
-               for key, (typ, default, _) in methods.METHOD_OPTIONS[method].items()}
-    if "model" not in cfg:
+                          f"parameters: {sorted(parameters.names('method'))}; node parameters: {sorted(extra_keys)})")
+    v = {key: parameters.value(cfg, key) for key in parameters.SCHEMA if key in own_keys}
+    method = v["method"]
+    for key in sorted(set(cfg) & own_keys):
+        applies = parameters.SCHEMA[key].methods
+        if applies and method not in applies and v[key] != parameters.SCHEMA[key].default:
+            mine = sorted(parameters.method_keys(method))
+            raise ConfigError(f"{key}: does not apply to method '{method}' (only to {list(applies)}; its own keys: "
+                              f"{mine or 'none'})")
+    options = {methods.short_name(method, key): v[key] for key in methods.METHOD_OPTIONS[method]}
+    if v["model"] is None:
         raise ConfigError("model: missing")
     try:
-        model = make_model(_typed(cfg, "model", str, None), **_typed(cfg, "model_params", dict, {}))
-    except ConfigError:
-        raise
+        model = make_model(v["model"], **v["model_params"])
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
-    dt = _typed(cfg, "dt", float, 0.05)
-    horizon = _typed(cfg, "horizon", float, 2.0)
-    if not dt > 0:
-        raise ConfigError(f"dt: must be > 0, got {dt}")
+    dt, horizon = v["dt"], v["horizon"]
     if not horizon >= dt:
         raise ConfigError(f"horizon: must be >= dt ({dt}), got {horizon}")
-    integrator = _typed(cfg, "integrator", str, "rk4")
-    if integrator not in INTEGRATORS:
-        raise ConfigError(f"integrator: unknown '{integrator}' (known: {list(INTEGRATORS)})")
-    backend = _typed(cfg, "qp_backend", str, "closed_form")
-    if backend not in QP_BACKENDS:
-        raise ConfigError(f"qp_backend: unknown '{backend}' (known: {list(QP_BACKENDS)})")
-    alpha = _typed(cfg, "alpha", float, 1.0)
-    if not alpha > 0:
-        raise ConfigError(f"alpha: must be > 0, got {alpha}")
-    if "library" in cfg:
-        entries, key = cfg["library"], "library"
-    elif "library_file" in cfg:
-        lib_path = resolve_path(_typed(cfg, "library_file", str, None), base_dir)
+    if v["library"] is not None:
+        entries, key = v["library"], "library"
+    elif v["library_file"] is not None:
+        lib_path = resolve_path(v["library_file"], base_dir)
         entries, key = load_library_entries(lib_path), f"library_file({lib_path.name}).policies"
     else:
         raise ConfigError("library_file: missing (or give 'library' inline)")
-    if _typed(cfg, "unroll", int, 1) < 1:
-        raise ConfigError(f"unroll: must be an integer >= 1 (lax.scan unroll factor), got {cfg['unroll']!r}")
-    count = _typed(cfg, "library_count", int, 0)
-    if count:
-        entries = override_count(entries, count, key)
-    entries = _method_entries(method, cfg, entries, key)
+    if v["library_count"]:
+        entries = override_count(entries, v["library_count"], key)
+    entries = _method_entries(method, v, entries, key)
     try:
-        library = build_library(entries, model, default_alpha=alpha, key=key)
+        library = build_library(entries, model, default_alpha=v["alpha"], key=key)
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
-    hp = _typed(cfg, "halfplanes", list, [])
+    hp = v["halfplanes"]
     if len(hp) % 4:
         raise ConfigError(f"halfplanes: flat list of [nx, ny, nz, offset] quadruples, got {len(hp)} numbers")
 
     def bounds(key):
-        raw = cfg.get(key)
+        raw = v[key]
         if raw is None:
             return None
-        if not isinstance(raw, list) or len(raw) != model.n:
+        if len(raw) != model.n:
             raise ConfigError(f"{key}: must list {model.n} values (null for none) in order {list(model.state_names)}")
         default = -np.inf if key == "state_lower" else np.inf
-        return [default if v is None else float(v) for v in raw]
+        return [default if x is None else float(x) for x in raw]
 
-    fallback = cfg.get("fallback_command")
-    if fallback is not None and (not isinstance(fallback, list) or len(fallback) != model.m):
+    fallback = v["fallback_command"]
+    if fallback is not None and len(fallback) != model.m:
         raise ConfigError(f"fallback_command: must list {model.m} values in order {list(model.input_names)}")
     try:
-        params = make_params(model, library, robot_radius=_typed(cfg, "robot_radius", float, 0.0),
+        params = make_params(model, library, robot_radius=v["robot_radius"],
                              halfplanes=np.asarray(hp, float).reshape(-1, 4) if hp else None,
                              state_lower=bounds("state_lower"), state_upper=bounds("state_upper"),
-                             fallback_u=fallback, barrier_margin=_typed(cfg, "barrier_margin", float, 0.0),
-                             obstacle_box=cfg.get("obstacle_box"))
+                             fallback_u=fallback, barrier_margin=v["barrier_margin"],
+                             obstacle_box=v["obstacle_box"])
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
     spec = FilterSpec(model=model, library=library, horizon_steps=int(round(horizon / dt)), dt=dt,
-                      integrator=integrator, max_obstacles=_typed(cfg, "max_obstacles", int, 8),
-                      max_plan=_typed(cfg, "max_plan", int, 1), max_path=_typed(cfg, "max_path", int, 1),
-                      unroll=_typed(cfg, "unroll", int, 1),
-                      qp_backend=backend, qp_solver=_typed(cfg, "qp_solver", str, "osqp"),
-                      gradient=_typed(cfg, "gradient", str, "lie"),
-                      policy_hold=_typed(cfg, "policy_hold", str, "zoh"),
-                      cbf_condition=_typed(cfg, "cbf_condition", str, "continuous"),
-                      tangent_layout=_typed(cfg, "tangent_layout", str, "auto"),
-                      verify_step=_typed(cfg, "verify_step", bool, False),
-                      rollout_output=_typed(cfg, "rollout_output", str, "states"))
+                      integrator=v["integrator"], max_obstacles=v["max_obstacles"], max_plan=v["max_plan"],
+                      max_path=v["max_path"], unroll=v["unroll"], qp_backend=v["qp_backend"],
+                      qp_solver=v["qp_solver"], gradient=v["gradient"], policy_hold=v["policy_hold"],
+                      cbf_condition=v["cbf_condition"], tangent_layout=v["tangent_layout"],
+                      verify_step=v["verify_step"], rollout_output=v["rollout_output"])
     try:
         return methods.build(method, spec, params, options)
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
 
 
-def _method_entries(method: str, cfg: dict, entries, key: str) -> list:
+def _method_entries(method: str, v: dict, entries, key: str) -> list:
     """The library entries a method uses: all of them, or the named backup (and nominal) policies."""
     use = methods.POLICY_USE[method]
     if use == "library":
@@ -244,9 +197,9 @@ def _method_entries(method: str, cfg: dict, entries, key: str) -> list:
     if not isinstance(entries, list):
         raise ConfigError(f"{key}: must be a non-empty list of policies")
     names = [e.get("name") for e in entries if isinstance(e, dict)]
-    wanted = [("backup_policy", _typed(cfg, "backup_policy", str, ""))]
+    wanted = [("backup_policy", v["backup_policy"])]
     if use == "backup+nominal":
-        wanted.append(("nominal_policy", _typed(cfg, "nominal_policy", str, "nominal")))
+        wanted.append(("nominal_policy", v["nominal_policy"]))
     out = []
     for k, name in wanted:
         if not name:
@@ -273,15 +226,3 @@ def load_filter(path, node_name: str = "safety_filter", overrides=None):
         else:
             params[k] = v
     return build_filter(params, base_dir=path.parent, extra_keys=NODE_ONLY_KEYS)
-
-
-# Parameters that belong to the ROS node (topics, QoS, timeouts), ignored by the core.
-NODE_ONLY_KEYS = {
-    "state_topic", "obstacles_topic", "friction_topic", "nominal_topic", "plan_topic", "path_topic", "cmd_topic",
-    "state_qos", "obstacles_qos", "friction_qos", "nominal_qos", "state_timeout", "obstacles_timeout",
-    "friction_timeout", "nominal_timeout", "fallback_mode", "rollout_marker_period", "status_period",
-    "frame_id", "use_sim_time", "warn_throttle", "filter", "executor", "realtime_priority", "config_dir",
-    "mode", "predict_state_to_now", "obstacles_durability", "lifecycle",
-    "position_max", "speed_max", "obstacle_radius_max", "obstacle_speed_max", "friction_min", "friction_max",
-    "sensing_range", "overload_policy", "clock_jump_threshold",
-}

@@ -1,15 +1,24 @@
-"""Helpers shared by the nodes: parameters as a nested dict, QoS by name, the jazzy main loop."""
+"""Helpers shared by the nodes: parameter declaration from the schema, parameters as a nested dict, QoS by
+name, the jazzy main loop."""
 from __future__ import annotations
 
+import math
 import os
+import re
 import sys
 
 import rclpy
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy.executors import ExternalShutdownException
+from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-QOS_NAMES = ("reliable", "best_effort")
-DURABILITY_NAMES = ("volatile", "transient_local")
+from .. import parameters as schema
+from ..parameters import DURABILITY_NAMES, QOS_NAMES
+
+INT64_MAX = 2 ** 63 - 1
+_STATIC_TYPES = {float: Parameter.Type.DOUBLE, int: Parameter.Type.INTEGER, bool: Parameter.Type.BOOL,
+                 str: Parameter.Type.STRING}
 
 
 def qos_by_name(name: str, key: str, depth: int = 10, durability: str = "volatile",
@@ -36,20 +45,101 @@ def declare_defaults(node, defaults: dict) -> None:
             node.declare_parameter(name, value)
 
 
-def parameters_as_dict(node, skip=("use_sim_time", "start_type_description_service")) -> dict:
-    """All declared parameters, dotted names rebuilt into nested dicts (model_params.a_max)."""
+def plain_value(value):
+    """A parameter value as plain Python (rclpy gives arrays as array.array)."""
+    if isinstance(value, (list, tuple)) or type(value).__name__ == "array":
+        return list(value)
+    return value
+
+
+def descriptor(p: schema.Param, managed: bool = False, ranged: bool = True) -> ParameterDescriptor:
+    """The ParameterDescriptor of schema entry ``p``: description (with unit), the range where one exists
+    (``ranged``), the choices and methods in ``additional_constraints``; read_only unless live (on a
+    managed node structural parameters stay writable: they change while unconfigured, and the node refuses
+    them while configured); dynamic typing for lists (ROS arrays of ints or doubles) and when not ``ranged``
+    (a value the schema refused: declared as given, reported by the start-up / configure validation)."""
+    text = re.sub(r"\[([^\]]+)\]\([^)]*\)", r"\1", p.description) + (f" [{p.unit}]" if p.unit else "")
+    limits = []
+    if p.choices:
+        limits.append("one of: " + ", ".join(p.choices))
+    if p.has_range:
+        limits.append("must be " + schema._bound_text(p))
+    if p.methods:
+        limits.append("applies to method(s): " + ", ".join(p.methods) + " (others: default only)")
+    if not p.live:
+        limits.append("changes only while unconfigured (configure applies it)" if managed else
+                      "read-only: fixed at start-up (parameters file or -p); restart the node to change it")
+    d = ParameterDescriptor(name=p.name, description=text, additional_constraints="; ".join(limits),
+                            read_only=not p.live and not managed)
+    if p.type is list or not ranged:
+        d.dynamic_typing = True
+    elif p.has_range and p.type is float:
+        d.floating_point_range = [FloatingPointRange(from_value=-math.inf if p.low is None else float(p.low),
+                                                     to_value=math.inf if p.high is None else float(p.high),
+                                                     step=0.0)]
+    elif p.has_range and p.type is int:
+        d.integer_range = [IntegerRange(from_value=-INT64_MAX if p.low is None else int(p.low),
+                                        to_value=INT64_MAX if p.high is None else int(p.high), step=0)]
+    return d
+
+
+def declare_schema(node, managed: bool = False) -> set:
+    """Declare every parameter of parameters.SCHEMA that the node declares, with its default or its
+    override (--params-file, -p, parameter_overrides=), integers accepted for doubles, and its descriptor;
+    then every other override (``model_params.<name>``; an unknown name is declared too, so that the
+    node's validation reports it with the nearest known name). Returns the names the overrides gave."""
+    overrides = node._parameter_overrides      # rclpy: {name: Parameter} of this node
+    for p in schema.SCHEMA.values():
+        if p.declared != "node" or node.has_parameter(p.name):
+            continue
+        value = plain_value(overrides[p.name].value) if p.name in overrides else p.default
+        try:
+            value, ranged = schema.check(p.name, value), True
+        except schema.ConfigError:
+            ranged = False
+        if value is None or value == []:         # no value: a parameter declared without one (unset)
+            if p.type is list or not ranged:
+                node.declare_parameter(p.name, None, descriptor(p, managed, ranged), ignore_override=True)
+            else:
+                node.declare_parameter(p.name, _STATIC_TYPES[p.type], descriptor(p, managed), ignore_override=True)
+        else:
+            node.declare_parameter(p.name, value, descriptor(p, managed, ranged), ignore_override=True)
+    for name, param in overrides.items():
+        if node.has_parameter(name):
+            continue
+        top = name.split(".")[0]
+        if top in schema.SCHEMA and schema.SCHEMA[top].declared == "dotted":
+            text = f"'{name[len(top) + 1:]}' of {top}: {schema.SCHEMA[top].description}"
+        else:
+            text = "not a parameter of this node (reported at start-up)"
+        node.declare_parameter(name, param.value, ParameterDescriptor(
+            name=name, description=text, dynamic_typing=True, read_only=not managed))
+    return set(overrides)
+
+
+def integers_as_doubles(changes: list) -> list:
+    """A pre-set-parameters callback: an integer given for a double parameter of the schema becomes that
+    double (``ros2 param set /safety_filter alpha 1``), as in a parameters file."""
+    out = []
+    for param in changes:
+        p = schema.SCHEMA.get(param.name)
+        if p is not None and p.type is float and param.type_ == Parameter.Type.INTEGER:
+            param = Parameter(param.name, value=float(param.value))
+        out.append(param)
+    return out
+
+
+def parameters_as_dict(node, skip=schema.RCLPY_OWN) -> dict:
+    """All declared parameters that have a value, dotted names rebuilt into nested dicts (model_params.a_max)."""
     out: dict = {}
     for name, param in node._parameters.items():
-        if name in skip:
+        if name in skip or param.value is None:
             continue
         parts = name.split(".")
         d = out
         for p in parts[:-1]:
             d = d.setdefault(p, {})
-        value = param.value
-        if isinstance(value, (list, tuple)) or type(value).__name__ == "array":
-            value = list(value)
-        d[parts[-1]] = value
+        d[parts[-1]] = plain_value(param.value)
     return out
 
 

@@ -38,7 +38,7 @@ class SafetyFilterNode(SafetyFilterBody, Node):
     """The plain node: configured, compiled and active from construction (StartupError otherwise)."""
 
     def __init__(self, **kwargs):
-        super().__init__("safety_filter", automatically_declare_parameters_from_overrides=True, **kwargs)
+        super().__init__("safety_filter", **kwargs)      # parameters: declared by _declare (the schema)
         self._declare()
         self._load()
         self._open(self.create_publisher)

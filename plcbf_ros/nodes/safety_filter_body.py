@@ -21,49 +21,24 @@ from std_msgs.msg import Float64, Float64MultiArray, String
 from std_srvs.srv import SetBool
 from visualization_msgs.msg import MarkerArray
 
+from .. import parameters as schema
 from ..config import ConfigError, build_filter, NODE_ONLY_KEYS
 from ..core.status import Status
 from ..ros import conversions as conv
-from ..runtime import FALLBACK_MODES, MODES, Decision, FilterRuntime, Plausibility, StatusLog, decision_values
-from .common import (StartupError, check_realtime_priority, declare_defaults, now_s, parameters_as_dict,
+from ..runtime import Decision, FilterRuntime, Plausibility, StatusLog, decision_values
+from .common import (StartupError, declare_schema, integers_as_doubles, now_s, parameters_as_dict, plain_value,
                      qos_by_name, set_realtime_priority)
 
-NODE_DEFAULTS = {
-    "state_topic": "state", "obstacles_topic": "obstacles", "friction_topic": "friction",
-    "nominal_topic": "nominal_cmd", "plan_topic": "nominal_plan", "path_topic": "nominal_path", "cmd_topic": "cmd",
-    "state_qos": "reliable", "obstacles_qos": "reliable", "friction_qos": "reliable", "nominal_qos": "reliable",
-    "state_timeout": 0.5, "obstacles_timeout": 0.0, "friction_timeout": 0.0, "nominal_timeout": 0.5,
-    "fallback_mode": "safest_policy", "rollout_marker_period": 0.2, "status_period": 0.5,
-    "frame_id": "map", "warn_throttle": 2.0, "executor": "lean", "realtime_priority": 0,
-    "config_dir": "",      # folder that relative file parameters (library_file) are resolved from first
-    "mode": "filter",      # filter | shadow | pass_through (runtime.MODES)
-    "predict_state_to_now": False,   # advance the state by its header age before filtering (core/predict.py)
-    "obstacles_durability": "volatile",   # volatile | transient_local (a static map published once)
-    "sensing_range": 0.0,  # m: > 0 adds the sensing disk (around the rollouts' start) to ~/rollouts
-    "lifecycle": False,    # true: a managed node (safety_filter_lifecycle.py), read by main() only
-    # physical bounds of finite inputs (runtime.Plausibility; 0 disables one): outside them the input is
-    # rejected with a reason naming the field and the fallback is published
-    "position_max": 1.0e4, "speed_max": 200.0, "obstacle_radius_max": 100.0, "obstacle_speed_max": 200.0,
-    "friction_min": 0.01, "friction_max": 3.0,
-    # nominal commands arriving faster than the filter answers: 'newest' answers only the newest queued one
-    # (the older ones are counted in /diagnostics as nominal_dropped), 'every' answers each in order
-    "overload_policy": "newest",
-    # s: with use_sim_time, node time advancing more than this between two callbacks is a forward clock
-    # jump (0: not detected); a backward jump is always detected. Either drops the timed inputs (runtime.py).
-    "clock_jump_threshold": 1.0,
-}
+# The node's own parameters and their defaults, and the ones ``ros2 param set`` may change while the node
+# runs (filter values swapped into the compiled step, same shapes, no recompilation; node settings): views
+# of the one parameter table, plcbf_ros/parameters.py (a new parameter is one entry there).
+NODE_DEFAULTS = {n: schema.SCHEMA[n].default for n in schema.names("node", declared="node")}
 PLAUSIBILITY_KEYS = ("position_max", "speed_max", "obstacle_radius_max", "obstacle_speed_max", "friction_min",
                      "friction_max")
-
-# Parameters accepted by ``ros2 param set`` while running: filter values swapped into the compiled step
-# (same shapes, no recompilation) and node settings.
-LIVE_FILTER_KEYS = ("alpha", "robot_radius", "barrier_margin")
-LIVE_NODE_KEYS = ("state_timeout", "obstacles_timeout", "friction_timeout", "nominal_timeout", "mode",
-                  "warn_throttle", "rollout_marker_period", "sensing_range", "clock_jump_threshold")
+LIVE_FILTER_KEYS = schema.names("filter", live=True) + schema.names("method", live=True)
+LIVE_NODE_KEYS = schema.names("node", live=True)
 LIVE_KEYS = LIVE_FILTER_KEYS + LIVE_NODE_KEYS
 
-EXECUTORS = ("lean", "single")     # lean: nodes/lean_spin.py; single: rclpy's SingleThreadedExecutor
-OVERLOAD_POLICIES = ("newest", "every")
 NEWEST_QUEUE_DEPTH = 1000          # nominal subscription depth under 'newest' ('every': 10)
 RATE_WINDOW_S = 1.0                # node time over which nominal_rate_hz / answer_rate_hz are counted
 
@@ -94,7 +69,9 @@ class SafetyFilterBody:
     """
 
     def _declare(self):
-        declare_defaults(self, NODE_DEFAULTS)
+        """Every parameter of the schema declared with its descriptor (nodes/common.py declare_schema)."""
+        self._given = declare_schema(self, managed=getattr(self, "managed", False))
+        self.add_pre_set_parameters_callback(integers_as_doubles)
         self.filter = self.runtime = None
         self.active = True             # the managed node answers nominal commands only while active
         self.defer_extras = False      # set by main() when the lean loop spins the node
@@ -118,7 +95,7 @@ class SafetyFilterBody:
                                     clock_jump_threshold=self._forward_jump_threshold())
         except (ConfigError, ValueError) as exc:
             msg = str(exc)
-            if all(k in NODE_DEFAULTS for k in params):     # nothing from a params file at all
+            if all(k.split(".")[0] in NODE_ONLY_KEYS for k in self._given):   # nothing from a params file at all
                 name = self.get_name()
                 msg += (f" (no filter parameters reached node '{self.get_fully_qualified_name()}': a --params-file "
                         f"block must be keyed '/**/{name}' (any namespace) or by this fully qualified name)")
@@ -211,46 +188,16 @@ class SafetyFilterBody:
         gc.collect()
 
     def _validate_node_params(self):
+        """Each node key by the schema (parameters.check), then what spans keys or needs the file system."""
         for k in NODE_DEFAULTS:
-            if k.endswith("_topic") and (not isinstance(self.cfg[k], str) or not self.cfg[k]):
-                raise ConfigError(f"{k}: must be a non-empty topic name, got {self.cfg[k]!r}")
-        for k in ("state", "obstacles", "friction", "nominal"):
-            v = self.cfg[f"{k}_timeout"]
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or v < 0:
-                raise ConfigError(f"{k}_timeout: must be a number >= 0 (0 disables), got {v!r}")
+            self.cfg[k] = schema.check(k, self.cfg[k])
+        for k in schema.INPUTS:
             qos_by_name(self.cfg[f"{k}_qos"], f"{k}_qos")
         qos_by_name(self.cfg["obstacles_qos"], "obstacles_qos", durability=self.cfg["obstacles_durability"],
                     durability_key="obstacles_durability")
-        if not isinstance(self.cfg["frame_id"], str) or not self.cfg["frame_id"]:
-            raise ConfigError(f"frame_id: must be a non-empty frame name, got {self.cfg['frame_id']!r}")
         cdir = self.cfg["config_dir"]
-        if not isinstance(cdir, str) or (cdir and not os.path.isdir(os.path.expanduser(cdir))):
+        if cdir and not os.path.isdir(os.path.expanduser(cdir)):
             raise ConfigError(f"config_dir: must be an existing folder or '' (none), got {cdir!r}")
-        if self.cfg["overload_policy"] not in OVERLOAD_POLICIES:
-            raise ConfigError(f"overload_policy: unknown '{self.cfg['overload_policy']}' (known: "
-                              f"{list(OVERLOAD_POLICIES)})")
-        v = self.cfg["clock_jump_threshold"]
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 <= v < np.inf:
-            raise ConfigError(f"clock_jump_threshold: must be a number of seconds >= 0 (0: forward jumps not "
-                              f"detected), got {v!r}")
-        if self.cfg["executor"] not in EXECUTORS:
-            raise ConfigError(f"executor: unknown '{self.cfg['executor']}' (known: {list(EXECUTORS)})")
-        check_realtime_priority(self.cfg["realtime_priority"])
-        if self.cfg["mode"] not in MODES:
-            raise ConfigError(f"mode: unknown '{self.cfg['mode']}' (known: {list(MODES)})")
-        v = self.cfg["sensing_range"]
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 <= v < np.inf:
-            raise ConfigError(f"sensing_range: must be a number >= 0 (0 = no disk marker), got {v!r}")
-        if not isinstance(self.cfg["lifecycle"], bool):
-            raise ConfigError(f"lifecycle: must be true or false, got {self.cfg['lifecycle']!r}")
-        if not isinstance(self.cfg["predict_state_to_now"], bool):
-            raise ConfigError(f"predict_state_to_now: must be true or false, got {self.cfg['predict_state_to_now']!r}")
-        if self.cfg["fallback_mode"] not in FALLBACK_MODES:
-            raise ConfigError(f"fallback_mode: unknown '{self.cfg['fallback_mode']}' (known: {list(FALLBACK_MODES)})")
-        for k in ("rollout_marker_period", "status_period", "warn_throttle"):
-            v = self.cfg[k]
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or v <= 0:
-                raise ConfigError(f"{k}: must be a number > 0, got {v!r}")
         v = self.cfg["clock_jump_threshold"]
         if 0 < v <= self.cfg["status_period"]:
             raise ConfigError(f"clock_jump_threshold: must exceed status_period ({self.cfg['status_period']} s: "
@@ -272,9 +219,18 @@ class SafetyFilterBody:
         return response
 
     def _on_set_parameters(self, changes):
-        """Validate a run-time parameter change like at start-up; apply it or reject it with the reason."""
-        new = {p.name: p.value for p in changes}
-        if self.filter is None:       # an unconfigured managed node: 'configure' validates everything
+        """Validate a run-time parameter change like at start-up; apply it or reject it with the reason.
+
+        rclpy has already refused read-only parameters and values outside a descriptor's range; each value
+        is checked by the schema here, then (while configured) the live ones by rebuilding the filter."""
+        new = {p.name: plain_value(p.value) for p in changes}
+        try:
+            for k, v in new.items():
+                if k in schema.SCHEMA and v is not None:
+                    new[k] = schema.check(k, v)
+        except ConfigError as exc:
+            return SetParametersResult(successful=False, reason=str(exc))
+        if self.filter is None:       # an unconfigured managed node: 'configure' validates the rest
             return SetParametersResult(successful=True)
         refused = [k for k in new if k not in LIVE_KEYS]
         if refused:

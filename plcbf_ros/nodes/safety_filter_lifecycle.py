@@ -32,7 +32,7 @@ class LifecycleSafetyFilterNode(SafetyFilterBody, LifecycleNode):
     managed = True
 
     def __init__(self, **kwargs):
-        super().__init__("safety_filter", automatically_declare_parameters_from_overrides=True, **kwargs)
+        super().__init__("safety_filter", **kwargs)      # parameters: declared by _declare (the schema)
         self._declare()
         self.active = False
         self.last_error = ""
