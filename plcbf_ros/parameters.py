@@ -137,9 +137,9 @@ _FILTER = [
        methods=PL_CBF_OWN),
     _p("tangent_layout", str, "auto", "how the sampled condition's input derivatives are computed, the same "
        "values; `auto` = `reverse` above 16 policies", choices=TANGENT_LAYOUTS, methods=PL_CBF_OWN),
-    _p("obstacle_box", list, None, "`[x_lo, x_hi, y_lo, y_hi]`: walls the predicted obstacles bounce off, one "
+    _p("obstacle_box", list, None, "`[x_lo, x_hi, y_lo, y_hi]` [m]: walls the predicted obstacles bounce off, one "
        "mirror reflection each; an obstacle reported just outside a wall is mirrored too, at most ~2 v dt off; "
-       "none: no walls", items=float, unit="m"),
+       "none: no walls", items=float),
     _p("rollout_output", str, "states", "what `FilterInfo.rollouts` holds; `SafetyFilter.rollout_positions` "
        "reads either", choices=ROLLOUT_OUTPUTS),
     _p("halfplanes", list, [], "flat `[nx, ny, nz, offset]` quadruples: n . p >= offset + robot_radius",
@@ -360,9 +360,9 @@ def markdown_table() -> str:
     """docs/node.md's parameter table, from SCHEMA (one row per parameter, table order)."""
     rows = ["| parameter | kind | type | default | values | changes | meaning |", "|---|---|---|---|---|---|---|"]
     for p in SCHEMA.values():
-        unit = f" [{p.unit}]" if p.unit else ""
-        rows.append(f"| `{p.name}` | {_kind_text(p)} | {p.type.__name__} | {_default_text(p)} | {_values_text(p)} | "
-                    f"{_live_text(p)} | {_md(p.description)}{unit} |")
+        unit = f" {p.unit}" if p.unit and p.default is not None else ""
+        rows.append(f"| `{p.name}` | {_kind_text(p)} | {p.type.__name__} | {_default_text(p)}{unit} | "
+                    f"{_values_text(p)} | {_live_text(p)} | {_md(p.description)} |")
     return "\n".join(rows) + "\n"
 
 

@@ -85,7 +85,7 @@ def test_startup_error_printed_once_with_the_nearest_name(tmp_path, ros_isolatio
 
 @pytest.mark.parametrize("setting, message", [
     ("alpha:=-1.0", "alpha: must be > 0"),                          # a filter parameter
-    ("status_period:=0.0", "status_period: must be a number > 0"),  # a node parameter
+    ("status_period:=0.0", "status_period: must be > 0"),           # a node parameter
 ])
 def test_invalid_parameter_value_makes_main_return_2(ros_isolation, capfd, monkeypatch, setting, message):
     """``safety_filter`` (nodes/safety_filter.py ``main``) on an invalid value: one line on stderr, exit code 2."""
