@@ -22,7 +22,7 @@ LAYERS = (
     ("plcbf_ros.policies",),
     ("plcbf_ros.methods",),
     ("plcbf_ros.scenarios",),
-    ("plcbf_ros.config",),
+    ("plcbf_ros.parameters", "plcbf_ros.config"),     # the parameter table, the composition root
     ("plcbf_ros.runtime",),
     ("plcbf_ros.ros",),
     ("plcbf_ros.nodes",),

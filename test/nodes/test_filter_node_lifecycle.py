@@ -212,7 +212,11 @@ def test_cleanup_then_reconfigure_with_a_new_value(managed):
 
 def test_bad_parameter_fails_configure_and_stays_unconfigured(managed):
     assert managed.state() == "unconfigured"
-    assert managed.node.set_parameters([Parameter("alpha", value=-1.0)])[0].successful
+    # a value its own range refuses is refused when set, with the reason (parameters.py)
+    (res,) = managed.node.set_parameters([Parameter("alpha", value=-1.0)])
+    assert not res.successful and "alpha" in res.reason and "range" in res.reason
+    # one that only the whole configuration refuses (alpha dt > 1 with the sampled condition) fails configure
+    assert managed.node.set_parameters([Parameter("alpha", value=50.0)])[0].successful
     assert not managed.transition(Transition.TRANSITION_CONFIGURE, COMPILE_S)
     assert managed.state() == "unconfigured" and managed.node.filter is None
     assert managed.node.last_error.startswith("alpha")
@@ -245,10 +249,10 @@ def test_shutdown_from_unconfigured(managed):
 
 
 @pytest.mark.parametrize("changes, key", [
-    ({"obstacles_durability": "latched"}, "obstacles_durability: unknown durability 'latched'"),
+    ({"obstacles_durability": "latched"}, "obstacles_durability: unknown 'latched'"),
     ({"obstacles_durability": "transient_local", "obstacles_qos": "best_effort"},
      "obstacles_durability: transient_local needs obstacles_qos reliable"),
-    ({"sensing_range": -2.0}, "sensing_range: must be a number >= 0"),
+    ({"sensing_range": -2.0}, "sensing_range: must be >= 0"),
 ])
 def test_bad_node_parameters_fail_configure(ros_isolation, changes, key):
     context = rclpy.Context()

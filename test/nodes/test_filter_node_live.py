@@ -106,8 +106,8 @@ def test_invalid_or_structural_changes_are_rejected_with_the_reason(live):
     assert node.get_parameter("alpha").value == 1.0
     (res,) = node.set_parameters([Parameter("alpha", value=50.0)])     # alpha dt > 1 with the sampled condition
     assert not res.successful and "alpha" in res.reason
-    (res,) = node.set_parameters([Parameter("horizon", value=3.0)])
-    assert not res.successful and "horizon: cannot change while running" in res.reason
+    (res,) = node.set_parameters([Parameter("horizon", value=3.0)])     # structural: read-only descriptor
+    assert not res.successful and "read-only parameter: horizon" in res.reason
     (res,) = node.set_parameters([Parameter("state_timeout", value=-1.0)])
     assert not res.successful and "state_timeout" in res.reason
     assert node.runtime.timeouts["state"] == STATE_TIMEOUT
