@@ -152,6 +152,8 @@ def test_the_managed_node_declares_structural_parameters_writable_while_unconfig
         (res,) = node.set_parameters([Parameter("max_obstacles", value=0)])
         assert not res.successful and "max_obstacles" in res.reason
         assert node.describe_parameter("max_obstacles").integer_range[0].from_value == 1
+        (res,) = node.set_parameters([Parameter("integrator", value="rk45")])      # checked by the schema also
+        assert not res.successful and res.reason.startswith("integrator: unknown 'rk45'")   # while unconfigured
         assert node.describe_parameter("model").type == ParameterType.PARAMETER_STRING
         node.destroy_node()
     finally:
