@@ -1,7 +1,7 @@
-"""Parameter-file faults generated from the parameter tables (issue 15): every filter key
-(core.config.FILTER_KEYS) and every node key (nodes.safety_filter.NODE_DEFAULTS) given a value of the
-wrong type (and numbers out of range) is a start-up error naming the key. A parameter added to either
-table without validation makes this test fail."""
+"""Parameter-file faults generated from the parameter table (plcbf_ros/parameters.py): every filter and
+method key and every node key (nodes.safety_filter_body.NODE_DEFAULTS, a view of it) given a value of the
+wrong type (and numbers out of range) is a start-up error naming the key. A parameter added to the table
+without validation makes this test fail."""
 import pytest
 
 import rclpy
@@ -12,6 +12,7 @@ from plcbf_ros.config import FILTER_KEYS, ConfigError, load_filter  # noqa: E402
 from plcbf_ros.nodes.common import StartupError, overrides_from_file  # noqa: E402
 from plcbf_ros.nodes.safety_filter import SafetyFilterNode  # noqa: E402
 from plcbf_ros.nodes.safety_filter_body import NODE_DEFAULTS  # noqa: E402
+from plcbf_ros.parameters import SCHEMA  # noqa: E402
 
 CONFIG = "config/double_integrator.yaml"
 # values of a wrong type for each declared type (and a negative number, out of range for every node number)
@@ -20,12 +21,31 @@ WRONG = {float: ["fast", [1.0], True], int: ["3", 2.5, True], str: [3, ["a"]], b
 NODE_WRONG = {float: ["fast", -5.0], int: ["3", -4], str: [3], bool: ["yes", 2]}
 
 
-@pytest.mark.parametrize("key", sorted(k for k in FILTER_KEYS if k != "library"))
+CONFIG_KEYS = sorted(k for k, p in SCHEMA.items() if p.kind in ("filter", "method") and k != "library")
+
+
+@pytest.mark.parametrize("key", CONFIG_KEYS)
 def test_every_filter_key_rejects_a_wrong_type_naming_the_key(key):
-    for value in WRONG[FILTER_KEYS[key]]:
+    assert set(FILTER_KEYS) <= set(CONFIG_KEYS) | {"library"}
+    for value in WRONG[SCHEMA[key].type]:
         with pytest.raises(ConfigError) as exc:
             load_filter(CONFIG, overrides={key: value})
         assert key in str(exc.value).split(":")[0], (key, value, str(exc.value))
+
+
+def _outside(p) -> list:
+    """Values just outside an entry's bounds (the open lower bound itself included)."""
+    step = 1 if p.type is int else 1e-6
+    out = [] if p.low is None else [p.low - step] + ([p.low] if p.low_open else [])
+    return out + ([] if p.high is None else [p.high + step])
+
+
+@pytest.mark.parametrize("key", sorted(k for k in CONFIG_KEYS if SCHEMA[k].has_range))
+def test_every_bounded_filter_key_rejects_a_value_outside_its_range(key):
+    for value in _outside(SCHEMA[key]):
+        with pytest.raises(ConfigError, match=rf"^{key}: must be") as exc:
+            load_filter(CONFIG, overrides={key: value})
+        assert "got" in str(exc.value), str(exc.value)
 
 
 @pytest.fixture(scope="module")
