@@ -160,7 +160,7 @@ _FILTER = [
 # A method's own keys come from its table (methods/__init__.py METHOD_OPTIONS); their bounds from here.
 _METHOD_BOUNDS = {"gatekeeper_switch_steps": {"low": 1}, "gatekeeper_candidates": {"low": 1},
                   "backup_cbf_stride": {"low": 1}, "mi_mpc_stride": {"low": 1},
-                  "mi_mpc_time_limit": {"low": 0.0, "low_open": True, "unit": "s"}}
+                  "mi_mpc_time_limit": {"low": 0.0, "low_open": True}}
 _METHOD = [Param(key, typ, default, "method", text, methods=(method,), **_METHOD_BOUNDS.get(key, {}))
            for method, options in methods.METHOD_OPTIONS.items() for key, (typ, default, text) in options.items()]
 
@@ -172,7 +172,7 @@ _NODE = [
     *[_n(f"{k}_topic", str, v, f"topic name of `{v}`", nonempty=True) for k, v in _TOPICS.items()],
     *[_n(f"{k}_qos", str, "reliable", f"reliability of the `{k}` subscription (`best_effort` for SensorDataQoS "
          "publishers)", choices=QOS_NAMES) for k in INPUTS],
-    *[_n(f"{k}_timeout", float, d, f"age of node clock after which `{k}` is stale; {note}", live=True, low=0.0,
+    *[_n(f"{k}_timeout", float, d, f"node-clock age after which the last `{k}` is stale; {note}", live=True, low=0.0,
          unit="s") for k, (d, note) in _TIMEOUTS.items()],
     _n("obstacles_durability", str, "volatile", "`transient_local` for a map published once (needs "
        "`obstacles_qos: reliable`; [interface](#interface))", choices=DURABILITY_NAMES),
