@@ -110,3 +110,10 @@ def test_an_integer_in_a_file_is_the_double():
     b = load_filter(CONFIG, overrides={"alpha": 1.0, "barrier_margin": 1.0})
     assert float(a.params.barrier_margin) == float(b.params.barrier_margin) == 1.0
     assert a.params.alphas.tolist() == b.params.alphas.tolist()
+
+
+def test_a_list_element_yaml_leaves_a_string_is_the_number():
+    """PyYAML reads -1.0e9 (no exponent sign) as a string, ROS as the double (config/highway.yaml)."""
+    assert check("state_lower", ["-1.0e9", -2, None]) == [-1.0e9, -2.0, None]
+    with pytest.raises(ConfigError, match="^state_lower: must be a list of numbers"):
+        check("state_lower", ["low"])
