@@ -273,6 +273,16 @@ def _number(p: Param, value):
     return value
 
 
+def _item(p: Param, v):
+    """A list element of a float list: a number, or a string YAML 1.1 leaves unparsed (PyYAML reads
+    ``-1.0e9``, without the exponent's sign, as a string; ROS reads it as the double), or None where allowed."""
+    if v is None and p.items_none:
+        return None
+    if isinstance(v, bool) or not isinstance(v, (int, float, str)):
+        raise TypeError(v)
+    return float(v)
+
+
 def check(name: str, value):
     """The validated value of parameter ``name`` (ints become floats for float parameters); ConfigError
     naming the parameter otherwise. None is accepted for a parameter whose default is None."""
@@ -303,11 +313,11 @@ def check(name: str, value):
         if not isinstance(value, list):
             raise ConfigError(f"{name}: must be a list, got {value!r}")
         if p.items is float:
-            bad = [v for v in value if not (v is None and p.items_none) and
-                   (isinstance(v, bool) or not isinstance(v, (int, float)))]
-            if bad:
+            try:
+                value = [_item(p, v) for v in value]
+            except (TypeError, ValueError):
                 raise ConfigError(f"{name}: must be a list of numbers{' (null for none)' if p.items_none else ''}, "
-                                  f"got {value!r}")
+                                  f"got {value!r}") from None
         return value
     raise RuntimeError(f"{name}: no check for type {p.type}")       # a schema entry of an unknown type
 
