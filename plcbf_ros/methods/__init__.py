@@ -35,7 +35,8 @@ METHODS = {
 POLICY_USE = {"pl_cbf": "library", "pcbf": "backup", "mps": "backup", "gatekeeper": "backup+nominal",
               "backup_cbf": "backup", "mi_mpc": "library"}
 
-# Method-specific parameters: key -> (type, default, help). Keys of another method are start-up errors.
+# Method-specific parameters: key -> (type, default, help); plcbf_ros/parameters.py makes each an entry of the
+# parameter table (bounds there). Keys of another method are start-up errors unless at their default.
 METHOD_OPTIONS = {
     "pl_cbf": {},
     "pcbf": {},
@@ -55,31 +56,6 @@ METHOD_OPTIONS = {
         "mi_mpc_time_limit": (float, 2.0, "MIP solver time limit per step [s]"),
     },
 }
-
-# Keys of the common filter block that only PL-CBF's own machinery reads, with their defaults (another
-# method accepts them at the default only, so `-p method:=mps -p verify_step:=false` works on a ROS command line).
-PL_CBF_ONLY_KEYS = {"verify_step": False, "tangent_layout": "auto"}
-
-# Keys naming the policies of single-fallback methods.
-POLICY_KEYS = {"backup_policy", "nominal_policy"}
-
-
-def method_keys(method: str) -> set:
-    """Keys that apply to ``method`` beyond the common filter keys."""
-    keys = set(METHOD_OPTIONS[method])
-    use = POLICY_USE[method]
-    if use != "library":
-        keys.add("backup_policy")
-    if use == "backup+nominal":
-        keys.add("nominal_policy")
-    return keys
-
-
-def all_method_keys() -> set:
-    out = set(POLICY_KEYS)
-    for opts in METHOD_OPTIONS.values():
-        out |= set(opts)
-    return out
 
 
 def method_class(method: str):

@@ -44,7 +44,7 @@ def filter_for(method: str, fallback: str, config_dir: Path):
     else:
         ov = overrides(method, fallback) | {"library_file": BASELINE_LIBRARY}
         if key != "pcbf":
-            ov["verify_step"] = None            # PL-CBF/PCBF only (methods.PL_CBF_ONLY_KEYS)
+            ov["verify_step"] = None            # PL-CBF/PCBF only (parameters.SCHEMA methods)
     if fallback.startswith("P="):
         ov["library_count"] = int(fallback[2:])
     return load_filter(config_dir / "quadrotor.yaml", overrides=ov)
