@@ -9,3 +9,15 @@
   demo.py      plcbf-demo: the double-integrator closed loop through the core filter
   cli.py       plcbf-eval (``python -m plcbf_ros.experiments``)
 """
+
+
+class ExperimentError(Exception):
+    """A failure below ``main()`` that plcbf-eval reports as its one-line message on stderr, exit status 1."""
+
+
+class UsageError(ExperimentError, ValueError):
+    """A bad command-line value (an unknown row, a malformed slice, a missing file, a slice off the HJ grid)."""
+
+
+class CampaignError(ExperimentError, RuntimeError):
+    """A campaign that cannot give its answer (e.g. trials of a v_ref sweep that failed to run)."""

@@ -102,6 +102,16 @@ def main(argv=None) -> int:
                                                           "(default out/coverage)")
     _slice_args(cv)
     args = ap.parse_args(argv)
+    from . import ExperimentError
+
+    try:
+        return _run(args)
+    except ExperimentError as exc:          # one line, as argparse reports a bad option
+        print(exc, file=sys.stderr)
+        return 1
+
+
+def _run(args) -> int:
     from ..precision import configure_cpu_runtime, enable_x64
 
     configure_cpu_runtime()
@@ -123,7 +133,6 @@ def main(argv=None) -> int:
 
         return main_safe_sets(args)
     return 2
-
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -6,6 +6,8 @@ Rows of the tables are ``Display:fallback`` (``MPS:stop``, ``PL-CBF:library``, `
 """
 from __future__ import annotations
 
+from . import UsageError
+
 DISPLAY = {"pl_cbf": "PL-CBF", "pcbf": "PCBF", "mps": "MPS", "gatekeeper": "gatekeeper",
            "backup_cbf": "Backup CBF", "mi_mpc": "MI-MPC"}
 KEY = {v: k for k, v in DISPLAY.items()}
@@ -17,7 +19,7 @@ def method_key(display: str) -> str:
 
 
 def select(rows, wanted) -> list:
-    """The (display, fallback) rows matching ``wanted`` (None: all). Raises SystemExit naming an
+    """The (display, fallback) rows matching ``wanted`` (None: all). Raises UsageError naming an
     entry that matches nothing."""
     if wanted is None:
         return list(rows)
@@ -28,7 +30,7 @@ def select(rows, wanted) -> list:
         hit = [r for r in rows if method_key(r[0]) == key or r[0] == name]
         hit = [r for r in hit if not fb or r[1] == fb]
         if not hit:
-            raise SystemExit(f"--methods: '{w}' matches no row (rows: {[f'{a}:{b}' for a, b in rows]})")
+            raise UsageError(f"--methods: '{w}' matches no row (rows: {[f'{a}:{b}' for a, b in rows]})")
         out += [r for r in hit if r not in out]
     return [r for r in rows if r in out]
 

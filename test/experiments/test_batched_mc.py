@@ -26,13 +26,15 @@ def test_batched_rows_agree_with_per_trial_runs(method, fallback):
         assert b.first_lost_step == r.first_lost_step
 
 
-def test_cli_batched_writes_the_table(tmp_path):
+def test_cli_batched_writes_the_table(tmp_path, capsys):
     from plcbf_ros.experiments.cli import main
 
     assert main(["quadrotor", "--batched", "--trials", "2", "--steps", "20", "--policies", "4", "--baselines", "mps",
                  "--out", str(tmp_path)]) == 0
     rows = json.loads((tmp_path / "results.json").read_text())
     assert [(r["method"], r["fallback"], r["trials"]) for r in rows] == [("MPS", "retrace", 2), ("PL-CBF", "P=4", 2)]
-    with pytest.raises(SystemExit, match="no batched step"):
-        main(["quadrotor", "--batched", "--trials", "1", "--steps", "5", "--policies", "", "--baselines", "mi_mpc",
-              "--out", str(tmp_path)])
+    capsys.readouterr()
+    assert main(["quadrotor", "--batched", "--trials", "1", "--steps", "5", "--policies", "", "--baselines", "mi_mpc",
+                 "--out", str(tmp_path)]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("--batched: row MI-MPC:P=64 has no batched step") and err.count("\n") == 1

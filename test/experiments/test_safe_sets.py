@@ -8,6 +8,7 @@ import json
 import numpy as np
 import pytest
 
+from plcbf_ros.experiments import UsageError
 from plcbf_ros.experiments.safe_sets import safe_sets as ss
 from plcbf_ros.methods.batch import run_batch
 from plcbf_ros.experiments.safe_sets.coverage import certificates
@@ -106,9 +107,9 @@ def test_brake_and_swerve_policy_matches_its_definition(di_config_path):
 def test_parse_slice():
     assert ss.parse_slice("vx=2,vy=0") == (2.0, 0.0)
     assert ss.parse_slice("vy=-1.5") == (0.0, -1.5)
-    with pytest.raises(SystemExit, match="vz=1"):
+    with pytest.raises(UsageError, match="vz=1"):
         ss.parse_slice("vz=1")
-    with pytest.raises(SystemExit, match="not a number"):
+    with pytest.raises(UsageError, match="not a number"):
         ss.parse_slice("vx=fast")
 
 
@@ -139,8 +140,9 @@ def test_safe_sets_and_coverage_commands_on_a_tiny_grid(tmp_path, di_config_path
     assert (tmp_path / "cov" / "coverage.png").stat().st_size > 0
 
 
-def test_coverage_rejects_a_model_without_reference(tmp_path):
+def test_coverage_rejects_a_model_without_reference(tmp_path, capsys):
     from plcbf_ros.experiments.cli import main
 
-    with pytest.raises(SystemExit, match="no reference kernel for model 'vehicle'"):
-        main(["coverage", "--params", "config/highway.yaml", "--out", str(tmp_path), "--step", "2"])
+    assert main(["coverage", "--params", "config/highway.yaml", "--out", str(tmp_path), "--step", "2"]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("coverage: no reference kernel for model 'vehicle'") and err.count("\n") == 1

@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .. import CampaignError
 from .trial import TrialResult, init_worker, run_trial
 from ..campaign import (JobFailure, Progress, TrialStream, engine_from_args, failures_markdown, run_jobs,
                    split_failures)
@@ -130,8 +131,8 @@ def sweep_vref(methods, layouts: int, seed: int, config_dir: str, planner: str, 
                 jobs = [(method, fallback, t, seed, grid[i]) for t in range(layouts)]
                 res, failed = split_failures(_parallel(jobs, config_dir, planner, workers, progress, engine))
                 if failed:
-                    raise SystemExit(f"--sweep-vref: {len(failed)} trial(s) failed to run at v_ref {grid[i]}: "
-                                     f"{failed[0].error}")
+                    raise CampaignError(f"--sweep-vref: {len(failed)} trial(s) failed to run at v_ref {grid[i]}: "
+                                        f"{failed[0].error}")
                 cache[i] = all(r.failure is None for r in res)      # pass = no collision, off-road, spin
             return cache[i]
 

@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .. import UsageError
 from .trial import BASELINES, TrialResult, init_worker, run_trial
 from ..campaign import (JobFailure, Progress, TrialStream, engine_from_args, failures_markdown, run_jobs,
                    split_failures)
@@ -41,7 +42,7 @@ def methods_for(policies, stop_variant, baselines=("pcbf",), mi_mpc_policies: in
 
     unknown = [b for b in baselines if b not in BASELINES]
     if unknown:
-        raise SystemExit(f"--baselines: unknown {unknown} (known: {list(BASELINES)})")
+        raise UsageError(f"--baselines: unknown {unknown} (known: {list(BASELINES)})")
     out = [(DISPLAY[b], f"P={mi_mpc_policies}" if b == "mi_mpc" else "retrace") for b in BASELINES if b in baselines]
     out += [("PL-CBF", f"P={p}") for p in policies]
     out += [("PL-CBF+stop", f"P={p}") for p in stop_variant]
@@ -119,7 +120,7 @@ def _batched(methods, jobs, config_dir) -> list:
     out = []
     for m, fb in methods:
         if method_key(m) not in BATCHED_METHODS:
-            raise SystemExit(f"--batched: row {m}:{fb} has no batched step (batched: {list(BATCHED_METHODS)}); "
+            raise UsageError(f"--batched: row {m}:{fb} has no batched step (batched: {list(BATCHED_METHODS)}); "
                              "leave it out with --methods or --baselines")
         trials = [j[2] for j in jobs if (j[0], j[1]) == (m, fb)]
         seed, steps, sensing = next(j[3:] for j in jobs if (j[0], j[1]) == (m, fb))
@@ -141,7 +142,7 @@ def main_quadrotor(args) -> int:
     stop_variant = [int(v) for v in str(args.stop_variant).split(",") if v]
     for p in policies + stop_variant:
         if p < 1:
-            raise SystemExit(f"--policies: every P must be >= 1, got {p}")
+            raise UsageError(f"--policies: every P must be >= 1, got {p}")
     from ..rows import select
 
     baselines = [b for b in str(args.baselines).split(",") if b]

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .. import UsageError
 from .safe_sets import FINE, SliceGrid, _near_kernel, kernel_slice, obstacle_snapshot, parse_slice
 
 # models with a computable reference kernel
@@ -136,14 +137,14 @@ def main_coverage(args) -> int:
             ov["robot_radius"] = args.robot_radius
         if lib is not None:
             if not Path(lib).is_file():
-                raise SystemExit(f"--libraries: file not found: {lib}")
+                raise UsageError(f"--libraries: file not found: {lib}")
             ov["library_file"] = str(Path(lib).resolve())
         try:
             filt = load_filter(args.params, overrides=ov)
         except (ConfigError, OSError) as exc:
-            raise SystemExit(f"--params: {exc}") from None
+            raise UsageError(f"--params: {exc}") from None
         if filt.spec.model.name not in REFERENCES:
-            raise SystemExit(f"coverage: no reference kernel for model '{filt.spec.model.name}' "
+            raise UsageError(f"coverage: no reference kernel for model '{filt.spec.model.name}' "
                              f"(computable for: {list(REFERENCES)})")
         filters[Path(lib).stem if lib else Path(args.params).stem] = filt
     first = next(iter(filters.values()))

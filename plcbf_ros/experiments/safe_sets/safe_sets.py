@@ -28,6 +28,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .. import UsageError
+
 ROWS = ("stop", "up")
 COLUMNS = ("mps", "gatekeeper", "backup_cbf", "pcbf", "pl_cbf")
 OUTCOMES = ("safe", "infeasible", "collision")
@@ -58,16 +60,16 @@ class SliceGrid:
 
 
 def parse_slice(text: str) -> tuple:
-    """'vx=2,vy=0' -> (2.0, 0.0); raises SystemExit naming the bad part."""
+    """'vx=2,vy=0' -> (2.0, 0.0); raises UsageError naming the bad part."""
     vals = {}
     for part in filter(None, (p.strip() for p in text.split(","))):
         k, sep, v = part.partition("=")
         if not sep or k.strip() not in ("vx", "vy"):
-            raise SystemExit(f"--slice: '{part}' is not vx=<m/s> or vy=<m/s>")
+            raise UsageError(f"--slice: '{part}' is not vx=<m/s> or vy=<m/s>")
         try:
             vals[k.strip()] = float(v)
         except ValueError:
-            raise SystemExit(f"--slice: '{part}': not a number") from None
+            raise UsageError(f"--slice: '{part}': not a number") from None
     return vals.get("vx", 0.0), vals.get("vy", 0.0)
 
 
@@ -308,7 +310,7 @@ def kernel_slice(spec, grid: SliceGrid, out_dir: Path, cache_dir="out/hj_kernel"
     S = np.stack([PX, PY, np.full(PX.shape, grid.velocity[0]), np.full(PX.shape, grid.velocity[1])], axis=-1)
     V = kernel.value_at(S)
     if np.isnan(V).any():
-        raise SystemExit("kernel: the slice leaves the HJ grid (widen hj_kernel.KernelSpec lower/upper)")
+        raise UsageError("kernel: the slice leaves the HJ grid (widen hj_kernel.KernelSpec lower/upper)")
     meta = {"grid": "x".join(str(p) for p in spec.points) + " over " +
                     " x ".join(f"[{a:g}, {b:g}]" for a, b in zip(spec.lower, spec.upper)),
             "horizon": spec.horizon, "run_time_s": round(float(kernel.run_time_s), 1), "key": spec.key(),
@@ -333,13 +335,13 @@ def main_safe_sets(args) -> int:
     columns = tuple(args.methods)
     bad = [c for c in columns if c not in COLUMNS]
     if bad:
-        raise SystemExit(f"--methods: unknown {bad} (known: {list(COLUMNS)})")
+        raise UsageError(f"--methods: unknown {bad} (known: {list(COLUMNS)})")
     try:
         probe = filter_for(args.params, "pl_cbf", "library", overrides)
     except (ConfigError, OSError) as exc:
-        raise SystemExit(f"--params: {exc}") from None
+        raise UsageError(f"--params: {exc}") from None
     if probe.spec.model.name != "double_integrator":
-        raise SystemExit(f"--params: safe-sets needs the double integrator (got model '{probe.spec.model.name}')")
+        raise UsageError(f"--params: safe-sets needs the double integrator (got model '{probe.spec.model.name}')")
     robot_radius = float(np.asarray(probe.params.constraints.robot_radius))
     radius = args.obstacle_radius + robot_radius
     a_max = float(probe.spec.model.u_max[0])
