@@ -78,8 +78,9 @@ def main(argv=None) -> int:
                     help="dynamic obstacles reach the filter within this surface distance [m] (inf: all, as the "
                          "research code)")
     qd.add_argument("--batched", action="store_true",
-                    help="run every row's trials as one vmapped closed loop in this process (eval/batched_mc.py; "
-                         "not MI-MPC; no stream/--resume; ms = the batch step / trials)")
+                    help="run every row's trials as one vmapped closed loop in this process "
+                         "(experiments/quadrotor/batched.py; not MI-MPC; no stream/--resume; ms = the batch step / "
+                         "trials)")
     qd.add_argument("--plot", action="store_true", help="also draw the Fig. 3-like top view")
     qd.add_argument("--plot-trial", type=int, default=0, help="trial drawn by --plot (default 0)")
     ss = sub.add_parser("safe-sets", help="Fig. 1: each filter's safe set on the double-integrator slice vs the HJ kernel")

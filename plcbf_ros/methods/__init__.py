@@ -11,7 +11,7 @@
                  rollout of the library (big-M), solved by a MIP solver
 
 Every method is built by ``build(method, spec, params, options)`` from a validated configuration
-(core/config.py): ``options`` holds the method's own keys of METHOD_OPTIONS, short names without the
+(plcbf_ros/config.py): ``options`` holds the method's own keys of METHOD_OPTIONS, short names without the
 method prefix. A method object has ``step(x, snapshot, u_nom, plan=None, path=None) -> (u, FilterInfo)``,
 ``reset()``, ``policy_names``, ``spec``, ``params``; methods that keep state between steps also have
 ``state`` and the pure ``step_with_state(state, x, snapshot, u_nom, plan, path) -> (u, info, state)``.

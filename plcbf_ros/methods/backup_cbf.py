@@ -80,6 +80,7 @@ from ..core.snapshot import Snapshot
 from ..core.status import Status
 from ..core.volume import admissible_fraction
 from .base import FilterInfo, FilterParams, FilterSpec, HostFilter, _all_finite, _context, _layout_of, _pack
+from .contract import BatchedStep, StepInputs
 
 DEFAULT_SOLVER = "daqp"
 # Accept a QP solution that violates a unit-normalised row or the box by at most this (plus a
@@ -129,9 +130,10 @@ def _speed(v):
     return jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
 
 
-def analyze(spec: FilterSpec, terminal_speed: float, stride: int, params: FilterParams, x, snapshot: Snapshot,
-            u_nom, plan, plan_len, path=None, path_len=None) -> Analysis:
+def analyze(spec: FilterSpec, params: FilterParams, inp: StepInputs, *, terminal_speed: float,
+            stride: int) -> Analysis:
     """Backup rollout, per-sample constraint rows (forward-mode sensitivities) and the fault status."""
+    x, snapshot, u_nom, plan, path = inp.x, inp.snapshot, inp.u_nom, inp.plan, inp.path
     model, lib = spec.model, spec.library
     n, m, N, dt = model.n, model.m, spec.horizon_steps, spec.dt
     x_ok = jnp.all(jnp.isfinite(x))
@@ -140,7 +142,7 @@ def analyze(spec: FilterSpec, terminal_speed: float, stride: int, params: Filter
     if path is not None:
         nom_ok = nom_ok & jnp.all(jnp.isfinite(path))
     bad_input = ~(x_ok & snap_ok)
-    x, snapshot, env, ctx = _context(spec, params, x, snapshot, u_nom, plan, plan_len, path, path_len)
+    x, snapshot, env, ctx = _context(spec, params, *inp)
     cp = params.constraints
     zoh = spec.policy_hold == "zoh"
     ks = jnp.asarray(sample_indices(N, stride))
@@ -311,8 +313,8 @@ class BackupCBFFilter(HostFilter):
         self.samples = sample_indices(spec.horizon_steps, stride)
         self.n_rows = len(self.samples) + (1 if terminal_speed >= 0 else 0)
 
-        def pure(p, x, s, u, pl, nl, w, nw):
-            return analyze(spec, terminal_speed, stride, p, x, s, u, pl, nl, w, nw)
+        def pure(p, *inputs):
+            return analyze(spec, p, StepInputs(*inputs), terminal_speed=terminal_speed, stride=stride)
 
         self._pure_analyze = pure
         self._analyze_packed = jax.jit(lambda *a: _pack(pure(*a)))
@@ -332,6 +334,21 @@ class BackupCBFFilter(HostFilter):
     def reset(self) -> None:
         """Backup CBF keeps no state between steps."""
 
+    def batched_step(self) -> BatchedStep:
+        """For methods/batch.py: the analysis of one robot (pure) and, per robot on the host, its QP and the
+        fault rules (``complete``, as in ``step``)."""
+        spec, params, ts, stride = self.spec, self.params, self.terminal_speed, self.stride
+
+        def pure(state, inp):
+            return analyze(spec, params, inp, terminal_speed=ts, stride=stride), state
+
+        def finish(an):
+            out = [self.complete(Analysis(*(leaf[i] for leaf in an))) for i in range(len(an.H))]
+            return (np.stack([u for u, _ in out]), np.asarray(an.H),
+                    np.array([int(info.status) for _, info in out], np.int64))
+
+        return BatchedStep(pure, finish=finish)
+
     def analyze(self, x, snapshot: Snapshot, u_nom, plan=None, path=None) -> Analysis:
         """The jitted part of a step (rows, values, status) as NumPy arrays."""
         args = self._inputs(x, snapshot, u_nom, plan, path)
@@ -347,9 +364,12 @@ class BackupCBFFilter(HostFilter):
             return None
         return solve_rows(an.u_nom, an.a, an.b, self._host.u_min, self._host.u_max, self.solver)
 
-    def step(self, x, snapshot: Snapshot, u_nom, plan=None, path=None):
-        """Filter one nominal command. Returns (u (m,) np.ndarray, FilterInfo of np arrays)."""
-        an = self.analyze(x, snapshot, u_nom, plan, path)
+    def complete(self, an: Analysis):
+        """The host part of a step: the QP of an Analysis and the fault rules, (u (m,), FilterInfo)."""
         sol = self.solve(an)
         feasible = sol is not None
         return finalize(self._host, an, sol if feasible else np.zeros(self.m), feasible, self.n)
+
+    def step(self, x, snapshot: Snapshot, u_nom, plan=None, path=None):
+        """Filter one nominal command. Returns (u (m,) np.ndarray, FilterInfo of np arrays)."""
+        return self.complete(self.analyze(x, snapshot, u_nom, plan, path))

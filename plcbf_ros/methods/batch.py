@@ -1,14 +1,14 @@
-"""Closed loops of many initial states at once: the method's pure step vmapped over a batch of states.
+"""Closed loops of many initial states at once: a method's pure step vmapped over a batch of states.
 
-``batched_step(filt, snapshot)`` turns any method built by ``plcbf_ros.methods.build`` (except MI-MPC,
-whose MIP is solved on the host one state at a time) into one function
+``batched_step(filt, snapshot)`` turns any method object that exposes the hook ``batched_step()``
+(methods/contract.py: PL-CBF, PCBF, MPS, gatekeeper, Backup CBF; not MI-MPC, whose MIP is solved on the
+host one state at a time) into one function
 
     step(state, X (B, n), U_nom (B, m)) -> (U (B, m), H (B, P), status (B,), state)
 
-that filters B independent robots sharing one perception snapshot in one call: PL-CBF, PCBF and MPS
-are pure, so their step is jitted and vmapped; gatekeeper's commitment (GatekeeperState) is carried per
-robot; Backup CBF's rows are computed for the whole batch in one vmapped call and its QPs solved on
-the host, one per robot (backup_cbf.solve_rows and finalize: the same code as the node's step).
+that filters B independent robots sharing one perception snapshot in one call: the hook's pure step of
+one robot is jitted and vmapped, a method state (gatekeeper's commitment) is carried per robot, and a
+host part (Backup CBF's QP, one per robot: the same code as the node's step) runs on the stacked outputs.
 ``run_batch`` drives B closed loops with a batched nominal and world, recording what the Fig. 1
 experiment needs (certificate at t = 0, collision, lost certificate, trajectories).
 """
@@ -21,8 +21,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..core.status import Status
+from . import METHODS, method_class
+from .contract import StepInputs
 
-BATCHED_METHODS = ("pl_cbf", "pcbf", "mps", "gatekeeper", "backup_cbf")
+
+def batched_methods() -> tuple:
+    """The method names whose class exposes the batched-step hook."""
+    return tuple(m for m in METHODS if hasattr(method_class(m), "batched_step"))
 
 
 class BatchResult(NamedTuple):
@@ -43,15 +48,9 @@ class BatchResult(NamedTuple):
     status0: np.ndarray
 
 
-def _plan(spec, U):
-    """(B, max_plan, m) plans with row 0 = the nominal command (plan_len -1: 'no plan')."""
-    B, m = U.shape
-    return jnp.zeros((B, spec.max_plan, m), U.dtype).at[:, 0].set(U)
-
-
 class PerRobot(NamedTuple):
     """Inputs that differ per robot (a leading batch axis B): snapshot leaves (B, M, 7), (B, M), (B,);
-    path (B, max_path, d) and path_len (B,) (HostFilter._path_arrays of each robot's nominal path)."""
+    path (B, max_path, d) and path_len (B,) (each robot's nominal path padded as the method's step pads it)."""
 
     snapshot: object
     path: jnp.ndarray
@@ -65,89 +64,39 @@ def batched_step(filt, snapshot=None):
     every robot has its own: ``step(state, X, U, PerRobot(...))``. Either way it returns
     (U (B, m), H (B, P), status (B,), state).
     """
-    method = getattr(filt, "method", "pl_cbf")
-    if method not in BATCHED_METHODS:
-        raise ValueError(f"method: '{method}' has no batched step (batched: {list(BATCHED_METHODS)})")
-    spec, params = filt.spec, filt.params
-    d = len(spec.model.position_indices)
+    if not hasattr(filt, "batched_step"):
+        raise ValueError(f"method: '{getattr(filt, 'method', type(filt).__name__)}' has no batched step "
+                         f"(batched: {list(batched_methods())})")
+    hook = filt.batched_step()
+    spec = filt.spec
     shared = snapshot is not None
-    if shared:
-        snap0 = jax.tree_util.tree_map(jnp.asarray, snapshot)
-        path0, len0 = jnp.zeros((spec.max_path, d)), jnp.asarray(0, jnp.int32)
     no_plan = jnp.asarray(-1, jnp.int32)
 
-    def vmapped(fn, n_state):
-        """jit(vmap(fn(*state, x, u, plan, snap, path, path_len))) with the right axes per mode."""
-        if shared:
-            f = jax.vmap(lambda *a: fn(*a, snap0, path0, len0))
-            return jax.jit(lambda *a: f(*a[: n_state + 3]))
-        return jax.jit(jax.vmap(fn))
+    def one(state, x, u, snap, path, path_len):
+        plan = jnp.zeros((spec.max_plan,) + u.shape, u.dtype).at[0].set(u)      # row 0 = the nominal
+        out, state = hook.pure(state, StepInputs(x, snap, u, plan, no_plan, path, path_len))
+        if hook.finish is None:
+            u_f, info = out
+            out = (u_f, info.H, info.status)
+        return out, state
 
-    def extra(per):
-        return () if shared else (jax.tree_util.tree_map(jnp.asarray, per.snapshot), jnp.asarray(per.path),
-                                  jnp.asarray(per.path_len, jnp.int32))
+    per_robot = None if shared else 0
+    fn = jax.jit(jax.vmap(one, in_axes=(0, 0, 0, per_robot, per_robot, per_robot)))
+    if shared:
+        d = len(spec.model.position_indices)
+        common = (jax.tree_util.tree_map(jnp.asarray, snapshot), jnp.zeros((spec.max_path, d)),
+                  jnp.asarray(0, jnp.int32))
 
-    if method in ("pl_cbf", "pcbf", "mps"):
-        if method != "mps" and spec.qp_backend != "closed_form":
-            raise ValueError("qp_backend: the batched step needs 'closed_form'")
-        from . import mps, pl_cbf
-
-        pure_step = (mps if method == "mps" else pl_cbf).pure_step
-
-        def one(x, u, pl, snap, path, path_len):
-            u_f, info = pure_step(spec, params, x, snap, u, pl, no_plan, path, path_len)
-            return u_f, info.H, info.status
-
-        fn = vmapped(one, 0)
-
-        def step(state, X, U, per=None):
-            u_f, H, status = fn(X, U, _plan(spec, U), *extra(per))
+    def step(state, X, U, per=None):
+        extra = common if shared else (jax.tree_util.tree_map(jnp.asarray, per.snapshot), jnp.asarray(per.path),
+                                       jnp.asarray(per.path_len, jnp.int32))
+        out, state = fn(state, X, U, *extra)
+        if hook.finish is None:
+            u_f, H, status = out
             return u_f, H, status, state
+        return (*hook.finish(jax.device_get(out)), state)
 
-        return (lambda B: None), step
-
-    if method == "gatekeeper":
-        from . import gatekeeper
-
-        D, K = filt.switch_steps, filt.candidates
-
-        def one_gk(st, x, u, pl, snap, path, path_len):
-            u_f, info, st = gatekeeper.pure_step(spec, params, D, K, st, x, snap, u, pl, no_plan, path, path_len)
-            return u_f, info.H, info.status, st
-
-        fn_gk = vmapped(one_gk, 1)
-
-        def init(B):
-            return gatekeeper.GatekeeperState(jnp.zeros(B, jnp.int32), jnp.zeros((B, D * K, spec.model.m)))
-
-        def step_gk(state, X, U, per=None):
-            return fn_gk(state, X, U, _plan(spec, U), *extra(per))
-
-        return init, step_gk
-
-    from . import backup_cbf
-
-    ts, stride = filt.terminal_speed, filt.stride
-
-    def rows(x, u, pl, snap, path, path_len):
-        return backup_cbf.analyze(spec, ts, stride, params, x, snap, u, pl, no_plan, path, path_len)
-
-    fn_rows = vmapped(rows, 0)
-    host = filt._host
-
-    def step_bc(state, X, U, per=None):
-        an = jax.device_get(fn_rows(X, U, _plan(spec, U), *extra(per)))
-        out_u, out_s = np.empty(np.shape(U)), np.empty(len(U), np.int64)
-        for i in range(len(U)):
-            an_i = backup_cbf.Analysis(*(leaf[i] for leaf in an))
-            sol = filt.solve(an_i)
-            feasible = sol is not None
-            out_u[i], info = backup_cbf.finalize(host, an_i, sol if feasible else np.zeros(spec.model.m), feasible,
-                                                 spec.model.n)
-            out_s[i] = int(info.status)
-        return out_u, np.asarray(an.H), out_s, state
-
-    return (lambda B: None), step_bc
+    return hook.init, step
 
 
 def run_batch(filt, snapshot, X0, nominal: Callable, world_step: Callable, clearance: Callable,

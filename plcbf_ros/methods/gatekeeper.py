@@ -29,6 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .base import FilterInfo, FilterParams, FilterSpec, HostFilter, _pack
+from .contract import BatchedStep, StepInputs
 from .switching import candidate_values, prepare, single_fallback_info
 
 
@@ -40,6 +41,19 @@ class GatekeeperState(NamedTuple):
     inputs: jnp.ndarray
 
 
+class Schedule(NamedTuple):
+    """The searched switching times: candidates x switch_steps, (candidates - 1) x switch_steps, ...,
+    switch_steps control steps (static: a change recompiles)."""
+
+    switch_steps: int
+    candidates: int
+
+    @property
+    def longest(self) -> int:
+        """The longest nominal phase L = switch_steps x candidates (the length of a commitment)."""
+        return self.switch_steps * self.candidates
+
+
 def initial_state(steps: int, m: int) -> GatekeeperState:
     return GatekeeperState(np.zeros((), np.int32), np.zeros((steps, m)))
 
@@ -49,12 +63,12 @@ def _shift(seq, by: int = 1):
     return jnp.concatenate([seq[by:], jnp.repeat(seq[-1:], by, axis=0)])
 
 
-def pure_step(spec: FilterSpec, params: FilterParams, switch_steps: int, candidates: int, state: GatekeeperState,
-              x, snapshot, u_nom, plan, plan_len, path=None, path_len=None):
+def pure_step(spec: FilterSpec, params: FilterParams, schedule: Schedule, state: GatekeeperState,
+              inp: StepInputs):
     """One gatekeeper step: (u, FilterInfo, new state)."""
-    x, snap, env, ctx, u_clean, bad, x_ok, nom_ok = prepare(spec, params, x, snapshot, u_nom, plan, plan_len, path,
-                                                            path_len)
-    max_s = switch_steps * candidates
+    prep = prepare(spec, params, inp)
+    nom_ok = prep.nom_ok
+    switch_steps, candidates, max_s = schedule.switch_steps, schedule.candidates, schedule.longest
     remaining = jnp.clip(state.remaining, 0, max_s)
     stored = state.inputs
     search = switch_steps * jnp.arange(candidates, 0, -1)                 # K D, ..., D (downward)
@@ -62,23 +76,21 @@ def pure_step(spec: FilterSpec, params: FilterParams, switch_steps: int, candida
     C = switch.shape[0]
     replay = jnp.arange(C) == 1                                           # row 1: the commitment, replayed
     seq = jnp.zeros((C,) + stored.shape, stored.dtype).at[1].set(stored)
-    cand = candidate_values(spec, params, x, snap, env, ctx, switch, max_s, nominal_index=1, replay=replay, seq=seq)
+    cand = candidate_values(spec, params, prep, switch, max_s, nominal_index=1, replay=replay, seq=seq)
     H_search = cand.H[2:]
     safe = (H_search > 0) & nom_ok
     found = jnp.any(safe)
     first = jnp.argmax(safe)                                              # the latest safe switching time
     keep = nom_ok & ~found & (remaining > 0)                              # the previous commitment, continued
     u_backup = cand.u0[0, 0]
-    u = jnp.where(found, ctx.u_nom, jnp.where(keep, stored[0], u_backup))
+    u = jnp.where(found, prep.ctx.u_nom, jnp.where(keep, stored[0], u_backup))
     row = jnp.where(found, 2 + first, 1)
     H = cand.H[row]
     new_remaining = jnp.where(found, search[first] - 1, jnp.where(keep, remaining - 1, 0))
-    new_remaining = jnp.where(bad | ~nom_ok, 0, new_remaining).astype(jnp.int32)
+    new_remaining = jnp.where(prep.bad | ~nom_ok, 0, new_remaining).astype(jnp.int32)
     new_inputs = jnp.where(found, _shift(cand.u0[2 + first]), _shift(stored))
-    u_nom_eff = jnp.where(nom_ok, u_clean, u_backup)
     rollouts = cand.rollouts[row][None, : spec.horizon_steps + 1]
-    u, info = single_fallback_info(params, u, H, u_backup, u_nom_eff, found | keep, bad, x_ok, nom_ok, rollouts,
-                                   spec.model.n)
+    u, info = single_fallback_info(params, prep, u, H, u_backup, found | keep, rollouts)
     return u, info, GatekeeperState(new_remaining, new_inputs)
 
 
@@ -97,13 +109,27 @@ class GatekeeperFilter(HostFilter):
         self._init_host(spec, params)
         self.policy_names = spec.library.names[:1]      # one FilterInfo row: the backup
         self.switch_steps, self.candidates = int(switch_steps), int(candidates)
-        self._fn = lambda st, *a: pure_step(spec, a[0], self.switch_steps, self.candidates, st, *a[1:])
+        self.schedule = Schedule(self.switch_steps, self.candidates)
+        self._fn = lambda st, p, *a: pure_step(spec, p, self.schedule, st, StepInputs(*a))
         self._pure = jax.jit(lambda st, *a: _pack(self._fn(st, *a)))
-        self.state = initial_state(self.switch_steps * self.candidates, spec.model.m)
+        self.state = initial_state(self.schedule.longest, spec.model.m)
 
     def reset(self) -> None:
         """Forget the commitment (start of an episode, or after the inputs went stale)."""
-        self.state = initial_state(self.switch_steps * self.candidates, self.spec.model.m)
+        self.state = initial_state(self.schedule.longest, self.spec.model.m)
+
+    def batched_step(self) -> BatchedStep:
+        """The pure step of one robot for methods/batch.py; every robot carries its own commitment."""
+        spec, params, schedule, m = self.spec, self.params, self.schedule, self.spec.model.m
+
+        def pure(state, inp):
+            u, info, state = pure_step(spec, params, schedule, state, inp)
+            return (u, info), state
+
+        def init(batch):
+            return GatekeeperState(jnp.zeros(batch, jnp.int32), jnp.zeros((batch, schedule.longest, m)))
+
+        return BatchedStep(pure, init)
 
     def step_with_state(self, state: GatekeeperState, x, snapshot, u_nom, plan=None, path=None):
         """The pure step: (u, FilterInfo, new state); ``self.state`` is not touched."""

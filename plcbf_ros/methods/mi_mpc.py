@@ -91,6 +91,7 @@ from ..core.rollout import batched_values
 from ..core.snapshot import Snapshot
 from ..core.status import Status
 from .base import FilterInfo, FilterParams, FilterSpec, HostFilter, _all_finite, _context, _layout_of, _pack
+from .contract import StepInputs
 
 
 class Analysis(NamedTuple):
@@ -116,9 +117,9 @@ def sample_indices(horizon_steps: int, stride: int) -> tuple:
     return tuple(ks)
 
 
-def analyze(spec: FilterSpec, ks: tuple, params: FilterParams, x, snapshot: Snapshot, u_nom, plan, plan_len,
-            path=None, path_len=None) -> Analysis:
+def analyze(spec: FilterSpec, params: FilterParams, inp: StepInputs, *, ks: tuple) -> Analysis:
     """All maneuvers' rollouts, H_i, pi_i(x) and the linearised kept samples (jit with spec, ks static)."""
+    x, snapshot, u_nom, plan, path = inp.x, inp.snapshot, inp.u_nom, inp.plan, inp.path
     model, lib = spec.model, spec.library
     N, m = spec.horizon_steps, model.m
     x_ok = jnp.all(jnp.isfinite(x))
@@ -126,7 +127,7 @@ def analyze(spec: FilterSpec, ks: tuple, params: FilterParams, x, snapshot: Snap
     nom_ok = jnp.all(jnp.isfinite(u_nom)) & jnp.all(jnp.isfinite(plan))
     if path is not None:
         nom_ok = nom_ok & jnp.all(jnp.isfinite(path))
-    x, snapshot, env, ctx = _context(spec, params, x, snapshot, u_nom, plan, plan_len, path, path_len)
+    x, snapshot, env, ctx = _context(spec, params, *inp)
     z0 = jnp.concatenate([x, jnp.zeros(1, x.dtype)])[None]
     k_arr = jnp.asarray(ks)
     t_k = k_arr * spec.dt
@@ -288,7 +289,7 @@ class MIMPCFilter(HostFilter):
         self.highs_options = dict(HIGHS_OPTIONS if highs_options is None else highs_options)
         self.sample_indices = sample_indices(spec.horizon_steps, self.stride)
         ks = self.sample_indices
-        self._pure = lambda p, x, s, u, pl, n, w, nw: analyze(spec, ks, p, x, s, u, pl, n, w, nw)
+        self._pure = lambda p, *inputs: analyze(spec, p, StepInputs(*inputs), ks=ks)
         self._analyze_packed = jax.jit(lambda *a: _pack(((), self._pure(*a))))
         self._an_layout = None
         self.last_jax_time = self.last_build_time = self.last_solve_time = 0.0

@@ -16,23 +16,21 @@ import jax
 import jax.numpy as jnp
 
 from .base import FilterParams, FilterSpec, HostFilter, _pack
+from .contract import BatchedStep, StepInputs
 from .switching import candidate_values, prepare, single_fallback_info
 
 
-def pure_step(spec: FilterSpec, params: FilterParams, x, snapshot, u_nom, plan, plan_len, path=None, path_len=None):
+def pure_step(spec: FilterSpec, params: FilterParams, inp: StepInputs):
     """One MPS step: (u, FilterInfo)."""
-    x, snap, env, ctx, u_clean, bad, x_ok, nom_ok = prepare(spec, params, x, snapshot, u_nom, plan, plan_len, path,
-                                                            path_len)
-    cand = candidate_values(spec, params, x, snap, env, ctx, jnp.array([0, 1]), 1)
+    prep = prepare(spec, params, inp)
+    cand = candidate_values(spec, params, prep, jnp.array([0, 1]), 1)
     H_backup, H_nominal = cand.H[0], cand.H[1]
     u_backup = cand.u0[0, 0]
-    use_nominal = nom_ok & (H_nominal > 0)
-    u = jnp.where(use_nominal, ctx.u_nom, u_backup)
+    use_nominal = prep.nom_ok & (H_nominal > 0)
+    u = jnp.where(use_nominal, prep.ctx.u_nom, u_backup)
     H = jnp.where(use_nominal, H_nominal, H_backup)
-    u_nom_eff = jnp.where(nom_ok, u_clean, u_backup)
     rollouts = jnp.where(use_nominal, cand.rollouts[1], cand.rollouts[0])[None, : spec.horizon_steps + 1]
-    return single_fallback_info(params, u, H, u_backup, u_nom_eff, use_nominal, bad, x_ok, nom_ok, rollouts,
-                                spec.model.n)
+    return single_fallback_info(params, prep, u, H, u_backup, use_nominal, rollouts)
 
 
 class MPSFilter(HostFilter):
@@ -44,12 +42,17 @@ class MPSFilter(HostFilter):
         if len(spec.library) != 1:
             raise ValueError(f"backup_policy: mps takes one policy, got {len(spec.library)}")
         self._init_host(spec, params)
-        self._pure = jax.jit(lambda *a: _pack(pure_step(spec, *a)))
+        self._fn = lambda p, *a: pure_step(spec, p, StepInputs(*a))
+        self._pure = jax.jit(lambda *a: _pack(self._fn(*a)))
 
     def reset(self) -> None:
         """MPS keeps no state between steps."""
 
+    def batched_step(self) -> BatchedStep:
+        """The pure step of one robot for methods/batch.py."""
+        spec, params = self.spec, self.params
+        return BatchedStep(lambda state, inp: (pure_step(spec, params, inp), state))
+
     def step(self, x, snapshot, u_nom, plan=None, path=None):
         """Shield one nominal command. Returns (u (m,), FilterInfo of NumPy arrays)."""
-        return self._call_packed(self._pure, lambda *a: pure_step(self.spec, *a),
-                                 self._inputs(x, snapshot, u_nom, plan, path))
+        return self._call_packed(self._pure, self._fn, self._inputs(x, snapshot, u_nom, plan, path))

@@ -37,6 +37,7 @@ from ..core.snapshot import Snapshot
 from ..core.status import Status
 from ..core.volume import admissible_fraction
 from .base import FilterInfo, FilterParams, FilterSpec, HostFilter, _all_finite, _context, _pack
+from .contract import BatchedStep
 
 class Analysis(NamedTuple):
     """Everything up to the QP (shared by the closed-form and the external-solver paths)."""
@@ -216,6 +217,13 @@ class SafetyFilter(HostFilter):
 
     def reset(self) -> None:
         """PL-CBF keeps no state between steps (methods with a commitment reset it here)."""
+
+    def batched_step(self) -> BatchedStep:
+        """The pure step of one robot for methods/batch.py (closed-form QP only: the others solve on the host)."""
+        if self.spec.qp_backend != "closed_form":
+            raise ValueError("qp_backend: the batched step needs 'closed_form'")
+        spec, params = self.spec, self.params
+        return BatchedStep(lambda state, inp: (pure_step(spec, params, *inp), state))
 
     def step(self, x, snapshot: Snapshot, u_nom, plan=None, path=None):
         """Filter one nominal command. Returns (u (m,) np.ndarray, FilterInfo of np arrays).

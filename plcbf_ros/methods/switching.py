@@ -20,6 +20,7 @@ from ..core.registry import PolicyGroup
 from ..core.rollout import batched_values
 from ..core.status import Status
 from .base import FilterInfo, FilterParams, FilterSpec, _all_finite, _context
+from .contract import StepInputs
 
 
 class Candidates(NamedTuple):
@@ -69,15 +70,32 @@ def switched_group(group: PolicyGroup) -> PolicyGroup:
     return PolicyGroup("switched", pi_state, tuple(range(1)), init_state)
 
 
-def candidate_values(spec: FilterSpec, params: FilterParams, x, snapshot, env, ctx, switch, max_switch: int,
+class Prepared(NamedTuple):
+    """One step's sanitised inputs and fault flags (``prepare``): x, snapshot, env, ctx (ctx.u_nom clipped to
+    the input box: what a candidate's first step holds), u_clean (the finite nominal, unclipped),
+    bad (state or snapshot non-finite), x_ok, nom_ok."""
+
+    x: jnp.ndarray
+    snapshot: object
+    env: object
+    ctx: object
+    u_clean: jnp.ndarray
+    bad: jnp.ndarray
+    x_ok: jnp.ndarray
+    nom_ok: jnp.ndarray
+
+
+def candidate_values(spec: FilterSpec, params: FilterParams, prep: Prepared, switch, max_switch: int, *,
                      nominal_index: int | None = None, replay=None, seq=None) -> Candidates:
-    """H(s) for each switching step of ``switch`` (C,) ints in [0, max_switch] (module docstring).
+    """H(s) for each switching step of ``switch`` (C,) ints in [0, max_switch] (module docstring), from the
+    prepared step ``prep``.
 
     The backup is library policy 0; the nominal phase uses library policy ``nominal_index`` (None:
     only the received command, so every s must be 0 or 1). replay (C,) bools / seq (C, L, m): rows
     whose nominal phase replays stored inputs instead (gatekeeper's committed trajectory).
     Candidates.u0 holds each row's inputs over its first max(max_switch, 1) steps, (C, L, m).
     """
+    x, snapshot, env, ctx = prep.x, prep.snapshot, prep.env, prep.ctx
     lib = spec.library
     if len(lib.groups) != 1:
         raise ValueError("switching methods take one or two policies (backup_policy, nominal_policy)")
@@ -129,24 +147,25 @@ def inputs_ok(x, snapshot, u_nom, plan, path):
     return ~(x_ok & snap_ok), x_ok, nom_ok
 
 
-def prepare(spec, params, x, snapshot, u_nom, plan, plan_len, path, path_len):
-    """Sanitised inputs and the fault flags: (x, snapshot, env, ctx, u_nom_clean, bad_input, x_ok, nom_ok);
-    ctx.u_nom is the nominal clipped to the input box (what a candidate's first step holds)."""
-    bad, x_ok, nom_ok = inputs_ok(x, snapshot, u_nom, plan, path)
-    x, snapshot, env, ctx = _context(spec, params, x, snapshot, u_nom, plan, plan_len, path, path_len)
+def prepare(spec: FilterSpec, params: FilterParams, inp: StepInputs) -> Prepared:
+    """Sanitised inputs and the fault flags of one step (Prepared)."""
+    bad, x_ok, nom_ok = inputs_ok(inp.x, inp.snapshot, inp.u_nom, inp.plan, inp.path)
+    x, snapshot, env, ctx = _context(spec, params, *inp)
     u_clean = ctx.u_nom
     ctx = ctx._replace(u_nom=jnp.clip(u_clean, params.u_min, params.u_max))
-    return x, snapshot, env, ctx, u_clean, bad, x_ok, nom_ok
+    return Prepared(x, snapshot, env, ctx, u_clean, bad, x_ok, nom_ok)
 
 
-def single_fallback_info(params: FilterParams, u, H, u_backup, u_nom, nominal_applied, bad, x_ok, nom_ok,
-                         rollouts, n: int):
+def single_fallback_info(params: FilterParams, prep: Prepared, u, H, u_backup, nominal_applied, rollouts):
     """The command (fault rules applied) and FilterInfo of a switching method (one policy row: the backup).
 
-    H: () value of the trajectory the method commits to; LgH / LfH are not computed by these methods
+    H: () value of the trajectory the method commits to; the nominal reported is the finite nominal, or
+    the backup's input u_backup when it was not finite; LgH / LfH are not computed by these methods
     (zeros); volume is 1 when the nominal was applied, 0 when the backup was (the admissible share of
     the input box is all or nothing in a switching method).
     """
+    bad, x_ok, nom_ok, n = prep.bad, prep.x_ok, prep.nom_ok, prep.x.shape[0]
+    u_nom = jnp.where(nom_ok, prep.u_clean, u_backup)
     u = jnp.where(bad, params.fallback_u, u)
     u = jnp.clip(u, params.u_min, params.u_max)
     status = jnp.where(bad, jnp.where(x_ok, int(Status.NONFINITE_SNAPSHOT), int(Status.NONFINITE_STATE)),

@@ -1,4 +1,4 @@
-"""Batched Monte Carlo (eval/batched_mc.py) against the per-trial runner on the same seeds, trial by trial."""
+"""Batched Monte Carlo (experiments/quadrotor/batched.py) vs the per-trial runner on the same seeds, trial by trial."""
 import json
 
 import numpy as np

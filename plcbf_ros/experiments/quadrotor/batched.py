@@ -2,7 +2,7 @@
 
 Per control step, each trial's world (obstacle motion, 13 m sensing) and waypoint planner advance on
 the host exactly as ``closed_loop.run_episode`` does for one trial (NumPy, cheap), and the filters of
-all trials run as ONE jitted, vmapped step (batch_loop.batched_step with per-robot snapshots and
+all trials run as ONE jitted, vmapped step (methods.batch.batched_step with per-robot snapshots and
 paths): the per-step dispatch and scan overhead that dominates a single 12-state step is paid once per
 batch instead of once per trial. A trial that collides is frozen (its row is still computed, its
 result no longer changes). Results are TrialResults, the same as the per-trial runner's, so the table

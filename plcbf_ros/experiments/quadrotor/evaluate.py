@@ -110,17 +110,18 @@ def table_markdown(rows) -> str:
 
 
 def _batched(methods, jobs, config_dir) -> list:
-    """Every row's trials in one vmapped closed loop per row (eval/batched_mc.py), in this process."""
+    """Every row's trials in one vmapped closed loop per row (experiments/quadrotor/batched.py), in this process."""
     import time as _time
 
-    from ...methods.batch import BATCHED_METHODS
+    from ...methods.batch import batched_methods
     from .batched import run_row
     from ..rows import method_key
 
+    batched = batched_methods()
     out = []
     for m, fb in methods:
-        if method_key(m) not in BATCHED_METHODS:
-            raise UsageError(f"--batched: row {m}:{fb} has no batched step (batched: {list(BATCHED_METHODS)}); "
+        if method_key(m) not in batched:
+            raise UsageError(f"--batched: row {m}:{fb} has no batched step (batched: {list(batched)}); "
                              "leave it out with --methods or --baselines")
         trials = [j[2] for j in jobs if (j[0], j[1]) == (m, fb)]
         seed, steps, sensing = next(j[3:] for j in jobs if (j[0], j[1]) == (m, fb))
