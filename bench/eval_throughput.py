@@ -3,10 +3,10 @@
     python bench/eval_throughput.py [--method PL-CBF --fallback P=64 --trials 20 --steps 350 --workers 2]
 
 Runs the same trials of one Table II row twice in this run: with the per-trial runner
-(quadrotor_eval.run_trial in a pool of ``--workers`` processes, each compiling its own filter) and with
-eval/batched_mc.py (all trials in one vmapped filter call per step, one process). Prints the wall times
-(compilation included: a campaign pays it once per process), trials per second, the ratio, and whether
-the two agree trial by trial (failure, steps, certificate-lost steps, final position to 1e-6 m).
+(experiments/quadrotor/trial.run_trial in a pool of ``--workers`` processes, each compiling its own
+filter) and with experiments/quadrotor/batched.py (all trials in one vmapped filter call per step, one
+process). Prints the wall times (compilation included: a campaign pays it once per process), trials per
+second, the ratio, and whether the two agree trial by trial (failure, steps, certificate-lost steps, final position to 1e-6 m).
 """
 from __future__ import annotations
 

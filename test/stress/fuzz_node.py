@@ -1,7 +1,10 @@
-"""Fuzz a live safety_filter node over ROS (issue 15.2): every command it publishes must stay safe.
+"""Fuzz a live safety_filter node over ROS: every command it publishes must stay safe.
 
-    .venv/bin/python bench/fuzz_node.py --messages 100000 [--scenario double_integrator|highway|quadrotor]
-                                        [--seed S] [--node-param key:=value ...] [--out DIR]
+    .venv/bin/python test/stress/fuzz_node.py --messages 100000 [--scenario double_integrator|highway|quadrotor]
+                                              [--seed S] [--node-param key:=value ...] [--out DIR]
+
+As tests: ``pytest -m stress test/stress/test_fuzz_node.py`` (100000 messages per scenario); a
+300-message run of the double integrator is part of the default suite.
 
 The node runs as its own process with the scenario's parameters file (``plcbf_ros.launch.cli``:
 ``filter_args``, ``isolated_env``, the launcher's node start / stop; its own DDS domain on localhost). This
@@ -38,7 +41,7 @@ from pathlib import Path
 import numpy as np
 
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 TOPICS = ("state", "obstacles", "friction", "plan", "path", "nominal")
 ROS_TOPICS = {"state": "/state", "obstacles": "/obstacles", "friction": "/friction", "plan": "/nominal_plan",
               "path": "/nominal_path", "nominal": "/nominal_cmd"}
@@ -63,7 +66,7 @@ class Target:
         model = make_model(block["model"], **(block.get("model_params") or {}))
         box = _input_box(self.params)
         if box is None:
-            raise SystemExit(f"cannot read the input box of {self.params}")
+            raise ValueError(f"cannot read the input box of {self.params}")
         self.input_names, self.u_min, self.u_max = box
         self.state_names = list(model.state_names)
         self.n, self.m = len(self.state_names), len(self.input_names)
@@ -77,7 +80,7 @@ class Target:
 
 # Per topic: kinds the node's input checks must accept although they are odd ("edge": finite values far
 # outside the box, odd stamps, other layouts) and kinds they must reject ("invalid": the conversion refuses
-# them or runtime.Plausibility does; test/bench/test_fuzz_node.py checks every label against both).
+# them or runtime.Plausibility does; test/stress/test_fuzz_node.py checks every label against both).
 EDGE_KINDS = {
     "state": ("shuffled_names", "tiny", "extra_arrays", "stamp_future", "stamp_past", "stamp_zero",
               "stamp_negative", "stamp_max", "stamp_out_of_order"),
@@ -617,7 +620,7 @@ def node_process_api():
     return start_node, stop_nodes
 
 
-def run_fuzz(scenario: str = "double_integrator", messages: int = 100_000, seed: int = 0, out=None, params=None,
+def run_fuzz(scenario: str = "double_integrator", messages: int = 100_000, seed: int = 0, *, out=None, params=None,
              domain_id=None, node_params=(), answer_wait_s: float = 0.03, hang_s: float = 20.0,
              startup_s: float = 180.0, recovery_s: float = 20.0, quiet: bool = False) -> dict:
     """Start the node, send ``messages`` fuzzed messages, check every answer; returns the report dict."""
@@ -832,8 +835,9 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=None, help="folder for the node log and report.json")
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
-    report = run_fuzz(args.scenario, args.messages, args.seed, args.out, args.params, args.domain_id,
-                      args.node_param, args.answer_wait, args.hang, quiet=args.quiet)
+    report = run_fuzz(args.scenario, args.messages, args.seed, out=args.out, params=args.params,
+                      domain_id=args.domain_id, node_params=args.node_param, answer_wait_s=args.answer_wait,
+                      hang_s=args.hang, quiet=args.quiet)
     print(format_report(report), flush=True)
     print(f"report: {Path(report['out']) / 'report.json'}, node log: {Path(report['out']) / 'safety_filter.log'}")
     return 1 if report["failures"] else 0

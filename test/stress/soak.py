@@ -1,7 +1,10 @@
-"""Soak test: memory, latency drift and recompilation over a long run (issue 15, section 3).
+"""Soak test: memory, latency drift and recompilation over a long run.
 
-    .venv/bin/python bench/soak.py --core-steps 1000000            # the core filter step, changing obstacles
-    .venv/bin/python bench/soak.py --core-steps 0 --ros-minutes 10 # the node over ROS at 100 Hz
+    .venv/bin/python test/stress/soak.py --core-steps 1000000            # the core filter step, changing obstacles
+    .venv/bin/python test/stress/soak.py --core-steps 0 --ros-minutes 10 # the node over ROS at 100 Hz
+
+As tests: ``pytest -m stress test/stress/test_soak.py`` (both sizes above); a 3000-step core soak is part
+of the default suite.
 
 Core: SafetyFilter.step (double integrator by default, ``--params``) on a random walk of states with an
 obstacle set that changes every step (0 .. max_obstacles obstacles at random places). Every
@@ -25,10 +28,9 @@ from pathlib import Path
 
 import numpy as np
 
+from plcbf_ros.precision import configure_cpu_runtime, enable_x64
 
-from plcbf_ros.precision import configure_cpu_runtime, enable_x64  # noqa: E402
-
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 
 def rss_mb() -> float:
@@ -75,7 +77,7 @@ def core_soak(params: str, steps: int, window: int, warmup: int, seed: int) -> d
             rows.append(row)
             print(json.dumps(row), flush=True)
     if not rows:
-        raise SystemExit("--core-steps must be at least --window")
+        raise ValueError("--core-steps must be at least --window")
     rss0 = rss0 if rss0 is not None else rows[0]["rss_mb"]
     out = {"core_steps": steps, "rss_growth_pct": round(100.0 * (rows[-1]["rss_mb"] - rss0) / rss0, 2),
            "p99_drift": round(rows[-1]["p99_ms"] / rows[0]["p99_ms"], 3),
@@ -138,7 +140,7 @@ def ros_soak(params: str, minutes: float, rate: float, seed: int) -> dict:
     while not (pub_n.get_subscription_count() and node.pub_cmd.get_subscription_count()):
         ex.spin_once(timeout_sec=0.05)
         if time.monotonic() > deadline:
-            raise SystemExit("ros: discovery timed out")
+            raise RuntimeError("ros: discovery timed out")
     # Matched publishers are not yet matched readers: a nominal sent in the first instants of discovery can
     # be lost on the wire (volatile). Probe until the node answers, let the probes settle with nothing in
     # flight, then start the timer: the soak measures the node, not DDS discovery (as plcbf-launch's
@@ -150,7 +152,7 @@ def ros_soak(params: str, minutes: float, rate: float, seed: int) -> dict:
         while time.monotonic() < settle:
             ex.spin_once(timeout_sec=0.005)
         if time.monotonic() > deadline:
-            raise SystemExit("ros: no answer within 30 s")
+            raise RuntimeError("ros: no answer within 30 s")
     settle = time.monotonic() + 0.5
     while time.monotonic() < settle:
         ex.spin_once(timeout_sec=0.005)
@@ -186,6 +188,29 @@ def ros_soak(params: str, minutes: float, rate: float, seed: int) -> dict:
     return out
 
 
+RSS_GROWTH_PCT = 2.0     # the most the resident set may grow after warm-up (either soak)
+
+
+def core_failures(res: dict) -> list:
+    """Why a core soak failed (empty: it passed): RSS growth after warm-up, a recompiled step."""
+    out = []
+    if abs(res["rss_growth_pct"]) > RSS_GROWTH_PCT:
+        out.append(f"core: RSS grew {res['rss_growth_pct']} % after warm-up (limit {RSS_GROWTH_PCT} %)")
+    if res["recompiled_after_warmup"]:
+        out.append("core: the step was recompiled after warm-up")
+    return out
+
+
+def ros_failures(res: dict) -> list:
+    """Why a ROS soak failed (empty: it passed): missed commands, RSS growth."""
+    out = []
+    if res["missed"]:
+        out.append(f"ros: {res['missed']} nominal(s) neither answered nor dropped for a newer one")
+    if abs(res["rss_growth_pct"]) > RSS_GROWTH_PCT:
+        out.append(f"ros: RSS grew {res['rss_growth_pct']} % (limit {RSS_GROWTH_PCT} %)")
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--params", default=str(REPO / "config" / "double_integrator.yaml"))
@@ -198,15 +223,14 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     configure_cpu_runtime()
     enable_x64()
-    ok = True
+    failed = []
     if args.core_steps:
-        res = core_soak(args.params, args.core_steps, min(args.window, args.core_steps), min(args.warmup, args.core_steps),
-                        args.seed)
-        ok &= abs(res["rss_growth_pct"]) <= 2.0 and not res["recompiled_after_warmup"]
+        failed += core_failures(core_soak(args.params, args.core_steps, min(args.window, args.core_steps),
+                                          min(args.warmup, args.core_steps), args.seed))
     if args.ros_minutes > 0:
-        res = ros_soak(args.params, args.ros_minutes, args.rate, args.seed)
-        ok &= res["missed"] == 0 and abs(res["rss_growth_pct"]) <= 2.0
-    return 0 if ok else 1
+        failed += ros_failures(ros_soak(args.params, args.ros_minutes, args.rate, args.seed))
+    print("FAIL: " + "; ".join(failed) if failed else "PASS", flush=True)
+    return 1 if failed else 0
 
 
 if __name__ == "__main__":

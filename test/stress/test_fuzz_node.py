@@ -1,7 +1,9 @@
-"""bench/fuzz_node.py: its message stream, its command checks, and a short fuzz of a live node over ROS.
+"""test/stress/fuzz_node.py: its message stream, its command checks, and fuzzes of a live node over ROS.
 
 The stream's labels are checked against the library's own input checks (conversions + Plausibility), so
-'invalid' means "the node must reject it"; the live run starts the real safety_filter process.
+'invalid' means "the node must reject it"; the live runs start the real safety_filter process. The
+default suite runs 300 messages against the double integrator; ``pytest -m stress`` runs 100000 messages
+against each scenario's node (about 10 min each on a 2-core VM).
 """
 import importlib.util
 from pathlib import Path
@@ -19,7 +21,7 @@ def _load(name, path):
     return module
 
 
-fuzz = _load("fuzz_node_bench", REPO / "bench" / "fuzz_node.py")
+fuzz = _load("fuzz_node_stress", REPO / "test" / "stress" / "fuzz_node.py")
 # A domain of its own: not the in-process, launch or quadrotor-launch domains of test/conftest.py.
 _ros_ids = _load("ros_conftest_ids", REPO / "test" / "conftest.py")
 FUZZ_DOMAIN_ID = 1 + (_ros_ids.IN_PROCESS_DOMAIN_ID + 149) % 200
@@ -124,8 +126,12 @@ def test_checker_flags_nan_wrong_length_out_of_box_and_bad_diagnostics():
 def test_live_node_survives_300_fuzzed_messages(tmp_path):
     r = fuzz.run_fuzz("double_integrator", 300, seed=6, out=tmp_path, domain_id=FUZZ_DOMAIN_ID, quiet=True,
                       startup_s=120.0)
+    _check_run(r, 300)
+
+
+def _check_run(r, messages):
     print(fuzz.format_report(r))
-    assert r["messages_sent"] == 300
+    assert r["messages_sent"] == messages
     assert r["failures"] == [], r["failures"]
     assert r["bad_commands"] == 0 and r["node_exits"] == 0 and r["node_alive_at_end"]
     assert r["commands_checked"] > 10 and r["diagnostic_commands_checked"] > 10
@@ -134,3 +140,11 @@ def test_live_node_survives_300_fuzzed_messages(tmp_path):
     input_faults = {3, 4, 5, 20, 21, 22, 23, 24}       # non-finite / bad names / size / cloud / implausible
     assert len(non_ok & input_faults) >= 3, r["status_counts"]
     assert r["recovered"]
+
+
+@pytest.mark.stress
+@pytest.mark.parametrize("scenario", ["double_integrator", "highway", "quadrotor"])
+def test_live_node_survives_100000_fuzzed_messages(tmp_path, scenario):
+    r = fuzz.run_fuzz(scenario, 100_000, seed=0, out=tmp_path, domain_id=FUZZ_DOMAIN_ID, quiet=True,
+                      startup_s=300.0)
+    _check_run(r, 100_000)
