@@ -45,7 +45,7 @@ def replay_bag(bag, params=None, tol: float = 1e-9, overrides=None, max_policy_m
                    max_missing=max_missing)
 
 
-def replay_bag_ros(bag, params=None, tol: float = 1e-9, overrides=None, spawn: bool = True, clock: bool = True,
+def replay_bag_ros(bag, params=None, tol: float = 1e-9, overrides=None, *, spawn: bool = True, clock: bool = True,
                    rate: float = 1.0, lockstep: bool = True, max_policy_mismatches: int = 0, max_missing: int = 0,
                    domain_id=None, **options):
     """Play ``bag`` into a safety_filter node over ROS and compare its answers with the recorded ones.
@@ -55,7 +55,7 @@ def replay_bag_ros(bag, params=None, tol: float = 1e-9, overrides=None, spawn: b
     node's timeouts follow the bag's time; a node you start needs use_sim_time: true). lockstep: each
     nominal waits for its answer before the replay plays on (False: strictly the recorded pace scaled by
     ``rate``; then a stalled machine shows as dropped or differing commands). tol: as replay_bag (the node
-    runs the same float64 code; README: Recording and replay). ``options``: ready_timeout, answer_timeout,
+    runs the same float64 code; docs/replay.md). ``options``: ready_timeout, answer_timeout,
     log_dir, max_status_mismatches (plcbf_ros.replay.over_ros.replay_ros).
     """
     from .replay.over_ros import replay_ros

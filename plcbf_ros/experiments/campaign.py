@@ -267,7 +267,7 @@ def engine_from_args(args):
     return None
 
 
-def run_jobs(run, jobs, initializer, initargs, workers: int, progress=None, sort_key=None,
+def run_jobs(run, jobs, initializer, initargs, workers: int, progress=None, *, sort_key=None,
              engine=None, stream: TrialStream | None = None) -> list:
     """results of run(job) for every job, in the order of ``jobs``; progress(result) after each.
 

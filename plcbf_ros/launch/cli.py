@@ -102,7 +102,7 @@ class _Session:
         classes = (JointState, PointCloud2, Float64, Float64MultiArray, Float64MultiArray, PathMsg, Float64MultiArray,
                    DiagnosticArray, String, Float64)
         self.rec = Recorder(out / "run.mcap", dict(zip(self.TOPICS, classes)), on_message=self._on_message)
-        try:       # what plcbf-replay needs to rebuild this filter (eval/replay.py)
+        try:       # what plcbf-replay needs to rebuild this filter (replay/offline.py)
             self.rec.bag.add_metadata(RUN_METADATA, run_metadata(scenario, params, seed))
         except Exception as exc:  # noqa: BLE001 - the node reports bad parameters itself
             self.rec.bag.add_metadata(RUN_METADATA, {"scenario": scenario, "params_file": str(params),
@@ -201,7 +201,7 @@ class _Session:
         return codes
 
 
-def run(scenario: str, out: Path, duration: float, params_file=None, rate_factor: float = 1.0,
+def run(scenario: str, out: Path, duration: float, params_file=None, *, rate_factor: float = 1.0,
         max_steps=None, domain_id=None, quiet=False, seed: int = -1, on_tick=None) -> dict:
     """Run one episode over ROS; returns the summary dict (also written to out/summary.json).
 
@@ -370,7 +370,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     out = args.out or Path("out") / f"{args.scenario}-{time.strftime('%Y%m%d-%H%M%S')}"
     print(f"plcbf-launch {args.scenario}: simulator + nominal_planner + safety_filter, outputs in {out}")
-    s = run(args.scenario, out, args.duration, args.params, args.rate_factor, domain_id=args.domain_id,
+    s = run(args.scenario, out, args.duration, args.params, rate_factor=args.rate_factor, domain_id=args.domain_id,
             seed=args.seed)
     for line in summary_lines(s):
         print(line)

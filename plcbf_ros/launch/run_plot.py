@@ -83,7 +83,7 @@ def _title(series: dict, window) -> str:
             f"{t_on.max():.2f} s; bottom row: zoom on {window[0]:.2f} - {window[1]:.2f} s (shaded above)")
 
 
-def plot_run(path, world, traj: np.ndarray, diags: list, selected: list = None, steps=None, clearance=None,
+def plot_run(path, world, traj: np.ndarray, diags: list, selected: list = None, *, steps=None, clearance=None,
              input_box=None, note=None) -> None:
     """``steps``: simulated steps of the run (the tracks of moving obstacles); default len(traj) - 1.
     ``clearance``: the simulator's true clearance per published state; ``input_box``: (names, lower, upper);

@@ -47,7 +47,7 @@ from .session import (Answer, Session, parse_answer, play, ros_context, ros_valu
 
 #: what the replay plays, in the order a tick's messages have (plan and path before their command)
 INPUT_TOPICS = ("/state", "/obstacles", "/friction", "/nominal_plan", "/nominal_path", "/nominal_cmd")
-DEFAULT_TOL = 1e-9          # |du| per input counted as identical (see README: Recording and replay)
+DEFAULT_TOL = 1e-9          # |du| per input counted as identical (see docs/replay.md)
 READY_TIMEOUT_S = 300.0     # wall seconds for the node to come up (imports + JIT compile; the quadrotor is slow)
 ANSWER_TIMEOUT_S = 5.0      # wall seconds after the last message (and the last answer) before giving up
 
@@ -219,7 +219,7 @@ def node_parameters_for(bag, params_path=None, overrides=None) -> tuple:
     return block, base, source
 
 
-def replay_ros(bag, params=None, tol: float = DEFAULT_TOL, overrides=None, spawn: bool = True, rate: float = 1.0,
+def replay_ros(bag, params=None, tol: float = DEFAULT_TOL, overrides=None, *, spawn: bool = True, rate: float = 1.0,
                clock: bool = True, max_policy_mismatches: int = 0, max_missing: int = 0,
                max_status_mismatches: int = 0, domain_id=None, ready_timeout: float = READY_TIMEOUT_S,
                answer_timeout: float = ANSWER_TIMEOUT_S, lockstep: bool = True, log_dir=None) -> RosReport:

@@ -39,7 +39,7 @@ class Recorder(Node):
     (in ``context``, default rclpy's global one).
     """
 
-    def __init__(self, path, topics: dict, nominal_topic="nominal_cmd", cmd_topic="cmd", on_message=None,
+    def __init__(self, path, topics: dict, *, nominal_topic="nominal_cmd", cmd_topic="cmd", on_message=None,
                  qos_overrides=None, compression=None, chunk_size=1 << 20, node_name="plcbf_recorder", context=None):
         self.bag = BagWriter(path, compression=compression, chunk_size=chunk_size)
         try:

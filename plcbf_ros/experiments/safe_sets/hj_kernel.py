@@ -370,7 +370,7 @@ def kernel_fraction(kernel: Kernel, velocity=SLICE_VELOCITY, step=SLICE_STEP, x_
 # ---------------------------------------------------------------------------------------------------
 # grid-refinement study (command line)
 
-def grid_study(points_list, radius: float, a_max: float = 0.5, horizon: float = 8.0, tol_pp: float = 0.5,
+def grid_study(points_list, radius: float, *, a_max: float = 0.5, horizon: float = 8.0, tol_pp: float = 0.5,
                lower=KernelSpec.lower, upper=KernelSpec.upper, cache_dir="out/hj_kernel",
                log: Callable = print, on_row: Callable | None = None, min_points: int = 0) -> dict:
     """Solve on n^4 grids for n in ``points_list`` (ascending) and report each one's run time and slice
@@ -403,8 +403,9 @@ def grid_study(points_list, radius: float, a_max: float = 0.5, horizon: float = 
 
 def study_markdown(studies: list, note: str = "") -> str:
     lines = ["# HJ viability kernel of the planar double integrator: grid-refinement study", "",
-             "Produced by `python -m plcbf_ros.experiments.safe_sets.hj_kernel` (plcbf_ros/experiments/safe_sets/hj_kernel.py): hj_reachability "
-             "0.7, WENO5 + TVD-RK3, float32, n^4 nodes over the domain below, horizon T, V(x, -T) > 0. "
+             "Produced by `python -m plcbf_ros.experiments.safe_sets.hj_kernel` "
+             "(plcbf_ros/experiments/safe_sets/hj_kernel.py): hj_reachability 0.7, WENO5 + TVD-RK3, float32, "
+             "n^4 nodes over the domain below, horizon T, V(x, -T) > 0. "
              "Kernel fraction = share of the free positions (||p|| > R) of the slice p in [-10, 2] x [-4, 4] "
              "(0.25 m grid) at v = (2, 0) m/s that are in the kernel (multilinear interpolation of V). "
              "Change = difference from the previous grid size in percentage points; refinement stops "
@@ -463,9 +464,9 @@ def main(argv=None) -> int:
         (out / "hj_grid_study.md").write_text(study_markdown(cur, a.note))
 
     for r in _floats(a.radius):
-        s = grid_study(points, r, a.a_max, a.horizon, a.tol, _floats(a.lower), _floats(a.upper), a.cache_dir,
-                       log=lambda m: print(m, flush=True), on_row=lambda rows, r=r: write(rows, r),
-                       min_points=a.min_points)
+        s = grid_study(points, r, a_max=a.a_max, horizon=a.horizon, tol_pp=a.tol, lower=_floats(a.lower),
+                       upper=_floats(a.upper), cache_dir=a.cache_dir, log=lambda m: print(m, flush=True),
+                       on_row=lambda rows, r=r: write(rows, r), min_points=a.min_points)
         studies.append(s)
         write()
     return 0
