@@ -2,7 +2,7 @@
 #   safety_filter --ros-args --params-file config/double_integrator.yaml
 /**/safety_filter:    # this node in any namespace (ros2 run ... -r __ns:=/robot1)
   ros__parameters:
-    method: pl_cbf            # pl_cbf | pcbf | mps | gatekeeper | backup_cbf | mi_mpc (README: Methods); single-fallback
+    method: pl_cbf            # pl_cbf | pcbf | mps | gatekeeper | backup_cbf | mi_mpc (docs/methods.md); single-fallback
                               # methods also take backup_policy: stop|up|down (gatekeeper: nominal_policy: nominal)
     model: double_integrator
     model_params: {a_max: 0.5}

@@ -1,7 +1,7 @@
 # Highway safety filter (paper Sec. VI-B, eqs. 22-25). ROS 2 parameters file.
 /**/safety_filter:    # this node in any namespace (ros2 run ... -r __ns:=/robot1)
   ros__parameters:
-    method: pl_cbf            # pl_cbf | pcbf | mps | gatekeeper | backup_cbf | mi_mpc (README: Methods); single-fallback
+    method: pl_cbf            # pl_cbf | pcbf | mps | gatekeeper | backup_cbf | mi_mpc (docs/methods.md); single-fallback
                               # methods also take backup_policy: stop|left|right (gatekeeper: nominal_policy: nominal)
     model: vehicle
     library_file: highway_library.yaml

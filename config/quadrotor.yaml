@@ -3,7 +3,7 @@
 /**/safety_filter:    # this node in any namespace (ros2 run ... -r __ns:=/robot1)
   ros__parameters:
     method: pl_cbf            # pl_cbf | mi_mpc with this library; pcbf | mps | gatekeeper | backup_cbf with
-                              # library_file: quadrotor_baseline_library.yaml, backup_policy: retrace (README: Methods)
+                              # library_file: quadrotor_baseline_library.yaml, backup_policy: retrace (docs/methods.md)
     model: quadrotor          # 12 states [x y z vx vy vz phi theta psi p q r], 4 motor-force deviations
     library_file: quadrotor_library.yaml   # P headings + the waypoint nominal (|Pi| = P + 1)
     library_count: 0          # 0: the library's count (P = 64); else P headings

@@ -130,7 +130,7 @@ def build_filter(cfg: dict, base_dir=None, extra_keys=()):
     Keys: model, model_params, library_file | library, horizon [s], dt [s], integrator, alpha,
     qp_backend, qp_solver, robot_radius, max_obstacles, max_plan, halfplanes (flat list of
     [nx, ny, nz, offset] quadruples), state_lower/state_upper (n values, null for none),
-    fallback_command (m values), unroll, and the keys of FILTER_KEYS documented in the README
+    fallback_command (m values), unroll, and the keys of FILTER_KEYS documented in docs/node.md
     (library_count, max_path, tangent_layout, verify_step, rollout_output, obstacle_box, gradient,
     policy_hold, barrier_margin, cbf_condition). Unknown keys are errors unless listed in extra_keys.
     """

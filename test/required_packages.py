@@ -15,7 +15,7 @@ from pathlib import Path
 
 OPT_OUT = "PLCBF_TESTS_WITHOUT_ROS"
 TEST_DIR = Path(__file__).resolve().parent
-# Folders whose tests import no ROS package (the ROS-free core of the README's layout).
+# Folders whose tests import no ROS package (the ROS-free core: docs/methods.md, "The core as a plain Python library").
 ROS_FREE = tuple(TEST_DIR / d for d in ("core", "methods", "experiments", "scenarios"))
 # import name -> the pip requirement (requirements.txt) that provides it
 REQUIRED = {

@@ -227,7 +227,7 @@ class WaypointPlanner:
 
     wp_idx starts at 1. Per command: if the target is within ``switch_radius`` (1 m), advance; then, if
     the target has been passed along its segment (d < 0), advance once more. The law tracks the
-    segment W[wp_idx - 1] -> W[wp_idx] (models.quadrotor_policies.waypoint_velocity). ``path`` =
+    segment W[wp_idx - 1] -> W[wp_idx] (policies.quadrotor.waypoint_velocity). ``path`` =
     W[0 .. wp_idx] after each call (what the filter's waypoint and retrace policies read).
     """
 

@@ -6,7 +6,7 @@ Written from the equations, not from the library (nothing of plcbf_ros is import
   force (eq. 25), written in the slip angle alpha as the paper writes them; constants of
   ../shared/reference/parameters.md (VEHICLE); the low-speed regularisation V_s = (V + sqrt(V^2 + 4 v0^2)) / 2
   in the slip angles and beta', kinematics with max(V, 0), and the projection V in [0, V_max], |delta| <=
-  delta_max, |tau| <= tau_max after each step, as the README's highway section states them;
+  delta_max, |tau| <= tau_max after each step, as docs/scenarios.md (highway) states them;
 * policies (POLICY_DEFAULTS holds their documented default gains; the library file may override them):
   brake, lane_change and plan_or_lane_keep, all first-order tracking of a steering and a torque target
   u = [k_delta (clip(delta_des) - delta), k_tau (tau_des - tau)] clipped to the input box. The lateral law
@@ -22,7 +22,7 @@ Written from the equations, not from the library (nothing of plcbf_ros is import
   [nx, ny, nz, offset] scaled to a unit normal, read for a planar robot at z = 0:
   (nx px + ny py - offset) / |n| - r_robot, and the finite state bounds x - lower, upper - x;
 * H_T = min over the samples k = 0..N of h(x_k, k dt) (eq. 9); the sampled CBF condition over one held
-  control period (README "Sampled-data CBF condition"): H_next(u) = min_{k=1..N+1} h with u held over the
+  control period (docs/methods.md "Sampled-data CBF condition"): H_next(u) = min_{k=1..N+1} h with u held over the
   first step, the row a . u >= b with a = dH_next/du / dt (tilted along u_nom - pi where the linear model
   over-predicts H_next(u_nom)), b = -alpha (H - eps) - (H_next - H - dt a . pi) / dt; the continuous
   condition a = g^T grad H, b = -alpha (H - eps) - grad H . f - dH/dt (eq. 11); all derivatives by finite
@@ -45,7 +45,7 @@ import yaml
 
 CONFIG = Path(__file__).resolve().parents[2] / "config" / "highway.yaml"
 
-# ../shared/reference/parameters.md, highway section (v0: the README's low-speed regularisation)
+# ../shared/reference/parameters.md, highway section (v0: the low-speed regularisation of docs/scenarios.md)
 VEHICLE = dict(m=2500.0, Iz=5000.0, a=1.4, b=1.4, Cc_f=80000.0, Cc_r=100000.0, r_w=0.35, gamma=0.95, g=9.81,
                delta_max=math.radians(20.0), delta_rate_max=math.radians(50.0), tau_max=4000.0,
                tau_rate_max=8000.0, V_max=20.0, v0=0.5)

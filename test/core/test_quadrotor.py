@@ -1,4 +1,4 @@
-"""Warehouse quadrotor model and policies (plcbf_ros/models/quadrotor.py, quadrotor_policies.py, the
+"""Warehouse quadrotor model and policies (plcbf_ros/models/quadrotor.py, policies/quadrotor.py, the
 count expansion and the exact integrator) against NumPy written from the equations
 (models/quadrotor.py module docstring; shared/reference/quadrotor.md sections 1-2)."""
 import copy

@@ -257,7 +257,7 @@ def test_infinite_state_bounds_are_left_out():
 
 
 # ================================================================ NumPy quadrotor (from the equations)
-# airframe, gains and library parameters of config/quadrotor.yaml and models/quadrotor_policies.py docstrings
+# airframe, gains and library parameters of config/quadrotor.yaml and policies/quadrotor.py docstrings
 G, MASS, IXX, IYY, IZZ, ARM, NU, U_MAX = 9.8, 3.0, 0.5, 0.5, 0.5, 0.3, 0.1, 10.0
 QDT, QSTEPS, QROBOT_R, QALPHA, QEPS = 0.05, 80, 2.3, 6.0, 0.1
 A_MAX_XY, K_ANG, KD_ANG, KP_Z, KD_Z = 8.0, 10.0, 4.0, 4.0, 3.0

@@ -9,7 +9,7 @@ from plcbf_ros.experiments import cli
 EXPECTED = [(m, fb) for m in ("MPS", "gatekeeper", "Backup CBF", "PCBF") for fb in ("stop", "left", "right")] + \
     [("PL-CBF", "library")]
 KEYS = {"method", "fallback", "trials", "failures", "infeasible", "ms_p50", "ms_mean"}
-# Seed 0, trial 0 is the README's Fig. 2 layout (centre obstacle at x = 80.1 m, left lane blocked at
+# Seed 0, trial 0 is the Fig. 2 layout of docs/reproduce.md (centre obstacle at x = 80.1 m, left lane blocked at
 # 76.7 m): stop hits the centre obstacle and the left lane change leaves the road on the ice (MPS,
 # Backup CBF, PCBF alike), the right lane change passes, gatekeeper keeps its commitment straight on
 # into the centre obstacle, the library passes. (failure, certificate lost in some step) per row:

@@ -129,7 +129,7 @@ def test_plot_written(launched):
 def test_bag_replays_through_the_core_filter_bit_for_bit(launched):
     """The recorded ok commands are reproduced bit for bit (tolerance 0) by the core filter from the
     recorded inputs on the machine that recorded them: the filter is a pure float64 function of state,
-    obstacles, friction and nominal (README, Recording and replay)."""
+    obstacles, friction and nominal (docs/replay.md)."""
     from plcbf_ros.replay.offline import replay
 
     res = replay(launched["out"] / "run.mcap", REPO / "config" / "double_integrator.yaml", tol=0.0)

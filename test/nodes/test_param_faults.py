@@ -1,5 +1,5 @@
 """Parameter-file faults generated from the parameter tables (issue 15): every filter key
-(core.config.FILTER_KEYS) and every node key (nodes.safety_filter.NODE_DEFAULTS) given a value of the
+(config.FILTER_KEYS) and every node key (nodes.safety_filter.NODE_DEFAULTS) given a value of the
 wrong type (and numbers out of range) is a start-up error naming the key. A parameter added to either
 table without validation makes this test fail."""
 import pytest

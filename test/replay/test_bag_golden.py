@@ -129,7 +129,7 @@ def test_overrides_and_another_library_report_policy_mismatches(tmp_path):
 
 
 def test_readme_example_runs(monkeypatch):
-    """The five-line example of the README's "Recording and replay" section, executed as written."""
+    """The five-line example of the README ("Two commands"; docs/replay.md has it too), executed as written."""
     text = (REPO / "README.md").read_text()
     block = re.search(r"```python\n(from plcbf_ros\.testing import replay_bag\n.*?)```", text, re.S)
     assert block, "README example of plcbf_ros.testing.replay_bag not found"

@@ -1,6 +1,6 @@
 """plcbf-replay from the parameters recorded in the bag, and its one-line errors (exit code 2).
 
-The bags are written here with the launcher's own metadata record (eval/replay.run_metadata) and
+The bags are written here with the launcher's own metadata record (launch/metadata.py) and
 commands computed by the filter built from the shipped params file; the replay rebuilds its filter
 from the bag alone.
 """

@@ -1,4 +1,4 @@
-"""The fault contract of FilterRuntime (README "Fault behaviour") for the paths test_runtime.py leaves out:
+"""The fault contract of FilterRuntime (docs/node.md "Fault behaviour") for the paths test_runtime.py leaves out:
 stale friction, the WARN-level statuses (no certified policy: the largest H_T drives the QP; QP
 infeasible: the selected policy's own control), and the guard that replaces a non-finite or misshapen
 step output by the fallback command clipped to the input box. ROS-free; times are explicit seconds.
