@@ -104,6 +104,12 @@ def test_brake_and_swerve_policy_matches_its_definition(di_config_path):
         np.testing.assert_allclose(info.u_policy[names.index("brake_down")], [brake[0], -A_MAX])
 
 
+def test_batched_methods_are_the_classes_with_the_hook():
+    from plcbf_ros.methods.batch import batched_methods
+
+    assert batched_methods() == ("pl_cbf", "pcbf", "mps", "gatekeeper", "backup_cbf")
+
+
 def test_parse_slice():
     assert ss.parse_slice("vx=2,vy=0") == (2.0, 0.0)
     assert ss.parse_slice("vy=-1.5") == (0.0, -1.5)
