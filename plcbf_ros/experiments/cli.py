@@ -78,8 +78,9 @@ def main(argv=None) -> int:
                     help="dynamic obstacles reach the filter within this surface distance [m] (inf: all, as the "
                          "research code)")
     qd.add_argument("--batched", action="store_true",
-                    help="run every row's trials as one vmapped closed loop in this process (eval/batched_mc.py; "
-                         "not MI-MPC; no stream/--resume; ms = the batch step / trials)")
+                    help="run every row's trials as one vmapped closed loop in this process "
+                         "(experiments/quadrotor/batched.py; not MI-MPC; no stream/--resume; ms = the batch step / "
+                         "trials)")
     qd.add_argument("--plot", action="store_true", help="also draw the Fig. 3-like top view")
     qd.add_argument("--plot-trial", type=int, default=0, help="trial drawn by --plot (default 0)")
     ss = sub.add_parser("safe-sets", help="Fig. 1: each filter's safe set on the double-integrator slice vs the HJ kernel")
@@ -102,6 +103,16 @@ def main(argv=None) -> int:
                                                           "(default out/coverage)")
     _slice_args(cv)
     args = ap.parse_args(argv)
+    from . import ExperimentError
+
+    try:
+        return _run(args)
+    except ExperimentError as exc:          # one line, as argparse reports a bad option
+        print(exc, file=sys.stderr)
+        return 1
+
+
+def _run(args) -> int:
     from ..precision import configure_cpu_runtime, enable_x64
 
     configure_cpu_runtime()
@@ -123,7 +134,6 @@ def main(argv=None) -> int:
 
         return main_safe_sets(args)
     return 2
-
 
 if __name__ == "__main__":
     sys.exit(main())
