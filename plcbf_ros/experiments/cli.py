@@ -73,15 +73,43 @@ def main(argv=None) -> int:
                     help="run the MI-MPC row on the first N trials only (it is ~100x slower per step)")
     qd.add_argument("--methods", nargs="*", default=None,
                     help="subset of the rows, by method or display name with optional :fallback, e.g. mps PL-CBF:P=64")
-    qd.add_argument("--steps", type=int, default=350, help="steps per trial (0.05 s each)")
+    qd.add_argument("--params", action="append", default=None, metavar="FILE",
+                    help="also evaluate this node parameters file as it is, as a row named after the file "
+                         "(repeatable; with --policies '' --baselines '' only these rows run)")
+    qd.add_argument("--steps", type=int, default=350,
+                    help="steps per trial (0.05 s each; 350 = the paper's 17.5 s, which ends near waypoint 3 of 8; "
+                         "the unfiltered nominal needs 983 steps to the goal, so 1200 completes the route)")
     qd.add_argument("--sensing-range", type=float, default=13.0,
-                    help="dynamic obstacles reach the filter within this surface distance [m] (inf: all, as the "
-                         "research code)")
+                    help="dynamic obstacles reach the filter within this surface distance [m] (inf: every "
+                         "obstacle known from step 0)")
+    qd.add_argument("--audit", action="store_true",
+                    help="audit every failed trial of every row afterwards (OUT/audit.md, OUT/audit.json; "
+                         "see plcbf-eval audit)")
     qd.add_argument("--batched", action="store_true",
                     help="run every row's trials as one vmapped closed loop in this process (eval/batched_mc.py; "
                          "not MI-MPC; no stream/--resume; ms = the batch step / trials)")
     qd.add_argument("--plot", action="store_true", help="also draw the Fig. 3-like top view")
     qd.add_argument("--plot-trial", type=int, default=0, help="trial drawn by --plot (default 0)")
+    au = sub.add_parser("audit", help="collision audit of the failed trials of a row: avoidable? library or filter?")
+    au.add_argument("audit_scenario", choices=("quadrotor", "highway"), metavar="SCENARIO",
+                    help="quadrotor (Table II rows) or highway (Table I rows)")
+    au.add_argument("--row", default=None,
+                    help="the row, display:fallback (default PL-CBF:P=64 for quadrotor, PL-CBF:library for highway)")
+    au.add_argument("--params", default=None, metavar="FILE", help="audit the row of this node parameters file instead")
+    au.add_argument("--trials", type=int, default=100, help="trials searched for failures (default 100)")
+    au.add_argument("--first-trial", type=int, default=0, help="trials first .. first + trials - 1")
+    au.add_argument("--seed", type=int, default=0, help="trial k is sampled from default_rng([seed, k]) (default 0)")
+    au.add_argument("--steps", type=int, default=None, help="steps per trial (default: the scenario's, 350 / 280)")
+    au.add_argument("--sensing-range", type=float, default=None,
+                    help="sensing range [m] (default: the scenario's, 13 / 30; inf: every obstacle known)")
+    au.add_argument("--vref", type=float, default=10.0, help="highway: MPCC target speed and initial speed [m/s]")
+    au.add_argument("--planner", choices=("mpcc", "lane_keep"), default="mpcc", help="highway: nominal planner")
+    au.add_argument("--failed", default=None,
+                    help="comma-separated trials to audit (skips the search for failures), e.g. 3,4,12")
+    au.add_argument("--from-trials", default=None, metavar="TRIALS_JSON",
+                    help="take the failed trials of the row from a trials.json of plcbf-eval quadrotor/highway "
+                         "(same seed and steps)")
+    au.add_argument("--out", default="out/audit", help="output folder: audit.md, audit.json (default out/audit)")
     ss = sub.add_parser("safe-sets", help="Fig. 1: each filter's safe set on the double-integrator slice vs the HJ kernel")
     ss.add_argument("--params", default="config/double_integrator.yaml",
                     help="double-integrator parameters file (its library is PL-CBF's; default config/double_integrator.yaml)")
@@ -114,6 +142,10 @@ def main(argv=None) -> int:
         from .quadrotor.evaluate import main_quadrotor
 
         return main_quadrotor(args)
+    if args.scenario == "audit":
+        from .audit_cli import main_audit
+
+        return main_audit(args)
     if args.scenario == "coverage":
         from .safe_sets.coverage import main_coverage
 

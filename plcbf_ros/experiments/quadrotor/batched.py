@@ -22,7 +22,7 @@ def run_row(method: str, fallback: str, trials, seed: int, steps: int, sensing: 
     from ...core.status import Status
     from ...scenarios.quadrotor import WarehouseWorld, WaypointPlanner
     from ...methods.batch import PerRobot, batched_step
-    from .trial import TrialResult, filter_for
+    from .trial import TrialResult, filter_for, route_progress
 
     trials = list(trials)
     filt = filter_for(method, fallback, Path(config_dir))
@@ -42,6 +42,9 @@ def run_row(method: str, fallback: str, trials, seed: int, steps: int, sensing: 
     failure = [None if c >= 0 else "collision" for c in min_clear]
     max_sensed, dropped, nearest = np.zeros(B, int), np.zeros(B, int), np.full(B, np.inf)
     ms = []
+    speed_sum = np.zeros(B)
+    fallback_steps = np.zeros(B, int)
+    goal_step = np.full(B, -1)
     U_nom = np.zeros((B, spec.model.m))
     snaps, paths, path_lens = [None] * B, np.zeros((B, spec.max_path, len(pos))), np.zeros(B, np.int32)
     for k in range(steps):
@@ -68,8 +71,12 @@ def run_row(method: str, fallback: str, trials, seed: int, steps: int, sensing: 
             if no_cert and first_lost[b] < 0:
                 first_lost[b] = k
             qp_fb[b] += (not no_cert) and int(status[b]) == int(Status.QP_INFEASIBLE)
+            fallback_steps[b] += int(status[b]) != int(Status.OK)
             X[b] = worlds[b].step(X[b], U[b])
             n_steps[b] += 1
+            speed_sum[b] += float(np.hypot(X[b][3], X[b][4]))
+            if goal_step[b] < 0 and worlds[b].goal_reached(X[b]):
+                goal_step[b] = k
             c = worlds[b].clearance(X[b], t + worlds[b].dt)
             min_clear[b] = min(min_clear[b], c)
             reason = worlds[b].failure(X[b], t + worlds[b].dt)
@@ -79,7 +86,14 @@ def run_row(method: str, fallback: str, trials, seed: int, steps: int, sensing: 
         if done.all():
             break
     step_ms = [float(v) for v in ms[1:]]           # the first call compiles
-    return [TrialResult(method, fallback, t, failure[b], int(lost[b]), int(qp_fb[b]), int(n_steps[b]), step_ms,
-                        float(min_clear[b]), [float(v) for v in X[b][:2]], int(planners[b].wp_idx),
-                        int(max_sensed[b]), int(dropped[b]), float(nearest[b]), int(first_lost[b]))
-            for b, t in enumerate(trials)]
+    out = []
+    for b, t in enumerate(trials):
+        # the definitions of the per-trial runner (trial.progress_fields), from the running sums
+        prog = {"waypoints_reached": int(planners[b].wp_idx) - 1 + int(goal_step[b] >= 0),
+                "progress_m": route_progress(worlds[b].waypoints, planners[b].wp_idx, X[b]),
+                "mean_speed": float(speed_sum[b] / max(n_steps[b], 1)), "fallback_steps": int(fallback_steps[b]),
+                "goal_step": int(goal_step[b])}
+        out.append(TrialResult(method, fallback, t, failure[b], int(lost[b]), int(qp_fb[b]), int(n_steps[b]),
+                               step_ms, float(min_clear[b]), [float(v) for v in X[b][:2]], int(planners[b].wp_idx),
+                               int(max_sensed[b]), int(dropped[b]), float(nearest[b]), int(first_lost[b]), **prog))
+    return out

@@ -16,7 +16,12 @@ Methods (``method:fallback`` strings of results.json):
   MPS:retrace, gatekeeper:retrace, Backup CBF:retrace
                      the switching and Backup CBF baselines with the same retrace fallback
                      (config/quadrotor_baseline_library.yaml; gatekeeper's nominal phase: the waypoint nominal)
-  MI-MPC:P=<n>       mixed-integer MPC choosing one of the P headings + nominal (the paper: P = 64)
+  MI-MPC:P=<n>       our mixed-integer formulation over the P headings + nominal: PL-CBF's selection
+                     without the CBF decay condition (the paper names MI-MPC but gives no formulation)
+  <stem>:params=<path>  a node parameters file evaluated as it is (``--params FILE``), named after the file
+
+Progress is part of the result: per row the mean waypoints reached (of 8), the route progress [m] (of
+160), the mean speed and the steps in fallback (status != OK) besides the certificate-lost steps.
 """
 from __future__ import annotations
 
@@ -26,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .trial import BASELINES, TrialResult, init_worker, run_trial
+from .trial import BASELINES, TrialResult, fallback_label, init_worker, params_row, row_method_key, run_trial
 from ..campaign import (JobFailure, Progress, TrialStream, engine_from_args, failures_markdown, run_jobs,
                    split_failures)
 
@@ -82,6 +87,11 @@ def summarize(results: list, methods, failed=()) -> list:
             "steps": int(sum(r.steps for r in rs)),
             "min_clearance_p5": float(np.percentile([r.min_clearance for r in rs], 5)),
             "mean_waypoint_index": float(np.mean([r.waypoint_index for r in rs])),
+            "mean_waypoints_reached": float(np.mean([r.waypoints_reached for r in rs])),
+            "mean_progress_m": float(np.mean([r.progress_m for r in rs])),
+            "mean_speed": float(np.mean([r.mean_speed for r in rs])),
+            "goal_reached": sum(r.goal_step >= 0 for r in rs),
+            "fallback_steps": int(sum(r.fallback_steps for r in rs)),
             "max_sensed": int(max(r.max_sensed for r in rs)),
             "dropped_steps": int(sum(r.dropped_steps for r in rs)),
             "nearest_dropped_m": float(min(r.nearest_dropped for r in rs)),
@@ -94,16 +104,20 @@ def summarize(results: list, methods, failed=()) -> list:
 
 def table_markdown(rows) -> str:
     lines = ["| Algorithm | Fallback (\\|Pi\\|) | Collision | Infeasible trials (certificate lost; steps) | "
-             "Collision or infeasible | QP-fallback trials | paper: coll./inf. | Time p50 / mean [ms] | paper [ms] |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "Collision or infeasible | QP-fallback trials | Fallback steps | Waypoints reached (of 8) | "
+             "Route progress [m] (of 160) | Goal reached | Mean speed [m/s] | paper: coll./inf. | "
+             "Time p50 / mean [ms] | paper [ms] |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         key = f"{r['method']}:{r['fallback']}"
         paper = PAPER.get(key)
         n = r["trials"]
-        fb = r["fallback"] + (f" ({r['policies']})" if r["policies"] else "")
+        fb = fallback_label(r["fallback"]) + (f" ({r['policies']})" if r["policies"] else "")
         lines.append(f"| {r['method']} | {fb} | {r['collisions']}/{n} | {r['infeasible']}/{n} ({r['infeasible_steps']}/"
                      f"{r['steps']}) | {r['fail_or_infeasible']}/{n} ({100.0 * r['fail_or_infeasible'] / n:.1f}%) | "
-                     f"{r['qp_fallback']}/{n} | {'' if paper is None else f'{paper[0]}/100'} | "
+                     f"{r['qp_fallback']}/{n} | {r['fallback_steps']}/{r['steps']} | "
+                     f"{r['mean_waypoints_reached']:.2f} | {r['mean_progress_m']:.1f} | {r['goal_reached']}/{n} | "
+                     f"{r['mean_speed']:.2f} | {'' if paper is None else f'{paper[0]}/100'} | "
                      f"{r['ms_p50']:.3f} / {r['ms_mean']:.3f} | {'' if paper is None else f'{paper[1]:.3f}'} |")
     return "\n".join(lines) + "\n"
 
@@ -114,11 +128,10 @@ def _batched(methods, jobs, config_dir) -> list:
 
     from ...methods.batch import BATCHED_METHODS
     from .batched import run_row
-    from ..rows import method_key
 
     out = []
     for m, fb in methods:
-        if method_key(m) not in BATCHED_METHODS:
+        if row_method_key(m, fb) not in BATCHED_METHODS:
             raise SystemExit(f"--batched: row {m}:{fb} has no batched step (batched: {list(BATCHED_METHODS)}); "
                              "leave it out with --methods or --baselines")
         trials = [j[2] for j in jobs if (j[0], j[1]) == (m, fb)]
@@ -129,6 +142,26 @@ def _batched(methods, jobs, config_dir) -> list:
               f"{sum(r.failure is not None for r in rs)} failed", flush=True)
         out += rs
     return out
+
+
+def _audit_rows(rows, args, config_dir, out) -> None:
+    """--audit: every failed trial of every row (experiments/audit.py), into OUT/audit.md and OUT/audit.json."""
+    from ..audit import audit_markdown, class_counts
+    from .audit import audit_row
+
+    mds, data = [], []
+    for r in rows:
+        if not r["failed_trials"]:
+            continue
+        print(f"audit {r['method']}:{r['fallback']}: {len(r['failed_trials'])} failed trial(s)", flush=True)
+        audits = audit_row(r["method"], r["fallback"], r["failed_trials"], args.seed, args.steps,
+                           float(args.sensing_range), config_dir)
+        title = f"{r['method']}:{fallback_label(r['fallback'])}"
+        mds.append(audit_markdown(audits, title))
+        data.append({"title": title, "counts": class_counts(audits), "failures": audits})
+    (out / "audit.md").write_text("\n".join(mds) if mds else "No failed trial.\n")
+    (out / "audit.json").write_text(json.dumps(data, indent=1))
+    print(f"wrote {out / 'audit.md'}, {out / 'audit.json'}")
 
 
 def main_quadrotor(args) -> int:
@@ -146,6 +179,9 @@ def main_quadrotor(args) -> int:
 
     baselines = [b for b in str(args.baselines).split(",") if b]
     methods = select(methods_for(policies, stop_variant, baselines, int(args.mi_mpc_policies)), args.methods)
+    methods += [params_row(f) for f in (getattr(args, "params", None) or [])]
+    if not methods:
+        raise SystemExit("plcbf-eval quadrotor: no rows (--policies '', --baselines '' and no --params)")
     first = int(getattr(args, "first_trial", 0))
     mi_trials = args.trials if args.mi_mpc_trials is None else min(args.trials, int(args.mi_mpc_trials))
     jobs = [(m, fb, t, args.seed, args.steps, float(args.sensing_range)) for (m, fb) in methods
@@ -173,7 +209,7 @@ def main_quadrotor(args) -> int:
     (out / "results.json").write_text(json.dumps(rows, indent=2))
     (out / "trials.json").write_text(json.dumps([dataclasses.asdict(r) | {"ms": None} for r in results] +
                                                 [failure_record(f) for f in failed], indent=1))
-    sensing = "none (every obstacle known, as the research code)" if not np.isfinite(args.sensing_range) else \
+    sensing = "none (every obstacle known from step 0)" if not np.isfinite(args.sensing_range) else \
         f"{args.sensing_range:g} m enforced"
     md = (f"Warehouse quadrotor, {args.trials} trials ({first}..{first + args.trials - 1}, seed {args.seed}, {args.steps} steps of 0.05 s, sensing range "
           f"{sensing}, {f'workers {args.workers or 1}' if engine is None else engine.describe()})\n\n"
@@ -181,6 +217,8 @@ def main_quadrotor(args) -> int:
     (out / "results.md").write_text(md)
     print(md)
     print(f"wrote {out / 'results.md'}, {out / 'results.json'}, {out / 'trials.json'}")
+    if getattr(args, "audit", False):
+        _audit_rows(rows, args, config_dir, out)
     if args.plot and policies:
         from .plot import plot_fig3
 

@@ -29,13 +29,76 @@ class TrialResult:
     dropped_steps: int             # steps where more obstacles were perceived than max_obstacles
     nearest_dropped: float         # smallest surface distance of a dropped obstacle [m] (inf: none dropped)
     first_lost_step: int           # first step without a certified policy (-1: none)
+    # progress (a filter that hovers in place is safe and useless)
+    waypoints_reached: int = 0     # route waypoints reached, W[1] .. W[8] (the last one: inside the goal radius)
+    progress_m: float = 0.0        # arc length along the route of the final position (route_progress)
+    mean_speed: float = 0.0        # mean planar speed over the steps flown [m/s]
+    fallback_steps: int = 0        # steps whose status is a fallback (Status != OK: no certificate, QP infeasible)
+    goal_step: int = -1            # first step that ends inside the goal radius (-1: never)
+
+
+def route_progress(waypoints, wp_idx: int, p) -> float:
+    """Distance flown along the route: the lengths of the segments W[0..wp_idx-1] already completed
+    plus the projection of p on the current segment W[wp_idx-1] -> W[wp_idx], clipped to [0, its length]."""
+    W = np.asarray(waypoints, float)
+    seg = np.diff(W, axis=0)
+    lens = np.linalg.norm(seg, axis=1)
+    i = int(np.clip(wp_idx, 1, len(W) - 1))
+    along = float(np.dot(np.asarray(p, float)[:2] - W[i - 1], seg[i - 1]) / lens[i - 1]) if lens[i - 1] > 0 else 0.0
+    return float(np.sum(lens[: i - 1]) + np.clip(along, 0.0, lens[i - 1]))
+
+
+def progress_fields(world, wp_idx: int, states, status) -> dict:
+    """The progress fields of a TrialResult from the states (T + 1, n) and statuses (T,) of a closed loop."""
+    from ...core.status import Status
+
+    states = np.asarray(states, float)
+    at_goal = [k for k in range(1, len(states)) if world.goal_reached(states[k])]
+    reached = int(wp_idx) - 1 + (1 if at_goal else 0)
+    speeds = np.hypot(states[1:, 3], states[1:, 4])
+    return {"waypoints_reached": reached,
+            "progress_m": route_progress(world.waypoints, wp_idx, states[-1]),
+            "mean_speed": float(np.mean(speeds)) if len(speeds) else 0.0,
+            "fallback_steps": int(np.sum(np.asarray(status) != int(Status.OK))),
+            "goal_step": (at_goal[0] - 1) if at_goal else -1}
+
+
+PARAMS_ROW = "params="          # fallback of a row that evaluates a node parameters file as it is
+
+
+def params_row(path) -> tuple:
+    """(method, fallback) of the row of a node parameters file: named after the file, the file's path
+    (absolute, so that any worker finds it) in the fallback string."""
+    path = Path(path).resolve()
+    if not path.is_file():
+        raise FileNotFoundError(f"--params: no such file {path}")
+    return path.stem, PARAMS_ROW + str(path)
+
+
+def row_method_key(method: str, fallback: str) -> str:
+    """The method key (pl_cbf, mps, ...) of a row; a parameters-file row reads it from its file."""
+    from ...config import load_yaml, node_parameters
+    from ..rows import method_key
+
+    if fallback.startswith(PARAMS_ROW):
+        path = fallback[len(PARAMS_ROW):]
+        return str(node_parameters(load_yaml(path, key=path), "safety_filter", path).get("method", "pl_cbf"))
+    return method_key(method)
+
+
+def fallback_label(fallback: str) -> str:
+    """The Fallback column of a row: a parameters-file row shows the file's name, not its path."""
+    return f"params {Path(fallback[len(PARAMS_ROW):]).name}" if fallback.startswith(PARAMS_ROW) else fallback
 
 
 def filter_for(method: str, fallback: str, config_dir: Path):
-    """The filter of one table row (quadrotor.yaml with the row's method, library and P)."""
+    """The filter of one table row (quadrotor.yaml with the row's method, library and P; a
+    parameters-file row: that file, unchanged)."""
     from ...config import load_filter
     from ..rows import method_key, overrides
 
+    if fallback.startswith(PARAMS_ROW):
+        return load_filter(fallback[len(PARAMS_ROW):])
     key = method_key(method)
     if key in ("pl_cbf", "mi_mpc"):
         ov = {"method": key, "library_file": LIBRARIES[method]}
@@ -97,4 +160,5 @@ def run_trial(job) -> TrialResult:
                        [float(v) for v in ep.filter_ms[1:]], float(np.min(ep.clearance)),
                        [float(v) for v in ep.states[-1][:2]], int(planner.wp_idx), stats["max_sensed"],
                        stats["dropped_steps"], float(stats["nearest_dropped"]),
-                       int(lost_steps[0]) if len(lost_steps) else -1)
+                       int(lost_steps[0]) if len(lost_steps) else -1,
+                       **progress_fields(world, planner.wp_idx, ep.states, ep.status))
