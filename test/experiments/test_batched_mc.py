@@ -24,6 +24,11 @@ def test_batched_rows_agree_with_per_trial_runs(method, fallback):
         np.testing.assert_allclose(b.final_xy, r.final_xy, atol=1e-8)
         assert b.min_clearance == pytest.approx(r.min_clearance, abs=1e-8)
         assert b.first_lost_step == r.first_lost_step
+        # progress: the batched runner's running sums against the per-trial runner's recorded episode
+        assert (b.waypoints_reached, b.fallback_steps, b.goal_step) == (r.waypoints_reached, r.fallback_steps,
+                                                                        r.goal_step)
+        assert b.progress_m == pytest.approx(r.progress_m, abs=1e-8) and b.progress_m > 0
+        assert b.mean_speed == pytest.approx(r.mean_speed, abs=1e-8) and b.mean_speed > 0
 
 
 def test_cli_batched_writes_the_table(tmp_path):

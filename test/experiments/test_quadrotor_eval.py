@@ -56,3 +56,41 @@ def test_summary_counts_collisions_and_lost_certificates_separately():
     assert (row["collisions"], row["infeasible"], row["fail_or_infeasible"]) == (2, 2, 3)
     assert row["infeasible_steps"] == 11 and row["failed_trials"] == [2, 3]
     assert row["ms_p50"] == 2.0 and row["policies"] == 9
+
+
+def test_route_progress_by_hand():
+    from plcbf_ros.experiments.quadrotor.trial import route_progress
+    from plcbf_ros.scenarios.quadrotor import WAYPOINTS
+
+    assert route_progress(WAYPOINTS, 1, (12.5, 11.0)) == 2.5            # 2.5 m along (10,10) -> (30,10)
+    assert route_progress(WAYPOINTS, 1, (5.0, 12.0)) == 0.0             # behind the start: clipped
+    assert route_progress(WAYPOINTS, 2, (29.0, 20.0)) == 30.0           # 20 m + 10 m along (30,10) -> (30,30)
+    assert route_progress(WAYPOINTS, 8, (90.0, 95.0)) == 160.0          # beyond the goal: the route's 8 x 20 m
+
+
+def test_params_file_row_is_the_files_filter(tmp_path):
+    """--params FILE --policies '' --baselines '': only the file's row, named after the file; the file
+    written here is the P = 64 row's parameters, so the two rows agree trial for trial."""
+    import yaml
+
+    from plcbf_ros.config import resolve_path
+
+    src = resolve_path("quadrotor.yaml", key="config")
+    data = yaml.safe_load(src.read_text())
+    params = data["/**/safety_filter"]["ros__parameters"]
+    params.update(method="pl_cbf", library_count=64,
+                  library_file=str(resolve_path("quadrotor_library.yaml", base_dir=src.parent)))
+    f = tmp_path / "my_filter.yaml"
+    f.write_text(yaml.safe_dump(data))
+    out = tmp_path / "o"
+    assert main(["quadrotor", "--params", str(f), "--policies", "", "--baselines", "", "--trials", "1",
+                 "--steps", "8", "--out", str(out)]) == 0
+    (row,) = json.loads((out / "results.json").read_text())
+    assert row["method"] == "my_filter" and row["fallback"] == f"params={f.resolve()}"
+    assert "| my_filter | params my_filter.yaml |" in (out / "results.md").read_text()
+    assert main(["quadrotor", "--policies", "64", "--baselines", "", "--trials", "1", "--steps", "8",
+                 "--out", str(tmp_path / "p")]) == 0
+    a, = [t for t in json.loads((out / "trials.json").read_text())]
+    b, = [t for t in json.loads((tmp_path / "p" / "trials.json").read_text())]
+    for k in ("steps", "min_clearance", "final_xy", "infeasible_steps", "fallback_steps", "progress_m"):
+        assert a[k] == b[k], k

@@ -88,6 +88,12 @@ class QuadrotorAdapter:
 
     def _overlap(self, P, k):
         o = self.obstacles(k)
+        reach = o[:, 6] + self.world.robot_radius     # only obstacles that overlap the positions' bounding box
+        lo, hi = P.min(axis=0), P.max(axis=0)
+        near = np.all((o[:, :2] > lo - reach[:, None]) & (o[:, :2] < hi + reach[:, None]), axis=1)
+        o = o[near]
+        if not len(o):
+            return np.zeros(len(P), bool)
         d = np.hypot(P[:, None, 0] - o[None, :, 0], P[:, None, 1] - o[None, :, 1]) - o[None, :, 6]
         return np.any(d < self.world.robot_radius, axis=1)
 
