@@ -40,6 +40,10 @@ PAPER = {"MPS:retrace": (77, 5.605), "gatekeeper:retrace": (68, 32.257), "Backup
          "PCBF:retrace": (79, 15.474),
          "MI-MPC:P=64": (73, 688.230), "PL-CBF:P=4": (8, 15.043), "PL-CBF:P=8": (6, 15.503),
          "PL-CBF:P=16": (5, 16.989), "PL-CBF:P=32": (3, 19.886), "PL-CBF:P=64": (0, 27.986)}
+# rows whose paper figure belongs to another formulation of the same name
+OTHER = {"MI-MPC": " (the paper's formulation, not ours)"}
+
+
 def methods_for(policies, stop_variant, baselines=("pcbf",), mi_mpc_policies: int = 64) -> list:
     """Table rows: the baselines (in the paper's order), then PL-CBF with each P (and the +stop variant)."""
     from ..rows import DISPLAY
@@ -117,7 +121,7 @@ def table_markdown(rows) -> str:
                      f"{r['steps']}) | {r['fail_or_infeasible']}/{n} ({100.0 * r['fail_or_infeasible'] / n:.1f}%) | "
                      f"{r['qp_fallback']}/{n} | {r['fallback_steps']}/{r['steps']} | "
                      f"{r['mean_waypoints_reached']:.2f} | {r['mean_progress_m']:.1f} | {r['goal_reached']}/{n} | "
-                     f"{r['mean_speed']:.2f} | {'' if paper is None else f'{paper[0]}/100'} | "
+                     f"{r['mean_speed']:.2f} | {'' if paper is None else f'{paper[0]}/100' + OTHER.get(r['method'], '')} | "
                      f"{r['ms_p50']:.3f} / {r['ms_mean']:.3f} | {'' if paper is None else f'{paper[1]:.3f}'} |")
     return "\n".join(lines) + "\n"
 
