@@ -116,3 +116,22 @@ def test_audit_classifies_the_constructed_failures(gap, library_escapes, cls):
     assert a["first_sensed_step"] == 0 and a["hit"].startswith("dynamic")
     assert a["library"]["trigger"]["collision_free"] == (["out"] if library_escapes else [])
     assert (a["escape"]["sensed"]["escapes"] > 0) == gap
+
+
+def test_cli_plumbing_without_failures(tmp_path, capsys):
+    """`plcbf-eval quadrotor --audit` and `plcbf-eval audit --failed` on trials that do not fail in 10 steps:
+    the files are written and empty of failures (a real failure: docs/results/table2_audit.md)."""
+    import json
+
+    from plcbf_ros.experiments.cli import main
+
+    assert main(["quadrotor", "--batched", "--policies", "4", "--baselines", "", "--trials", "1", "--steps", "10",
+                 "--audit", "--out", str(tmp_path / "q")]) == 0
+    assert (tmp_path / "q" / "audit.md").read_text() == "No failed trial.\n"
+    assert json.loads((tmp_path / "q" / "audit.json").read_text()) == []
+    assert main(["audit", "quadrotor", "--row", "PL-CBF:P=4", "--failed", "0", "--steps", "10",
+                 "--out", str(tmp_path / "a")]) == 0
+    data = json.loads((tmp_path / "a" / "audit.json").read_text())
+    assert data["failed"] == [0] and data["failures"] == [] and data["counts"] == {c: 0 for c in
+                                                                                   ("unavoidable", "library", "filter")}
+    assert "trial 0: no failure on the rerun, skipped" in capsys.readouterr().out
