@@ -35,7 +35,6 @@ rollouts from step k, sample j at step k + j); ``hit_obstacle(x, k) -> (index, l
 from __future__ import annotations
 
 import dataclasses
-import json
 from typing import Callable
 
 import numpy as np
