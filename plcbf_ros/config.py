@@ -23,7 +23,9 @@ FILTER_KEYS = {
     "integrator": str, "alpha": float, "qp_backend": str, "qp_solver": str, "robot_radius": float,
     "max_obstacles": int, "max_plan": int, "halfplanes": list, "state_lower": list, "state_upper": list,
     "fallback_command": list, "unroll": int, "max_path": int, "library_count": int, "tangent_layout": str, "verify_step": bool, "rollout_output": str, "obstacle_box": list, "gradient": str, "policy_hold": str,
-    "barrier_margin": float, "cbf_condition": str,
+    "barrier_margin": float, "cbf_condition": str, "sensing_range": float, "unseen_obstacle_speed": float,
+    "unseen_obstacle_radius": float, "unseen_obstacle_window": float, "uncertified_selection": str,
+    "uncertified_hysteresis": float,
 }
 
 
@@ -216,7 +218,12 @@ def build_filter(cfg: dict, base_dir=None, extra_keys=()):
                              halfplanes=np.asarray(hp, float).reshape(-1, 4) if hp else None,
                              state_lower=bounds("state_lower"), state_upper=bounds("state_upper"),
                              fallback_u=fallback, barrier_margin=_typed(cfg, "barrier_margin", float, 0.0),
-                             obstacle_box=cfg.get("obstacle_box"))
+                             obstacle_box=cfg.get("obstacle_box"),
+                             sensing_range=_typed(cfg, "sensing_range", float, 0.0),
+                             unseen_obstacle_speed=_typed(cfg, "unseen_obstacle_speed", float, 0.0),
+                             unseen_obstacle_radius=_typed(cfg, "unseen_obstacle_radius", float, 0.0),
+                             unseen_obstacle_window=_window(cfg),
+                             uncertified_hysteresis=_typed(cfg, "uncertified_hysteresis", float, 0.0))
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
     spec = FilterSpec(model=model, library=library, horizon_steps=int(round(horizon / dt)), dt=dt,
@@ -229,11 +236,20 @@ def build_filter(cfg: dict, base_dir=None, extra_keys=()):
                       cbf_condition=_typed(cfg, "cbf_condition", str, "continuous"),
                       tangent_layout=_typed(cfg, "tangent_layout", str, "auto"),
                       verify_step=_typed(cfg, "verify_step", bool, False),
-                      rollout_output=_typed(cfg, "rollout_output", str, "states"))
+                      rollout_output=_typed(cfg, "rollout_output", str, "states"),
+                      uncertified_selection=_typed(cfg, "uncertified_selection", str, "largest_h"))
     try:
         return methods.build(method, spec, params, options)
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
+
+
+def _window(cfg) -> float:
+    """unseen_obstacle_window [s]: 0 (the default) means the whole horizon (inf)."""
+    w = _typed(cfg, "unseen_obstacle_window", float, 0.0)
+    if w < 0:
+        raise ConfigError(f"unseen_obstacle_window: must be >= 0 s (0: the whole horizon), got {w}")
+    return np.inf if w == 0 else w
 
 
 def _method_entries(method: str, cfg: dict, entries, key: str) -> list:
@@ -283,5 +299,5 @@ NODE_ONLY_KEYS = {
     "frame_id", "use_sim_time", "warn_throttle", "filter", "executor", "realtime_priority", "config_dir",
     "mode", "predict_state_to_now", "obstacles_durability", "lifecycle",
     "position_max", "speed_max", "obstacle_radius_max", "obstacle_speed_max", "friction_min", "friction_max",
-    "sensing_range", "overload_policy", "clock_jump_threshold",
+    "overload_policy", "clock_jump_threshold",
 }

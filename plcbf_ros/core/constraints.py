@@ -41,6 +41,8 @@ class ConstraintParams(NamedTuple):
       state_lower, state_upper: (n,) state bounds (use -inf/+inf for none); both None when no
         bound is finite (the 2n terms are then left out of h at trace time).
       obstacle_box: (4,) [x_lo, x_hi, y_lo, y_hi] walls the predicted obstacles bounce off, or None.
+      frontier: (4,) [R_s, v_u, r_u, tau] of the sensing frontier (``frontier_value``), or None (full
+        knowledge: what is not in the snapshot does not exist).
     """
 
     robot_radius: jnp.ndarray
@@ -49,11 +51,18 @@ class ConstraintParams(NamedTuple):
     state_lower: jnp.ndarray
     state_upper: jnp.ndarray
     obstacle_box: jnp.ndarray = None
+    frontier: jnp.ndarray = None
 
 
 def make_constraint_params(n: int, robot_radius: float = 0.0, halfplanes=None,
-                           state_lower=None, state_upper=None, obstacle_box=None) -> ConstraintParams:
-    """Build ConstraintParams from plain lists (validated here, before jit)."""
+                           state_lower=None, state_upper=None, obstacle_box=None, sensing_range: float = 0.0,
+                           unseen_obstacle_speed: float = 0.0, unseen_obstacle_radius: float = 0.0,
+                           unseen_obstacle_window: float = np.inf) -> ConstraintParams:
+    """Build ConstraintParams from plain lists (validated here, before jit).
+
+    sensing_range > 0 adds the sensing frontier (``frontier_value``) with the assumed speed and radius of
+    obstacles the snapshot does not contain and the window tau [s] of rollout time it covers (inf: the
+    whole horizon); 0 leaves it out (every obstacle is in the snapshot)."""
     hp = np.zeros((0, 4)) if halfplanes is None or len(halfplanes) == 0 else np.asarray(halfplanes, float)
     if hp.ndim != 2 or hp.shape[1] != 4:
         raise ValueError(f"halfplanes: each entry must be [nx, ny, nz, offset], got shape {hp.shape}")
@@ -80,10 +89,48 @@ def make_constraint_params(n: int, robot_radius: float = 0.0, halfplanes=None,
         if box.shape != (4,) or not np.all(np.isfinite(box)) or box[0] >= box[1] or box[2] >= box[3]:
             raise ValueError(f"obstacle_box: must be [x_lo, x_hi, y_lo, y_hi] with lo < hi, got {obstacle_box!r}")
         box = jnp.asarray(box)
+    frontier = make_frontier(sensing_range, unseen_obstacle_speed, unseen_obstacle_radius, unseen_obstacle_window,
+                             robot_radius)
     if not np.any(np.isfinite(lo)) and not np.any(np.isfinite(hi)):
-        return ConstraintParams(jnp.asarray(float(robot_radius)), jnp.asarray(hp), jnp.asarray(mask), None, None, box)
+        return ConstraintParams(jnp.asarray(float(robot_radius)), jnp.asarray(hp), jnp.asarray(mask), None, None, box,
+                                frontier)
     return ConstraintParams(jnp.asarray(float(robot_radius)), jnp.asarray(hp), jnp.asarray(mask),
-                            jnp.asarray(lo), jnp.asarray(hi), box)
+                            jnp.asarray(lo), jnp.asarray(hi), box, frontier)
+
+
+def make_frontier(sensing_range, speed, radius, window, robot_radius):
+    """(4,) [R_s, v_u, r_u, tau] or None when sensing_range is 0; raises ValueError naming the key."""
+    for key, v in (("sensing_range", sensing_range), ("unseen_obstacle_speed", speed),
+                   ("unseen_obstacle_radius", radius)):
+        if not (np.isfinite(v) and v >= 0):
+            raise ValueError(f"{key}: must be a finite number >= 0, got {v!r}")
+    if not window > 0:
+        raise ValueError(f"unseen_obstacle_window: must be > 0 s (inf: the whole horizon), got {window!r}")
+    if sensing_range == 0:
+        return None
+    if not sensing_range > robot_radius + radius:
+        raise ValueError(f"sensing_range: {sensing_range:g} m must exceed robot_radius + unseen_obstacle_radius "
+                         f"({robot_radius + radius:g} m), else no state is safe from an unseen obstacle")
+    return jnp.asarray([float(sensing_range), float(speed), float(radius), float(window)])
+
+
+def frontier_value(p, t, origin, cp: ConstraintParams):
+    """Clearance from the reach of unseen obstacles (the sensing-frontier constraint).
+
+    An obstacle of radius r <= r_u not in the snapshot taken at ``origin`` had its surface farther than
+    R_s from origin; moving at speed <= v_u its centre c satisfies ||c(t) - origin|| > R_s + r - v_u t.
+    The robot at p is clear of it (||p - c|| >= r + r_robot) whenever
+        h_F(p, t) = R_s - ||p - origin|| - v_u t - r_u - r_robot >= 0
+    (triangle inequality; with surface-distance sensing the obstacle's own radius cancels, so r_u = 0;
+    r_u is the largest radius of obstacles a centre-distance sensor misses). Not masked by the window.
+    """
+    R, v, r_u = cp.frontier[0], cp.frontier[1], cp.frontier[2]
+    return R - _safe_norm(p - origin) - v * t - r_u - cp.robot_radius
+
+
+def in_window(t_rel, cp: ConstraintParams):
+    """True where rollout time t_rel (from the rollout's own start) is inside the frontier window tau."""
+    return t_rel <= cp.frontier[3] + 1e-9
 
 
 def _safe_norm(v):
@@ -123,9 +170,21 @@ def predicted_centres(obstacles, t, d: int, box=None):
     return c, jnp.where(below | above, -v, v)
 
 
-def h(x, t, snapshot: Snapshot, cp: ConstraintParams, position_indices):
-    """h(x, t) = hard min of all constraint terms (paper eq. 2, 6)."""
-    return _hard_min(tuple(position_indices), x, jnp.asarray(t, x.dtype), snapshot, cp)
+def h(x, t, snapshot: Snapshot, cp: ConstraintParams, position_indices, origin=None, t_rel=None):
+    """h(x, t) = hard min of all constraint terms (paper eq. 2, 6).
+
+    With a sensing frontier (cp.frontier) also min(., h_F) inside the window: ``origin`` (d,) is where
+    the snapshot was taken (the step's state; required then), ``t_rel`` the rollout's own time for the
+    window (default t)."""
+    t = jnp.asarray(t, x.dtype)
+    value = _hard_min(tuple(position_indices), x, t, snapshot, cp)
+    if cp.frontier is None:
+        return value
+    if origin is None:
+        raise ValueError("constraints.h: a sensing frontier (sensing_range > 0) needs the snapshot's origin")
+    p = x[jnp.asarray(position_indices)]
+    hf = frontier_value(p, t, jax.lax.stop_gradient(origin), cp)
+    return jnp.minimum(value, jnp.where(in_window(t if t_rel is None else t_rel, cp), hf, FAR))
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(0,))

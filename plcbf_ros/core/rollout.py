@@ -62,7 +62,8 @@ def integrate_step(model: ControlAffineModel, u_of, x, k, env: Env, dt, integrat
 
 def batched_values(model: ControlAffineModel, groups, group_params, Z, env: Env, ctx: PolicyContext,
                    snapshot: Snapshot, cp: constraints.ConstraintParams, dt, steps: int, integrator: str,
-                   unroll: int = 1, zoh: bool = True, V=None, fixed_rows=None, per_policy_v: bool = False):
+                   unroll: int = 1, zoh: bool = True, V=None, fixed_rows=None, per_policy_v: bool = False,
+                   origin=None):
     """H_T of every policy from each of B start points.
 
     Args:
@@ -76,6 +77,8 @@ def batched_values(model: ControlAffineModel, groups, group_params, Z, env: Env,
         first step, the same input for every policy.
       per_policy_v: V is a tuple with one (G, B, m) array per group (an offset per policy and start
         point) instead of one (B, m) array shared by all policies (reverse-mode derivatives per policy).
+      origin: optional (d,) position the snapshot was taken from (the sensing frontier's centre, never
+        differentiated); default each start point's own position.
     Returns:
       H (P, B) in concatenated group order (with V: the pair (H, H_next)), and as auxiliaries the
       rollouts from Z[0], xs (P, steps + 1, n), and pi(Z[0]) (P, m).
@@ -98,8 +101,18 @@ def batched_values(model: ControlAffineModel, groups, group_params, Z, env: Env,
 
     u_ofs = [u_fn(g) for g in groups]
 
-    def h_at(x, k, t0):
-        return constraints.h(x, t0 + k * dt, snapshot, cp, model.position_indices)
+    # The sensing frontier (cp.frontier) is measured from each start point's position (where the
+    # snapshot was taken; not differentiated) and covers rollout samples within its window tau: for H the
+    # samples k dt <= tau, for H_next (the rollout from x_1) the samples (k - 1) dt <= tau.
+    O = jax.lax.stop_gradient(X0[:, jnp.asarray(model.position_indices)] if origin is None else
+                              jnp.broadcast_to(jnp.asarray(origin, X0.dtype), (X0.shape[0], len(model.position_indices))))
+    cp_world = cp._replace(frontier=None)
+
+    def h_at(x, k, t0, o):
+        return constraints.h(x, t0 + k * dt, snapshot, cp_world, model.position_indices)
+
+    def hf_at(x, k, t0, o):
+        return constraints.frontier_value(x[jnp.asarray(model.position_indices)], t0 + k * dt, o, cp)
 
     def advance(u_of, p, x, k, v, fixed, s):
         """One step; the policy memory s advances once per step, from the state at the step start."""
@@ -114,7 +127,10 @@ def batched_values(model: ControlAffineModel, groups, group_params, Z, env: Env,
             return jnp.where((k == 0) & fixed, v, u + off)
         return integrate_step(model, u_first, x, k, env, dt, integrator, zoh), s_next
 
-    h_start = jax.vmap(lambda x, t0: h_at(x, 0, t0))(X0, T0)                 # (B,)
+    frontier = cp.frontier is not None
+    h_start = jax.vmap(lambda x, t0, o: h_at(x, 0, t0, o))(X0, T0, O)         # (B,)
+    if frontier:
+        h_start = jnp.minimum(h_start, jax.vmap(lambda x, t0, o: hf_at(x, 0, t0, o))(X0, T0, O))
     if per_policy_v:
         Vgs = tuple(V)
     else:
@@ -129,9 +145,14 @@ def batched_values(model: ControlAffineModel, groups, group_params, Z, env: Env,
                 return jax.vmap(lambda x, v, fx, s: advance(u_of, pp, x, k, v if shifted else None, fx, s))(
                     xb, vb, Fb, sb)
             Xn, Sn = jax.vmap(adv_b, in_axes=(0, 0, 0, 0 if per_policy_v else None))(p, X, S, Vg)
-            hn = jax.vmap(lambda xb: jax.vmap(lambda x, t0: h_at(x, k + 1, t0))(xb, T0))(Xn)
+            hn = jax.vmap(lambda xb: jax.vmap(lambda x, t0, o: h_at(x, k + 1, t0, o))(xb, T0, O))(Xn)
+            hn_next = hn
+            if frontier:
+                hf = jax.vmap(lambda xb: jax.vmap(lambda x, t0, o: hf_at(x, k + 1, t0, o))(xb, T0, O))(Xn)
+                hn_next = jnp.minimum(hn, jnp.where(constraints.in_window(k * dt, cp), hf, constraints.FAR))
+                hn = jnp.minimum(hn, jnp.where(constraints.in_window((k + 1) * dt, cp), hf, constraints.FAR))
             m_new = jnp.where(k + 1 <= steps, jnp.minimum(m, hn), m) if shifted else jnp.minimum(m, hn)
-            new.append((Xn, m_new, jnp.minimum(mn, hn) if shifted else None, Sn))
+            new.append((Xn, m_new, jnp.minimum(mn, hn_next) if shifted else None, Sn))
         return tuple(new), tuple(X[:, 0] for X, _, _, _ in new)
 
     init = []

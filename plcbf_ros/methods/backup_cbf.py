@@ -156,7 +156,8 @@ def analyze(spec: FilterSpec, terminal_speed: float, stride: int, params: Filter
         return xs[0], u0[0]
 
     def h_at(xk, t):
-        return jax.vmap(lambda xx, tt: constraints.h(xx, tt, snapshot, cp, model.position_indices))(xk, t)
+        o = x[jnp.asarray(model.position_indices)]       # the sensing frontier's origin (if any): the state now
+        return jax.vmap(lambda xx, tt: constraints.h(xx, tt, snapshot, cp, model.position_indices, o))(xk, t)
 
     def h_term(xN):
         return jnp.asarray(terminal_speed, xN.dtype) - _speed(xN[vel])

@@ -42,6 +42,10 @@ TANGENT_LAYOUTS = ("auto", "rows", "vmap", "reverse")
 # FilterInfo.rollouts: the predicted 'states' (P, N + 1, n) or only their 'positions' (P, N + 1, d), which
 # is what markers and plots use (65 quadrotor rollouts: 6x less to copy out of the step every time).
 ROLLOUT_OUTPUTS = ("states", "positions")
+# Which policy PL-CBF applies when none is certified (every H_T <= 0): 'largest_h' (the paper's rule),
+# 'latest_violation' (the one whose rollout first violates a constraint latest, ties by H_T, with
+# hysteresis; methods/pl_cbf.py, select_uncertified).
+UNCERTIFIED_SELECTIONS = ("largest_h", "latest_violation")
 
 
 class FilterParams(NamedTuple):
@@ -55,6 +59,9 @@ class FilterParams(NamedTuple):
     u_max: jnp.ndarray             # (m,)
     fallback_u: jnp.ndarray        # (m,) command for non-finite state/snapshot
     barrier_margin: jnp.ndarray = 0.0   # () QP tightening eps: alpha (H - eps) (sampled-data robustness)
+    # () s: with nothing certified (uncertified_selection 'latest_violation') the previous choice is kept
+    # unless another policy's first violation comes at least this much later
+    uncertified_hysteresis: jnp.ndarray = 0.0
 
 
 class FilterInfo(NamedTuple):
@@ -110,6 +117,7 @@ class FilterSpec:
     tangent_layout: str = "auto"
     verify_step: bool = False
     rollout_output: str = "states"
+    uncertified_selection: str = "largest_h"
 
     def resolved_tangent_layout(self) -> str:
         """'rows', 'vmap' or 'reverse' (rollout.library_values_and_step_derivatives); 'auto': reverse above
@@ -147,6 +155,9 @@ class FilterSpec:
             raise ValueError(f"rollout_output: unknown '{self.rollout_output}' (known: {list(ROLLOUT_OUTPUTS)})")
         if self.verify_step and (self.cbf_condition != "sampled" or self.qp_backend != "closed_form"):
             raise ValueError("verify_step: needs cbf_condition 'sampled' and qp_backend 'closed_form'")
+        if self.uncertified_selection not in UNCERTIFIED_SELECTIONS:
+            raise ValueError(f"uncertified_selection: unknown '{self.uncertified_selection}' "
+                             f"(known: {list(UNCERTIFIED_SELECTIONS)})")
         if self.tangent_layout not in TANGENT_LAYOUTS:
             raise ValueError(f"tangent_layout: unknown '{self.tangent_layout}' (known: {list(TANGENT_LAYOUTS)})")
         if self.qp_backend not in QP_BACKENDS:
@@ -316,13 +327,20 @@ def _unpack(flat: np.ndarray, layout):
 
 def make_params(model: ControlAffineModel, library: Library, robot_radius: float = 0.0, halfplanes=None,
                 state_lower=None, state_upper=None, fallback_u=None, barrier_margin: float = 0.0,
-                obstacle_box=None) -> FilterParams:
-    """Assemble FilterParams from a model, a validated library and constraint settings."""
+                obstacle_box=None, sensing_range: float = 0.0, unseen_obstacle_speed: float = 0.0,
+                unseen_obstacle_radius: float = 0.0, unseen_obstacle_window: float = np.inf,
+                uncertified_hysteresis: float = 0.0) -> FilterParams:
+    """Assemble FilterParams from a model, a validated library and constraint settings (sensing_range > 0:
+    the sensing frontier, constraints.frontier_value)."""
     fb = np.zeros(model.m) if fallback_u is None else np.asarray(fallback_u, float)
     if fb.shape != (model.m,) or not np.all(np.isfinite(fb)):
         raise ValueError(f"fallback_command: must be {model.m} finite numbers")
-    cp = make_constraint_params(model.n, robot_radius, halfplanes, state_lower, state_upper, obstacle_box)
+    cp = make_constraint_params(model.n, robot_radius, halfplanes, state_lower, state_upper, obstacle_box,
+                                sensing_range, unseen_obstacle_speed, unseen_obstacle_radius, unseen_obstacle_window)
+    if not (np.isfinite(uncertified_hysteresis) and uncertified_hysteresis >= 0):
+        raise ValueError(f"uncertified_hysteresis: must be a finite number >= 0 s, got {uncertified_hysteresis!r}")
     if not barrier_margin >= 0:
         raise ValueError("barrier_margin: must be >= 0")
     return FilterParams(jnp.asarray(library.alphas), library.params, cp, jnp.asarray(model.u_min, dtype=float),
-                        jnp.asarray(model.u_max, dtype=float), jnp.asarray(fb), jnp.asarray(float(barrier_margin)))
+                        jnp.asarray(model.u_max, dtype=float), jnp.asarray(fb), jnp.asarray(float(barrier_margin)),
+                        jnp.asarray(float(uncertified_hysteresis)))

@@ -87,6 +87,23 @@ def batched_step(filt, snapshot=None):
         return () if shared else (jax.tree_util.tree_map(jnp.asarray, per.snapshot), jnp.asarray(per.path),
                                   jnp.asarray(per.path_len, jnp.int32))
 
+    if method in ("pl_cbf", "pcbf") and spec.uncertified_selection == "latest_violation":
+        if spec.qp_backend != "closed_form":
+            raise ValueError("qp_backend: the batched step needs 'closed_form'")
+        from . import pl_cbf
+
+        def one_pl(prev, x, u, pl, snap, path, path_len):
+            u_f, info, st = pl_cbf.pure_step_with_state(spec, params, pl_cbf.PLCBFState(prev), x, snap, u, pl,
+                                                        no_plan, path, path_len)
+            return u_f, info.H, info.status, st.previous
+
+        fn_pl = vmapped(one_pl, 1)
+
+        def step_pl(state, X, U, per=None):
+            return fn_pl(state, X, U, _plan(spec, U), *extra(per))
+
+        return (lambda B: jnp.full(B, -1, jnp.int32)), step_pl
+
     if method in ("pl_cbf", "pcbf", "mps"):
         if method != "mps" and spec.qp_backend != "closed_form":
             raise ValueError("qp_backend: the batched step needs 'closed_form'")

@@ -134,7 +134,7 @@ def analyze(spec: FilterSpec, ks: tuple, params: FilterParams, x, snapshot: Snap
     pos = model.position_indices
 
     def h_of(xx, t):
-        return constraints.h(xx, t, snapshot, params.constraints, pos)
+        return constraints.h(xx, t, snapshot, params.constraints, pos, x[jnp.asarray(pos)])
 
     def kept(v):
         # u held over the first period = pi_i(x) + v for every maneuver; N + 1 steps -> samples 0 .. N + 1

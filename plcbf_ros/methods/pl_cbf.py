@@ -16,7 +16,10 @@ For every policy pi_i of the library (vmapped per policy type, lax.scan over the
   u*  = argmin_{u in U, a_i* . u >= b_i*} ||u - u_nom||^2  (eq. 13, closed form in the same jit)
 
 Defined behaviour off the nominal path (``FilterInfo.status``):
-  * no policy with H_i > 0: the policy with the largest H_i is used for the QP (NO_SAFE_POLICY);
+  * no policy with H_i > 0 (NO_SAFE_POLICY): the policy with the largest H_i is used for the QP
+    (uncertified_selection 'largest_h'), or the one whose rollout violates a constraint latest, ties by
+    H_i, the previous step's choice kept unless another violates at least uncertified_hysteresis later
+    ('latest_violation', select_uncertified; the previous choice is the step state PLCBFState);
   * QP infeasible: the selected policy's own control pi_i*(x) is applied (QP_INFEASIBLE);
   * non-finite nominal: the selected policy's control replaces u_nom (NONFINITE_NOMINAL);
   * non-finite state or snapshot: the configured ``fallback_u`` is applied (NONFINITE_*).
@@ -30,6 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..core import constraints
 from ..core import qp as qp_mod
 from ..core.rollout import (batched_values, library_values_and_gradients, library_values_and_lie_derivatives,
                       library_values_and_step_derivatives)
@@ -37,6 +41,42 @@ from ..core.snapshot import Snapshot
 from ..core.status import Status
 from ..core.volume import admissible_fraction
 from .base import FilterInfo, FilterParams, FilterSpec, HostFilter, _all_finite, _context, _pack
+
+class PLCBFState(NamedTuple):
+    """What PL-CBF carries between steps: the policy applied last (-1: none, after reset)."""
+
+    previous: jnp.ndarray
+
+
+def initial_state() -> PLCBFState:
+    return PLCBFState(np.int32(-1))
+
+
+def first_violation(spec: FilterSpec, params: FilterParams, x, snapshot: Snapshot, xs):
+    """(P,) index of the first rollout sample k with h(x_k, k dt) <= 0 (N + 1 where there is none): the
+    same samples and constraint terms (sensing frontier included) as H_T; xs (P, N + 1, n) full states."""
+    pos = spec.model.position_indices
+    origin = x[jnp.asarray(pos)]
+    ks = jnp.arange(xs.shape[1])
+    hk = jax.vmap(lambda xr: jax.vmap(lambda xk, k: constraints.h(xk, k * spec.dt, snapshot, params.constraints, pos,
+                                                                   origin))(xr, ks))(xs)
+    bad = hk <= 0
+    return jnp.where(jnp.any(bad, axis=1), jnp.argmax(bad, axis=1), xs.shape[1])
+
+
+def select_uncertified(tv, H, previous, hysteresis_steps):
+    """The policy applied when none is certified ('latest_violation').
+
+    best = the policy whose first violation tv_i (rollout sample index) is latest, ties broken by the larger
+    H_i; the previous choice p (>= 0) is kept unless tv_best - tv_p >= hysteresis_steps (with 0: always
+    best). Keeping p avoids flipping between opposite maneuvers whose values cross from step to step.
+    """
+    latest = tv == jnp.max(tv)
+    best = jnp.argmax(jnp.where(latest, H, -jnp.inf))
+    p = jnp.clip(previous, 0, tv.shape[0] - 1)
+    keep = (previous >= 0) & ((tv[best] - tv[p]) < hysteresis_steps)
+    return jnp.where(keep, p, best)
+
 
 class Analysis(NamedTuple):
     """Everything up to the QP (shared by the closed-form and the external-solver paths)."""
@@ -57,7 +97,7 @@ class Analysis(NamedTuple):
 
 
 def analyze(spec: FilterSpec, params: FilterParams, x, snapshot: Snapshot, u_nom, plan, plan_len, path=None,
-            path_len=None) -> Analysis:
+            path_len=None, previous=None) -> Analysis:
     """Rollouts, H_T and gradients of all policies, volumes and selection (Alg. 1 lines 1-5).
 
     path (max_path, d) / path_len (): the nominal planner's waypoints (PolicyContext.path).
@@ -98,6 +138,15 @@ def analyze(spec: FilterSpec, params: FilterParams, x, snapshot: Snapshot, u_nom
         lfh = grad_H @ f + dH_dt                    # dH_dt != 0 only for moving obstacles
     order = jnp.asarray(lib.order)
     H, grad_H, a, lfh, xs, u_pol = H[order], grad_H[order], a[order], lfh[order], xs[order], u_pol[order]
+    any_safe = jnp.any(H > 0)
+    if spec.uncertified_selection == "latest_violation":
+        # only evaluated when nothing is certified (under vmap both branches run)
+        tv = jax.lax.cond(any_safe, lambda: jnp.full(H.shape, xs.shape[1]),
+                          lambda: first_violation(spec, params, x, snapshot, xs))
+        prev = jnp.asarray(-1 if previous is None else previous)
+        sel_unc = select_uncertified(tv, H, prev, params.uncertified_hysteresis / spec.dt - 1e-9)
+    else:
+        sel_unc = jnp.argmax(H)
     if spec.rollout_output == "positions":
         xs = xs[:, :, jnp.asarray(model.position_indices)]
     # (P,): K_cbf = {u : a . u >= b} (eq. 11), tightened by barrier_margin: the sampled closed loop
@@ -108,7 +157,7 @@ def analyze(spec: FilterSpec, params: FilterParams, x, snapshot: Snapshot, u_nom
     any_safe = jnp.any(safe)
     best_vol = jnp.max(jnp.where(safe, vol, -1.0))
     candidates = safe & (vol >= best_vol - 1e-9)
-    sel = jnp.where(any_safe, jnp.argmax(jnp.where(candidates, H, -jnp.inf)), jnp.argmax(H))
+    sel = jnp.where(any_safe, jnp.argmax(jnp.where(candidates, H, -jnp.inf)), sel_unc)
     u_nom_eff = jnp.where(nom_ok, u_nom_clean, u_pol[sel])
     status = jnp.where(bad_input, jnp.where(x_ok, int(Status.NONFINITE_SNAPSHOT), int(Status.NONFINITE_STATE)),
                        jnp.where(~nom_ok, int(Status.NONFINITE_NOMINAL),
@@ -131,14 +180,25 @@ def finalize(params: FilterParams, an: Analysis, u_qp, feasible, verify_scale=1.
 
 
 def pure_step(spec: FilterSpec, params: FilterParams, x, snapshot, u_nom, plan, plan_len, path=None, path_len=None):
-    """One complete PL-CBF step with the closed-form QP (jit this with ``spec`` closed over)."""
-    an = analyze(spec, params, x, snapshot, u_nom, plan, plan_len, path, path_len)
+    """One complete PL-CBF step with the closed-form QP (jit this with ``spec`` closed over), from the
+    initial state (no previous choice): (u, FilterInfo)."""
+    u, info, _ = pure_step_with_state(spec, params, initial_state(), x, snapshot, u_nom, plan, plan_len, path,
+                                      path_len)
+    return u, info
+
+
+def pure_step_with_state(spec: FilterSpec, params: FilterParams, state: PLCBFState, x, snapshot, u_nom, plan,
+                         plan_len, path=None, path_len=None):
+    """One PL-CBF step carrying PLCBFState (the previous choice, for 'latest_violation'): (u, FilterInfo, state)."""
+    an = analyze(spec, params, x, snapshot, u_nom, plan, plan_len, path, path_len, state.previous)
     u_qp, feasible = qp_mod.solve_box_halfspace(an.u_nom, an.a[an.selected], an.b[an.selected],
                                                 params.u_min, params.u_max)
     scale = jnp.ones((), u_qp.dtype)
     if spec.verify_step:
         u_qp, scale = verify_step(spec, params, an, x, snapshot, u_nom, plan, plan_len, path, path_len, u_qp)
-    return finalize(params, an, u_qp, feasible, scale)
+    u, info = finalize(params, an, u_qp, feasible, scale)
+    ok = ~an.bad_input
+    return u, info, PLCBFState(jnp.where(ok, an.selected, -1).astype(jnp.int32))
 
 
 BACKTRACK = (1.0, 0.5, 0.25, 0.125, 0.0)
@@ -208,6 +268,10 @@ class SafetyFilter(HostFilter):
             check_sampled_alphas(spec.library.names, np.asarray(params.alphas), spec.dt)
         self._init_host(spec, params)
         self._pure = jax.jit(lambda p, x, s, u, pl, n, w, nw: _pack(pure_step(spec, p, x, s, u, pl, n, w, nw)))
+        self._stateful = spec.uncertified_selection == "latest_violation"
+        self._fn_state = lambda st, p, *a: pure_step_with_state(spec, p, st, *a)
+        self._pure_state = jax.jit(lambda st, *a: _pack(self._fn_state(st, *a)))
+        self.state = initial_state()
         self._analyze = jax.jit(lambda p, x, s, u, pl, n, w, nw: analyze(spec, p, x, s, u, pl, n, w, nw))
         self._finalize = jax.jit(finalize)
         self._osqp = None
@@ -215,7 +279,17 @@ class SafetyFilter(HostFilter):
             self._osqp = qp_mod.PersistentOSQP(spec.model.m)
 
     def reset(self) -> None:
-        """PL-CBF keeps no state between steps (methods with a commitment reset it here)."""
+        """Forget the previous choice (uncertified_selection 'latest_violation'; the only state PL-CBF keeps)."""
+        self.state = initial_state()
+
+    def step_with_state(self, state: PLCBFState, x, snapshot: Snapshot, u_nom, plan=None, path=None):
+        """The pure step from ``state``: (u, FilterInfo, new state); ``self.state`` is not touched."""
+        if not self._stateful:
+            u, info = self._step(x, snapshot, u_nom, plan, path)
+            return u, info, state
+        args = (PLCBFState(np.int32(state.previous)),) + self._inputs(x, snapshot, u_nom, plan, path)
+        leaves = self._call_packed(self._pure_state, self._fn_state, args, leaves=True)
+        return leaves[0], FilterInfo(*leaves[1:-1]), PLCBFState(np.int32(leaves[-1]))
 
     def step(self, x, snapshot: Snapshot, u_nom, plan=None, path=None):
         """Filter one nominal command. Returns (u (m,) np.ndarray, FilterInfo of np arrays).
@@ -223,6 +297,12 @@ class SafetyFilter(HostFilter):
         plan: optional (K, m) planned inputs (row 0 = now); path: optional (W, d) waypoints of the
         nominal planner, oldest first, its current target last (waypoint-following policies).
         """
+        if self._stateful:
+            u, info, self.state = self.step_with_state(self.state, x, snapshot, u_nom, plan, path)
+            return u, info
+        return self._step(x, snapshot, u_nom, plan, path)
+
+    def _step(self, x, snapshot: Snapshot, u_nom, plan=None, path=None):
         args = self._inputs(x, snapshot, u_nom, plan, path)
         if self.spec.qp_backend == "closed_form":
             return self._call_packed(self._pure, lambda *a: pure_step(self.spec, *a), args)

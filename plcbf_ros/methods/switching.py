@@ -97,8 +97,9 @@ def candidate_values(spec: FilterSpec, params: FilterParams, x, snapshot, env, c
     _, (xs, _) = batched_values(spec.model, (sgroup,), (q,), z0, env, ctx, snapshot, params.constraints, spec.dt,
                                 steps, spec.integrator, spec.unroll, spec.policy_hold == "zoh")
     ks = jnp.arange(steps + 1)
+    o = x[jnp.asarray(spec.model.position_indices)]          # the sensing frontier's origin (if any)
     h = jax.vmap(lambda xc: jax.vmap(lambda xk, k: constraints.h(xk, k * spec.dt, snapshot, params.constraints,
-                                                                 spec.model.position_indices))(xc, ks))(xs)
+                                                                 spec.model.position_indices, o))(xc, ks))(xs)
     live = ks[None, :] <= (switch[:, None] + spec.horizon_steps)
     H = jnp.min(jnp.where(live, h, jnp.inf), axis=1)
     # the inputs each row applied over its first L steps (its nominal phase, for a commitment)
