@@ -13,6 +13,13 @@
     qp_backend: closed_form
     barrier_margin: 0.05      # QP keeps H >= 0.05 (sampled-data gap; certification still H > 0)
     robot_radius: 1.6         # m: 1.5 m vehicle + 0.1 m margin for the sampled-data gap
+    # limited sensing (docs/methods.md, sensing frontier): obstacles are reported within 30 m (surface
+    # distance); the road's obstacles are static (unseen ones too: speed 0), and every rollout keeps clear
+    # of what may lie beyond the range over its first second (binds above 28 m/s)
+    sensing_range: 30.0
+    unseen_obstacle_speed: 0.0
+    unseen_obstacle_radius: 0.0
+    unseen_obstacle_window: 1.0
     max_obstacles: 4
     max_plan: 60              # rows of nominal_plan used (MPCC sends 30)
     # road edges as half-planes [nx, ny, nz, offset]: n . p >= offset + robot_radius, i.e. |py| <= 5.0 m

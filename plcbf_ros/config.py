@@ -291,7 +291,8 @@ def load_filter(path, node_name: str = "safety_filter", overrides=None):
     return build_filter(params, base_dir=path.parent, extra_keys=NODE_ONLY_KEYS)
 
 
-# Parameters that belong to the ROS node (topics, QoS, timeouts), ignored by the core.
+# Parameters that belong to the ROS node (topics, QoS, timeouts), ignored by the core (sensing_range is
+# both: the node draws the sensing disk, the core's FILTER_KEYS read it for the sensing frontier).
 NODE_ONLY_KEYS = {
     "state_topic", "obstacles_topic", "friction_topic", "nominal_topic", "plan_topic", "path_topic", "cmd_topic",
     "state_qos", "obstacles_qos", "friction_qos", "nominal_qos", "state_timeout", "obstacles_timeout",
@@ -299,5 +300,5 @@ NODE_ONLY_KEYS = {
     "frame_id", "use_sim_time", "warn_throttle", "filter", "executor", "realtime_priority", "config_dir",
     "mode", "predict_state_to_now", "obstacles_durability", "lifecycle",
     "position_max", "speed_max", "obstacle_radius_max", "obstacle_speed_max", "friction_min", "friction_max",
-    "overload_policy", "clock_jump_threshold",
+    "sensing_range", "overload_policy", "clock_jump_threshold",
 }

@@ -109,7 +109,7 @@ class SafetyFilterBody:
             self._validate_node_params()
             # sensing_range is both: the node draws the sensing disk, the filter keeps clear of its frontier
             core_cfg = {k: v for k, v in params.items()
-                        if (k not in NODE_DEFAULTS or k == "sensing_range") and k not in NODE_ONLY_KEYS}
+                        if (k not in NODE_DEFAULTS and k not in NODE_ONLY_KEYS) or k == "sensing_range"}
             # rclpy does not tell a node its params file: plcbf-launch passes that file's folder as config_dir.
             filt = build_filter(core_cfg, base_dir=self.cfg["config_dir"] or None, extra_keys=NODE_ONLY_KEYS)
             timeouts = {k: float(self.cfg[f"{k}_timeout"]) for k in ("state", "obstacles", "friction", "nominal")}
