@@ -100,3 +100,24 @@ def test_hysteresis_prevents_a_flip():
     assert int(select_uncertified(np.array([4, 12]), H, 0, 2.0)) == 1
     # ties in the violation time: the larger H_T
     assert int(select_uncertified(np.array([9, 9]), np.array([-0.5, -0.2]), -1, 0.0)) == 1
+
+
+def test_batched_step_carries_the_choice_like_the_host_filter():
+    """methods.batch: the previous choice is carried per robot, the same as SafetyFilter.step in sequence."""
+    import jax.numpy as jnp
+
+    from plcbf_ros.methods.batch import batched_step
+
+    f = build_filter(cfg(uncertified_selection="latest_violation", uncertified_hysteresis=0.5))
+    snap = make_snapshot(OBSTACLES, 1.0, 4)
+    X = np.array([[0.0, 0.0, 0.0, 0.0], [0.05, 0.0, 0.1, 0.0]])
+    init, step = batched_step(f, snap)
+    state = init(2)
+    host = [build_filter(cfg(uncertified_selection="latest_violation", uncertified_hysteresis=0.5)) for _ in X]
+    for _ in range(3):
+        U, H, status, state = step(state, jnp.asarray(X), jnp.zeros((2, 2)))
+        for b in range(2):
+            u_b, info_b = host[b].step(X[b], snap, [0.0, 0.0])
+            assert np.allclose(np.asarray(U)[b], u_b, atol=1e-10)
+            assert int(np.asarray(state)[b]) == int(host[b].state.previous) == int(info_b.selected)
+        X = X + 0.05 * np.concatenate([X[:, 2:], np.asarray(U)], axis=1)
