@@ -418,7 +418,7 @@ OBSTACLES = np.array([[cx, cy, 0, 0, 0, 0, 7.0] for cx in (20, 40, 60, 80) for c
 def mixed_filter():
     """config/quadrotor.yaml (integrator 'exact', sampled condition) with 8 headings, stop, waypoint
     and retrace: one compile for every rollout check."""
-    return load_filter(CFG, overrides={"library": LIB, "rollout_output": "states"})
+    return load_filter(CFG, overrides={"library": LIB, "rollout_output": "states", "sensing_range": 0.0})   # no frontier
 
 
 def _step(filt, x, path):

@@ -448,7 +448,9 @@ QUAD_STATES = [np.r_[14.0, 9.5, 0.1, 2.5, 0.3, 0.0, 0.02, 0.05, 0.0, 0.1, -0.2, 
 def test_quadrotor_tangent_layouts_match_numpy_held_step():
     """3 headings + stop + waypoint (exact ZOH, 80 steps), pillars and moving obstacles: every layout equals
     the NumPy held step (H, H_next(pi), H_next(u_check), dH_next by central differences)."""
-    filt = load_filter(QUAD_CFG, overrides={"library_file": "quadrotor_library_stop.yaml", "library_count": 3})
+    # the NumPy reference has no sensing frontier (test/core/test_sensing_frontier.py checks that term)
+    filt = load_filter(QUAD_CFG, overrides={"library_file": "quadrotor_library_stop.yaml", "library_count": 3,
+                                            "sensing_range": 0.0})
     spec = filt.spec
     assert spec.library.names == ("heading_0", "heading_1", "heading_2", "stop", "nominal")
     assert len(spec.library.groups) == 1 and np.all(spec.library.order == np.arange(5))
@@ -563,7 +565,7 @@ def _one_policy_entry(i):
 @pytest.fixture(scope="module")
 def big():
     """config/quadrotor.yaml as shipped (sampled condition, barrier_margin 0.1, verify_step) with LIB20."""
-    return load_filter(QUAD_CFG, overrides={"library": LIB20})
+    return load_filter(QUAD_CFG, overrides={"library": LIB20, "sensing_range": 0.0})   # NumPy reference: no frontier
 
 
 def test_big_library_groups_and_order(big):
