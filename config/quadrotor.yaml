@@ -25,6 +25,8 @@
     unseen_obstacle_speed: 4.5
     unseen_obstacle_radius: 0.0
     unseen_obstacle_window: 1.0
+    uncertified_selection: latest_violation   # nothing certified: the policy that violates latest (docs/methods.md)
+    uncertified_hysteresis: 0.25              # s: keep the previous choice unless another violates 0.25 s later
     max_obstacles: 28         # 16 static + 12 sensed dynamic (nearest kept beyond; at most 9 were sensed at once in Table II)
     max_path: 16              # waypoints of nominal_path kept (newest)
     fallback_command: [0.0, 0.0, 0.0, 0.0]   # hover thrust, no torque
