@@ -174,7 +174,11 @@ def build_filter(cfg: dict, base_dir=None, extra_keys=()):
                              halfplanes=np.asarray(hp, float).reshape(-1, 4) if hp else None,
                              state_lower=bounds("state_lower"), state_upper=bounds("state_upper"),
                              fallback_u=fallback, barrier_margin=v["barrier_margin"],
-                             obstacle_box=v["obstacle_box"])
+                             obstacle_box=v["obstacle_box"], sensing_range=v["sensing_range"],
+                             unseen_obstacle_speed=v["unseen_obstacle_speed"],
+                             unseen_obstacle_radius=v["unseen_obstacle_radius"],
+                             unseen_obstacle_window=np.inf if v["unseen_obstacle_window"] == 0 else v["unseen_obstacle_window"],
+                             uncertified_hysteresis=v["uncertified_hysteresis"])
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
     spec = FilterSpec(model=model, library=library, horizon_steps=int(round(horizon / dt)), dt=dt,
@@ -182,7 +186,8 @@ def build_filter(cfg: dict, base_dir=None, extra_keys=()):
                       max_path=v["max_path"], unroll=v["unroll"], qp_backend=v["qp_backend"],
                       qp_solver=v["qp_solver"], gradient=v["gradient"], policy_hold=v["policy_hold"],
                       cbf_condition=v["cbf_condition"], tangent_layout=v["tangent_layout"],
-                      verify_step=v["verify_step"], rollout_output=v["rollout_output"])
+                      verify_step=v["verify_step"], rollout_output=v["rollout_output"],
+                      uncertified_selection=v["uncertified_selection"])
     try:
         return methods.build(method, spec, params, options)
     except ValueError as exc:

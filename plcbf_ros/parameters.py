@@ -27,7 +27,7 @@ from pathlib import Path
 from . import methods
 from .core.rollout import INTEGRATORS
 from .methods.base import (CBF_CONDITIONS, GRADIENT_MODES, POLICY_HOLDS, QP_BACKENDS, ROLLOUT_OUTPUTS,
-                           TANGENT_LAYOUTS)
+                           TANGENT_LAYOUTS, UNCERTIFIED_SELECTIONS)
 from .models import MODELS
 
 # Choices of node parameters (the node layer imports them from here; runtime.py keeps its own MODES and
@@ -149,6 +149,22 @@ _FILTER = [
     _p("state_upper", list, None, "n values in state order, `null` for none (none: unbounded)", items=float,
        items_none=True),
     _p("barrier_margin", float, 0.0, "the QP keeps H >= this (certification is still H > 0)", live=True, low=0.0),
+    _p("sensing_range", float, 0.0, "your sensor's range (surface distance), 0 = none (every obstacle is in the "
+       "snapshot). The filter keeps every rollout clear of what may lie beyond it over its first "
+       "`unseen_obstacle_window` ([methods.md](methods.md#limited-sensing-the-sensing-frontier-sensing_range)); the "
+       "node also draws the sensing disk in `~/rollouts`", low=0.0, unit="m"),
+    _p("unseen_obstacle_speed", float, 0.0, "the fastest an obstacle outside `sensing_range` may move (sensing "
+       "frontier)", low=0.0, unit="m/s"),
+    _p("unseen_obstacle_radius", float, 0.0, "0 for a sensor that reports surfaces within `sensing_range`; the "
+       "largest obstacle radius for one that measures centre distance", low=0.0, unit="m"),
+    _p("unseen_obstacle_window", float, 0.0, "rollout time the sensing frontier covers (0: the whole horizon)",
+       low=0.0, unit="s"),
+    _p("uncertified_selection", str, "largest_h", "with no certified policy: `largest_h` (the paper) or "
+       "`latest_violation` (latest first violation, ties by H_T; "
+       "[methods.md](methods.md#when-nothing-is-certified-uncertified_selection)); used by pl_cbf / pcbf",
+       choices=UNCERTIFIED_SELECTIONS),
+    _p("uncertified_hysteresis", float, 0.0, "`latest_violation` keeps the previous choice unless another "
+       "violates at least this much later", low=0.0, unit="s"),
     _p("fallback_command", list, None, "m values in input order: the fixed fallback of `fallback_mode: "
        "command` (none: zeros)", items=float),
     Param("backup_policy", str, "", "method", "the library policy a single-fallback method uses (required "
@@ -207,9 +223,6 @@ _NODE = [
     _n("frame_id", str, "map", "marker frame when the state message names none", nonempty=True),
     _n("warn_throttle", float, 2.0, "throttle of repeated input-error log messages", live=True, low=0.0,
        low_open=True, unit="s"),
-    _n("sensing_range", float, 0.0, "0 = none: the sensing disk drawn in `~/rollouts`; the filter itself does "
-       "not use it (set it to your sensor's range, e.g. 13 for the quadrotor world, 30 for the highway)",
-       live=True, low=0.0, unit="m"),
     _n("executor", str, "lean", "`lean`: our single-thread spin loop (`plcbf_ros/nodes/lean_spin.py`); "
        "`single`: rclpy's SingleThreadedExecutor", choices=EXECUTORS),
     _n("realtime_priority", int, 0, "0 = normal scheduling; 1..99 = SCHED_FIFO for the node's threads, as "

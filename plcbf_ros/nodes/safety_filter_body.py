@@ -82,6 +82,7 @@ class SafetyFilterBody:
         """Parameters -> validated filter, runtime, JIT warm-up; StartupError naming the key otherwise."""
         params = parameters_as_dict(self)
         self.cfg = {k: params[k] for k in NODE_DEFAULTS}
+        self.sensing_range = float(params.get("sensing_range") or 0.0)   # a filter key the markers draw too
         try:
             self._validate_node_params()
             core_cfg = {k: v for k, v in params.items() if k not in NODE_ONLY_KEYS}
@@ -452,8 +453,8 @@ class SafetyFilterBody:
                 if np.all(np.isfinite(pos)):
                     frame = self._state_frame
                     markers = conv.rollout_markers(pos, sel, list(self.filter.policy_names), frame, stamp)
-                    if self.cfg["sensing_range"] > 0:
-                        markers.markers.append(conv.sensing_disk_marker(pos[sel][0], float(self.cfg["sensing_range"]),
+                    if self.sensing_range > 0:
+                        markers.markers.append(conv.sensing_disk_marker(pos[sel][0], self.sensing_range,
                                                                         frame, stamp))
                     self.pub_markers.publish(markers)
                     self.pub_path.publish(conv.path_from_positions(pos[sel], frame, stamp))

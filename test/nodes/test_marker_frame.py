@@ -56,5 +56,7 @@ def test_markers_follow_the_state_frame(ros_isolation):
             spin_until(lambda: len(markers) > n and len(paths) > n, "markers")
             want = frame or "fallback_frame"
             assert {m.header.frame_id for m in markers[-1].markers} == {want}
-            assert any(m.ns == "sensing" for m in markers[-1].markers)
+            disk = next(m for m in markers[-1].markers if m.ns == "sensing")
+            pts = np.array([(q.x, q.y) for q in disk.points])
+            np.testing.assert_allclose(np.hypot(*(pts - x[:2]).T), 3.0, atol=1e-6)   # sensing_range around the robot
             assert paths[-1].header.frame_id == want
