@@ -5,8 +5,9 @@
     method: pl_cbf            # pl_cbf | mi_mpc with this library; pcbf | mps | gatekeeper | backup_cbf with
                               # library_file: quadrotor_baseline_library.yaml, backup_policy: retrace (README: Methods)
     model: quadrotor          # 12 states [x y z vx vy vz phi theta psi p q r], 4 motor-force deviations
-    library_file: quadrotor_library.yaml   # P headings + the waypoint nominal (|Pi| = P + 1)
-    library_count: 0          # 0: the library's count (P = 64); else P headings
+    library_file: quadrotor_recommended_library.yaml   # 71 policies: headings at 1, 2, 3 m/s, swerve-then-brake,
+                              # retreat, stop, nominal (stable gains); the paper's: quadrotor_library.yaml
+    library_count: 0          # 0: the library's counts; else every entry with a count gets this one
     horizon: 4.0              # s (80 steps)
     dt: 0.05
     integrator: exact         # zero-order-hold matrix exponential of the linear model (exact for held inputs)

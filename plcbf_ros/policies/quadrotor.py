@@ -160,3 +160,60 @@ def quad_retrace(x, k, params, ctx, idx):
     a = jnp.where(idx >= 0, params["kp_v"] * (v_des - _v_xy(x)), -params["kp_stop"] * _v_xy(x))
     idx_next = jnp.where((dist < params["threshold"]) & (idx > 0), idx - 1.0, idx)
     return accel_to_input(x, a, params), idx_next
+
+
+# ----------------------------------------------------------------------------------------------
+# Maneuvers of the recommended library (config/quadrotor_recommended_library.yaml)
+# ----------------------------------------------------------------------------------------------
+def _expand_maneuvers(params: dict, count: int) -> list:
+    """count maneuvers whose ``heading`` is spread: with ``spread`` = 2 pi (the default) uniformly on
+    the circle, heading + 2 pi i / count (as ``heading``); with a smaller spread evenly from
+    heading - spread / 2 to heading + spread / 2 inclusive (a fan; one maneuver: heading itself)."""
+    for key in ("heading", "spread"):
+        raw = params.get(key, 0.0)
+        if isinstance(raw, bool) or not isinstance(raw, (int, float)):
+            raise ValueError(f"{key} must be a number, got {raw!r}")
+    base, spread = float(params.get("heading", 0.0)), float(params.get("spread", 2.0 * math.pi))
+    if spread >= 2.0 * math.pi - 1e-12:
+        return [{**params, "heading": base + 2.0 * math.pi * i / count} for i in range(count)]
+    if count == 1:
+        return [dict(params)]
+    return [{**params, "heading": base - spread / 2 + spread * i / (count - 1)} for i in range(count)]
+
+
+def _maneuver_init(params, ctx):
+    return jnp.zeros(())       # replaced at k = 0 by the first-stage direction
+
+
+def retreat_direction(x, params, ctx):
+    """atan2 of -v_xy (opposite the planar velocity); below v_eps, of p - path[-1] (away from the
+    nominal path's current target); at rest without a path (or on the target), 0 (+x). NaN-free."""
+    v = _v_xy(x)
+    path, n = _path(ctx)
+    away = jnp.where(n > 0, _p_xy(x) - path[jnp.maximum(n - 1, 0)], 0.0)
+    d = jnp.where(jnp.sum(v * v) > params["v_eps"] ** 2, -v, away)
+    d = jnp.where(jnp.sum(d * d) > 1e-18, d, jnp.stack([jnp.ones_like(v[0]), jnp.zeros_like(v[0])]))
+    return jnp.arctan2(d[1], d[0])
+
+
+@register_policy("maneuver", schema={"heading": "scalar", "speed": "scalar", "kp_v": "scalar", "switch_step": "scalar",
+                                     "turn": "scalar", "speed2": "scalar", "reverse": "scalar", "spread": "scalar",
+                                     "v_eps": "scalar", **ATTITUDE},
+                 models=QUAD, defaults={"heading": 0.0, "speed": 3.0, "kp_v": 1.5, "switch_step": 1e6, "turn": 0.0,
+                                        "speed2": 0.0, "reverse": 0.0, "spread": 2.0 * math.pi, "v_eps": 0.1,
+                                        **ATTITUDE_DEFAULTS},
+                 expand=_expand_maneuvers, init_state=_maneuver_init)
+def quad_maneuver(x, k, params, ctx, psi1):
+    """Two-stage maneuver: a constant heading, stop/hover, swerve-then-brake and retreat are its cases.
+    At k = 0 remember the first-stage direction psi_1 = heading, or with reverse = 1
+    psi_1 = heading + retreat_direction(x_0) (a retreat, turned by heading); then by the rollout step k
+      v_des = speed (cos, sin)(psi_1)                for k < switch_step,
+      v_des = speed2 (cos, sin)(psi_1 + turn)        for k >= switch_step,
+    and a_xy = kp_v (v_des - v_xy). The default switch_step (1e6) never switches: a constant heading;
+    speed = 0 is stop; speed2 = 0 (the default) after a finite switch_step is swerve-then-brake."""
+    first = params["heading"] + jnp.where(params["reverse"] > 0.5, retreat_direction(x, params, ctx), 0.0)
+    psi1 = jnp.where(k == 0, first, psi1)
+    early = k < params["switch_step"]
+    ang = jnp.where(early, psi1, psi1 + params["turn"])
+    v_des = jnp.where(early, params["speed"], params["speed2"]) * jnp.stack([jnp.cos(ang), jnp.sin(ang)])
+    return accel_to_input(x, params["kp_v"] * (v_des - _v_xy(x)), params), psi1
