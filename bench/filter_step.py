@@ -83,9 +83,9 @@ def scenario_inputs(name: str, overrides: dict):
         from plcbf_ros.scenarios.closed_loop import run_episode
         from plcbf_ros.scenarios.quadrotor import WarehouseWorld, WaypointPlanner
 
-        def factory(**extra):
+        def factory(**extra):      # the P sweep is over the paper's library (P - 1 headings + nominal)
             return load_filter(Path(__file__).resolve().parents[1] / "config" / "quadrotor.yaml",
-                               overrides={**overrides, **extra})
+                               overrides={"library_file": "quadrotor_library.yaml", **overrides, **extra})
 
         world = WarehouseWorld.sampled(np.random.default_rng([0, 0]))
         f = factory(library_count=16)
@@ -128,6 +128,8 @@ def quadrotor_main(args, factory, inputs) -> int:
     nominal alone), with ratio_to_single = p50(P) / p50(1) measured in this process."""
     sizes = [int(v) for v in args.policies.split(",")]
     single = None
+    if args.library:        # a library file as shipped, against the paper's library of the nearest size
+        return quadrotor_library_main(args, factory, inputs)
     for P in sorted(set(sizes) | {1}):
         if P == 1:
             filt = factory(library=[{"name": "nominal", "type": "waypoint"}])
@@ -153,6 +155,29 @@ def quadrotor_main(args, factory, inputs) -> int:
     return 0
 
 
+def quadrotor_library_main(args, factory, inputs) -> int:
+    """One JSON line: p50 of the library file ``args.library`` (its own counts) and of the paper's
+    library with the same number of policies (P - 1 headings + nominal), timed alternately twice in
+    this process (the best of two each), and their ratio."""
+    lib = factory(library_file=args.library, library_count=0)
+    P = len(lib.policy_names)
+    paper = factory(library_count=P - 1)
+    best = {"library": np.inf, "paper": np.inf}
+    compile_s = {}
+    for _ in range(2):
+        for key, filt in (("paper", paper), ("library", lib)):
+            c, ms = time_steps(filt, inputs, args.steps)
+            compile_s.setdefault(key, round(c, 3))
+            best[key] = min(best[key], float(np.percentile(ms, 50)))
+    res = {"scenario": "quadrotor", "library": args.library, "policies": P, "p50_ms": round(best["library"], 4),
+           "paper_p50_ms": round(best["paper"], 4), "ratio_to_paper": round(best["library"] / best["paper"], 3),
+           "compile_s": compile_s, "steps_timed": args.steps, "machine": machine()}
+    print(f"quadrotor: {args.library} P={P} p50 {res['p50_ms']} ms, paper library P={P} {res['paper_p50_ms']} ms, "
+          f"ratio {res['ratio_to_paper']}", file=sys.stderr)
+    print(json.dumps(res), flush=True)
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenario", default="double_integrator")
@@ -161,6 +186,9 @@ def main(argv=None) -> int:
     ap.add_argument("--policies", default="1,5,65,257,1025",
                     help="quadrotor: library sizes P including the nominal (P - 1 headings + nominal)")
     ap.add_argument("--max-obstacles", type=int, default=None, help="override max_obstacles")
+    ap.add_argument("--library", default=None,
+                    help="quadrotor: time this library file (e.g. quadrotor_recommended_library.yaml) against the "
+                         "paper's library of the same size")
     ap.add_argument("--integrator", default=None, help="override the config's integrator (euler, rk2, rk4)")
     ap.add_argument("--cbf-condition", default=None, help="override the config's cbf_condition (continuous, sampled)")
     args = ap.parse_args(argv)

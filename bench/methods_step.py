@@ -41,6 +41,7 @@ def overrides_for(scenario: str, method: str) -> dict:
         if method not in ("pl_cbf", "pcbf"):
             ov["verify_step"] = None
         if method in ("pl_cbf", "mi_mpc"):
+            ov["library_file"] = "quadrotor_library.yaml"     # the paper's library, P = 64
             ov["library_count"] = 64
     return ov
 

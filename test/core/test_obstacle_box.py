@@ -88,14 +88,14 @@ def test_without_box_the_prediction_is_constant_velocity(setup):
 @pytest.mark.parametrize("box", [[2.0, 98.0, 2.0], [98.0, 2.0, 2.0, 98.0], [2.0, 98.0, "a", 98.0]])
 def test_bad_obstacle_box_names_the_key(box):
     with pytest.raises((ConfigError, ValueError), match="obstacle_box"):
-        load_filter(CFG, overrides={"obstacle_box": box, "library_count": 2})
+        load_filter(CFG, overrides={"obstacle_box": box, "library_file": "quadrotor_library.yaml", "library_count": 2})
 
 
 def test_positions_only_rollouts_are_the_positions_of_the_states():
     from plcbf_ros.scenarios.quadrotor import WarehouseWorld, WaypointPlanner
 
-    pos = load_filter(CFG, overrides={"library_count": 4})
-    full = load_filter(CFG, overrides={"library_count": 4, "rollout_output": "states"})
+    pos = load_filter(CFG, overrides={"library_file": "quadrotor_library.yaml", "library_count": 4})
+    full = load_filter(CFG, overrides={"library_file": "quadrotor_library.yaml", "library_count": 4, "rollout_output": "states"})
     world = WarehouseWorld.sampled(np.random.default_rng([0, 2]))
     planner = WaypointPlanner()
     x = world.x0.copy()
@@ -109,4 +109,4 @@ def test_positions_only_rollouts_are_the_positions_of_the_states():
     np.testing.assert_array_equal(np.asarray(ip.rollouts), np.asarray(i_full.rollouts)[:, :, 0:2])
     np.testing.assert_array_equal(pos.rollout_positions(ip), full.rollout_positions(i_full))
     with pytest.raises(ConfigError, match="rollout_output"):
-        load_filter(CFG, overrides={"rollout_output": "velocities", "library_count": 2})
+        load_filter(CFG, overrides={"rollout_output": "velocities", "library_file": "quadrotor_library.yaml", "library_count": 2})

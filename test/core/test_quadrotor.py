@@ -278,10 +278,14 @@ def test_count_expansion_names_and_headings():
 
 
 def test_library_count_override():
-    filt = load_filter(CFG, overrides={"library_count": 16})
+    paper = {"library_file": "quadrotor_library.yaml"}
+    filt = load_filter(CFG, overrides={**paper, "library_count": 16})
     assert filt.policy_names == tuple(f"heading_{i:02d}" for i in range(16)) + ("nominal",)
-    shipped = load_filter(CFG)
+    shipped = load_filter(CFG, overrides=paper)
     assert len(shipped.policy_names) == 65 and shipped.policy_names[-2:] == ("heading_63", "nominal")
+    # the recommended library (quadrotor.yaml's default): library_count sets every entry's count
+    rec = load_filter(CFG, overrides={"library_count": 2})
+    assert len(rec.policy_names) == 5 * 2 + 2 and rec.policy_names[:2] == ("fast_0", "fast_1")
     stop = load_filter(CFG, overrides={"library_file": "quadrotor_library_stop.yaml", "library_count": 4})
     assert stop.policy_names == ("heading_0", "heading_1", "heading_2", "heading_3", "stop", "nominal")
 

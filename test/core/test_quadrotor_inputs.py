@@ -14,7 +14,7 @@ PATH = np.array([[10.0, 10.0], [30.0, 10.0]])
 
 @pytest.fixture(scope="module")
 def filt():
-    return load_filter(CFG, overrides={"library_count": 4})
+    return load_filter(CFG, overrides={"library_file": "quadrotor_library.yaml", "library_count": 4})
 
 
 def _state(vx=2.0):
@@ -68,6 +68,6 @@ def test_verify_scale_is_reported(filt):
     u_nom = np.array([0.5, -0.5, 0.5, -0.5])
     u, info = filt.step(_state(), make_snapshot(None, 1.0, filt.spec.max_obstacles), u_nom, None, PATH)
     assert float(info.verify_scale) == 1.0 and np.allclose(u, u_nom)
-    plain = load_filter(CFG, overrides={"library_count": 4, "verify_step": False})
+    plain = load_filter(CFG, overrides={"library_file": "quadrotor_library.yaml", "library_count": 4, "verify_step": False})
     _, info2 = plain.step(_state(), make_snapshot(None, 1.0, plain.spec.max_obstacles), u_nom, None, PATH)
     assert float(info2.verify_scale) == 1.0

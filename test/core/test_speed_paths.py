@@ -588,11 +588,11 @@ def test_big_library_groups_and_order(big):
 
 def test_tangent_layout_config_key():
     for layout in ("rows", "vmap", "reverse"):
-        filt = load_filter(QUAD_CFG, overrides={"library_count": 4, "tangent_layout": layout})
+        filt = load_filter(QUAD_CFG, overrides={"library_file": "quadrotor_library.yaml", "library_count": 4, "tangent_layout": layout})
         assert filt.spec.tangent_layout == layout == filt.spec.resolved_tangent_layout()
     # auto: reverse above 16 policies (16 headings + the nominal), rows up to 16
-    assert load_filter(QUAD_CFG, overrides={"library_count": 16}).spec.resolved_tangent_layout() == "reverse"
-    assert load_filter(QUAD_CFG, overrides={"library_count": 15}).spec.resolved_tangent_layout() == "rows"
+    assert load_filter(QUAD_CFG, overrides={"library_file": "quadrotor_library.yaml", "library_count": 16}).spec.resolved_tangent_layout() == "reverse"
+    assert load_filter(QUAD_CFG, overrides={"library_file": "quadrotor_library.yaml", "library_count": 15}).spec.resolved_tangent_layout() == "rows"
     with pytest.raises(ConfigError, match=r"^tangent_layout"):
         load_filter(QUAD_CFG, overrides={"tangent_layout": "columns"})
     with pytest.raises(ConfigError, match=r"^tangent_layout"):

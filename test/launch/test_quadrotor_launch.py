@@ -25,8 +25,9 @@ def launched(tmp_path_factory, quadrotor_launch_domain_id):
     tmp = tmp_path_factory.mktemp("quadrotor_launch")
     params = tmp / "quadrotor_small.yaml"
     text = (REPO / "config" / "quadrotor.yaml").read_text()
-    assert "library_count: 0" in text
-    params.write_text(text.replace("library_count: 0", "library_count: 8"))
+    assert "library_count: 0" in text and "library_file: quadrotor_recommended_library.yaml" in text
+    params.write_text(text.replace("library_count: 0", "library_count: 8")
+                      .replace("library_file: quadrotor_recommended_library.yaml", "library_file: quadrotor_library.yaml"))
     out = tmp / "run"
     with pytest.MonkeyPatch.context() as mp:       # run() exports the domain to this process: restore it
         mp.setenv("ROS_DOMAIN_ID", str(quadrotor_launch_domain_id))

@@ -365,7 +365,7 @@ def test_highway_by_name():
 def test_quadrotor_by_name():
     from plcbf_ros.scenarios.quadrotor import WarehouseWorld, WaypointPlanner
 
-    f = load_filter(CFG / "quadrotor.yaml", overrides={"method": "mi_mpc", "verify_step": None, "library_count": 8})
+    f = load_filter(CFG / "quadrotor.yaml", overrides={"method": "mi_mpc", "verify_step": None, "library_file": "quadrotor_library.yaml", "library_count": 8})
     assert len(f.policy_names) == 9
     world = WarehouseWorld.sampled(np.random.default_rng([0, 0]))
     planner = WaypointPlanner(waypoints=world.waypoints)

@@ -26,7 +26,7 @@ from plcbf_ros.scenarios.quadrotor import STATE_NAMES, WAYPOINTS, static_obstacl
 
 QUAD_CONFIG = Path(__file__).resolve().parents[2] / "config" / "quadrotor.yaml"
 NS = "quad_path_test"
-CHANGES = {"library_count": 2, "max_obstacles": 20, "state_timeout": 0.0, "obstacles_timeout": 0.0,
+CHANGES = {"library_file": "quadrotor_library.yaml", "library_count": 2, "max_obstacles": 20, "state_timeout": 0.0, "obstacles_timeout": 0.0,
            "nominal_timeout": 0.0}
 PATH = np.asarray(WAYPOINTS[:2])              # start -> first target (30, 10)
 X0 = np.zeros(12)

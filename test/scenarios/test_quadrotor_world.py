@@ -349,7 +349,7 @@ def retrace_filter():
 
 @pytest.fixture(scope="module")
 def plcbf16():
-    return load_filter(CFG, overrides={"library_count": 16, "rollout_output": "states"})
+    return load_filter(CFG, overrides={"library_file": "quadrotor_library.yaml", "library_count": 16, "rollout_output": "states"})
 
 
 def np_heading_input(x, heading, speed=3.0, kp_v=7.0):
