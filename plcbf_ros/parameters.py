@@ -106,8 +106,8 @@ _FILTER = [
        "package share"),
     _p("library", list, None, "the library inline (a `policies:` list) instead of `library_file`; Python API "
        "only (a ROS parameter cannot hold a list of mappings)", declared="python"),
-    _p("library_count", int, 0, "overrides `count` of the library entries that have one (e.g. "
-       "`-p library_count:=16` for 16 headings); 0 = as in the file", low=0),
+    _p("library_count", int, 0, "overrides `count` of every library entry that has one (e.g. "
+       "`-p library_count:=16` with `quadrotor_library.yaml` for 16 headings); 0 = as in the file", low=0),
     _p("horizon", float, 2.0, "rollout horizon; >= `dt`", low=0.0, low_open=True, unit="s"),
     _p("dt", float, 0.05, "rollout step and control period; the sampled condition takes it as the time each "
        "command is held", low=0.0, low_open=True, unit="s"),
