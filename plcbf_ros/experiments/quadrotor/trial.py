@@ -9,6 +9,7 @@ import numpy as np
 LIBRARIES = {"PL-CBF": "quadrotor_library.yaml", "PL-CBF+stop": "quadrotor_library_stop.yaml",
              "MI-MPC": "quadrotor_library.yaml"}
 BASELINE_LIBRARY = "quadrotor_baseline_library.yaml"      # retrace + the waypoint nominal
+PAPER_CONFIG = "quadrotor_paper.yaml"     # the paper rows' configuration (config/quadrotor.yaml: the recommended one)
 BASELINES = ("mps", "gatekeeper", "backup_cbf", "pcbf", "mi_mpc")
 
 
@@ -92,7 +93,7 @@ def fallback_label(fallback: str) -> str:
 
 
 def filter_for(method: str, fallback: str, config_dir: Path):
-    """The filter of one table row (quadrotor.yaml with the row's method, library and P; a
+    """The filter of one table row (quadrotor_paper.yaml with the row's method, library and P; a
     parameters-file row: that file, unchanged)."""
     from ...config import load_filter
     from ..rows import method_key, overrides
@@ -110,7 +111,7 @@ def filter_for(method: str, fallback: str, config_dir: Path):
             ov["verify_step"] = None            # PL-CBF/PCBF only (parameters.SCHEMA methods)
     if fallback.startswith("P="):
         ov["library_count"] = int(fallback[2:])
-    return load_filter(config_dir / "quadrotor.yaml", overrides=ov)
+    return load_filter(config_dir / PAPER_CONFIG, overrides=ov)
 
 
 _WORKER: dict = {}
