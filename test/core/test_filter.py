@@ -165,6 +165,24 @@ def test_no_certified_policy_uses_the_largest_H_for_the_qp(either_filter, x):
     assert np.linalg.norm(u - u_nom) > 0.1 and np.linalg.norm(u - np.asarray(info.u_policy)[best]) > 1e-3
 
 
+@pytest.mark.parametrize("gap,certified", [(0.0, False), (1e-9, True)])
+def test_certification_boundary_is_strict(either_filter, gap, certified):
+    """Certification is H_T > 0 (eq. 12), strictly: a robot at rest exactly at distance R + r from the
+    obstacle (h = 0 in floating point, every policy's H_T = 0) is not certified (NO_SAFE_POLICY), one
+    1e-9 m farther out is (every policy's H_T = 1e-9 > 0: at rest the minimum over the rollout is at t = 0)."""
+    filt = either_filter
+    r, R = 1.0, float(filt.params.constraints.robot_radius)
+    x = np.array([-((r + R) + gap), 0.0, 0.0, 0.0])
+    H_ref = np.hypot(x[0], x[1]) - (r + R)                    # eq. 6 at t = 0, in NumPy
+    assert (H_ref == 0.0) == (gap == 0.0)
+    u, info = filt.step(x, snap([[0.0, 0.0, 0.0, 0.0, 0.0, 0.0, r]]), np.zeros(2))
+    H = np.asarray(info.H)
+    np.testing.assert_allclose(H, H_ref, rtol=0, atol=1e-15)
+    assert np.all(np.asarray(info.safe) == certified)
+    assert int(info.status) == (Status.OK if certified else Status.NO_SAFE_POLICY)
+    assert np.all(np.isfinite(u))
+
+
 def test_no_safe_policy_inside_obstacle(di_filter):
     """Inside the disk no policy's CBF row can be met in the box: the selected (largest-H_T) policy's own
     control is applied (QP_INFEASIBLE), whose status outranks NO_SAFE_POLICY."""
