@@ -26,7 +26,7 @@ from typing import Optional
 
 import numpy as np
 
-from .core.snapshot import make_snapshot
+from .core.snapshot import OBSTACLE_FIELDS, make_snapshot
 from .core.status import Status
 
 FALLBACK_MODES = ("safest_policy", "command")
@@ -187,7 +187,7 @@ class Plausibility:
         if not len(obs):
             return None
         r, speed = obs[:, 6], np.linalg.norm(obs[:, 3:6], axis=1)
-        checks = [(r <= 0, lambda j: f"radius {r[j]:.6g} of obstacle {j} is not > 0")]
+        checks = [(~(r > 0), lambda j: f"radius {r[j]:.6g} of obstacle {j} is not > 0")]   # NaN too
         if self._on(self.obstacle_radius_max):
             checks.append((r > self.obstacle_radius_max, lambda j: f"radius {r[j]:.6g} of obstacle {j} is above "
                                                                    f"obstacle_radius_max {self.obstacle_radius_max:g}"))
@@ -360,6 +360,12 @@ class FilterRuntime:
     def on_obstacles(self, obstacles, t: float):
         self._clock(t)
         obs = np.asarray(obstacles, float).reshape(-1, 7)
+        bad = ~np.isfinite(obs)
+        if bad.any():            # the whole message is refused: dropping the row would hide an obstacle
+            j, k = (int(i) for i in np.argwhere(bad)[0])
+            self._bad("obstacles", Status.NONFINITE_SNAPSHOT,
+                      f"{OBSTACLE_FIELDS[k]} of obstacle {j} is {obs[j, k]} (non-finite); message rejected")
+            return
         why = self.plausibility.obstacle_problem(obs)
         if why is not None:
             self._bad("obstacles", Status.BAD_CLOUD, why)

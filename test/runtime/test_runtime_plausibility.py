@@ -4,6 +4,7 @@ input the shipped scenarios produce."""
 import numpy as np
 import pytest
 
+from plcbf_ros.core.snapshot import OBSTACLE_FIELDS, make_snapshot
 from plcbf_ros.core.status import Status
 from plcbf_ros.runtime import FilterRuntime, Plausibility
 
@@ -34,6 +35,32 @@ def test_implausible_obstacles_give_the_fallback_naming_the_field(di_shipped, ro
     assert np.all(np.isfinite(d.u))
     rt.on_obstacles(OBSTACLE, 1.3)                          # good data restores normal operation
     assert rt.on_nominal(U_NOM, 1.3).status == Status.OK
+
+
+@pytest.mark.parametrize("value", [np.nan, np.inf, -np.inf])
+@pytest.mark.parametrize("field", OBSTACLE_FIELDS)
+def test_nonfinite_obstacle_fields_are_rejected_not_dropped(di_shipped, field, value):
+    """A NaN/Inf in any field of one obstacle row rejects the whole message (dropping the row would
+    filter as if that obstacle were absent): NONFINITE_SNAPSHOT naming the field and the row, and the
+    safest policy's control on the last good obstacles (the core step on them is the reference)."""
+    rt = _rt(di_shipped)
+    row = np.array([3.0, 1.0, 0.0, -0.5, 0.0, 0.0, 0.8])
+    row[OBSTACLE_FIELDS.index(field)] = value
+    rt.on_obstacles(np.array([OBSTACLE[0], row]), 1.2)
+    d = rt.on_nominal(U_NOM, 1.2)
+    assert d.status == Status.NONFINITE_SNAPSHOT and d.fallback
+    assert f"{field} of obstacle 1 is {value}" in d.detail
+    _, info = di_shipped.step(X, make_snapshot(OBSTACLE, 1.0, di_shipped.spec.max_obstacles), np.zeros(2))
+    np.testing.assert_array_equal(d.u, np.asarray(info.u_policy)[int(np.argmax(info.H))])
+    assert np.all(np.isfinite(d.u))
+    rt.on_obstacles(OBSTACLE, 1.3)                          # good data restores normal operation
+    assert rt.on_nominal(U_NOM, 1.3).status == Status.OK
+
+
+def test_plausibility_rejects_a_nan_radius():
+    """``r <= 0`` is False for NaN: the radius check must reject it by itself (Plausibility is public)."""
+    why = Plausibility().obstacle_problem(np.array([OBSTACLE[0], [0, 0, 0, 0, 0, 0, np.nan]]))
+    assert why == "radius nan of obstacle 1 is not > 0"
 
 
 @pytest.mark.parametrize("x,needle", [
