@@ -1,6 +1,8 @@
 """Highway vehicle model (plcbf_ros/models/vehicle.py): Fiala tire, friction-limited braking, straight
 running, autodiff vs finite differences, low-speed behaviour, slip angles (paper eqs. 22-25)."""
 import math
+import sys
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -11,6 +13,9 @@ from plcbf_ros.models import Env
 from plcbf_ros.models.vehicle import (VehicleParams, fiala_from_tan, fiala_lateral_force, slip_angles,
                                     tire_forces, vehicle)
 from plcbf_ros.scenarios.highway import HighwayWorld
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "core"))
+import highway_reference as REF  # noqa: E402  (the NumPy reference of eqs. 23-25; imports nothing of plcbf_ros)
 
 P = VehicleParams()
 MODEL = vehicle()
@@ -28,6 +33,25 @@ def _fiala_paper(alpha, Cc, Fm):
 
 def _no_road(**kw):
     return HighwayWorld(obstacles=np.zeros((0, 7)), **kw)
+
+
+# -- (0) f(x), g(x) against the independent NumPy equations ------------------------------------
+@pytest.mark.parametrize("mu", [1.0, 0.6, 0.25])
+def test_f_and_g_match_the_numpy_equations_on_slipping_yawing_states(mu):
+    """x' = f(x) + g(x) u of eqs. 23-25 (test/core/highway_reference.py, written in the slip angle) on random
+    states that slip (|beta| up to 60 deg) and yaw (|r| up to 2.5 rad/s) in both directions, with steering
+    and drive/brake torque of both signs: every component of f to 1e-12 relative, g exactly."""
+    rng = np.random.default_rng(2026)
+    n = 200
+    X = np.column_stack([rng.uniform(-50, 150, n), rng.uniform(-8, 8, n), rng.uniform(-np.pi, np.pi, n),
+                         rng.uniform(-2.5, 2.5, n), rng.uniform(-1.05, 1.05, n), rng.uniform(0.3, 20.0, n),
+                         rng.uniform(-1, 1, n) * P.delta_max, rng.uniform(-1, 1, n) * P.tau_max])
+    assert np.sum(np.abs(X[:, 4]) > 0.3) > n / 2 and np.sum(np.abs(X[:, 3]) > 1.0) > n / 2
+    lib = np.asarray(jax.vmap(lambda x: MODEL.f(x, Env(mu=mu)))(jnp.asarray(X)))
+    ref = REF.drift(X, mu)
+    np.testing.assert_allclose(lib, ref, rtol=1e-12, atol=1e-9)
+    assert np.all(np.abs(ref[:, 3]) > 0) and np.ptp(ref[:, 3]) > 1.0             # the yaw equation is exercised
+    np.testing.assert_array_equal(np.asarray(MODEL.g(jnp.asarray(X[0]), Env(mu=mu))), REF.INPUT_MATRIX)
 
 
 # -- (1) Fiala tire ------------------------------------------------------------------------
