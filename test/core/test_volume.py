@@ -1,4 +1,5 @@
-"""volume.admissible_fraction against Monte Carlo and exact independent geometry."""
+"""volume.admissible_fraction against Monte Carlo and exact independent geometry (m = 1..4: polygon clipping
+in 2-D, integrated over u3 and then u4)."""
 import zlib
 
 import numpy as np
@@ -87,6 +88,44 @@ def exact_3d(a, b, lo, hi):
     return val / np.prod(hi - lo)
 
 
+def _gauss_legendre_pieces(fn, breaks, lo, hi, nodes=3):
+    """Integral of fn over [lo, hi] where fn is a polynomial of degree <= 2 nodes - 1 between the breaks:
+    Gauss-Legendre with ``nodes`` points per piece is exact there (up to rounding)."""
+    x, w = np.polynomial.legendre.leggauss(nodes)
+    edges = np.unique(np.clip(np.concatenate([[lo, hi], breaks]), lo, hi))
+    total = 0.0
+    for s, e in zip(edges[:-1], edges[1:]):
+        if e > s:
+            total += 0.5 * (e - s) * sum(wi * fn(0.5 * (s + e) + 0.5 * (e - s) * xi) for xi, wi in zip(x, w))
+    return total
+
+
+def exact_4d(a, b, lo, hi):
+    """Integrate the exact 3-D clipped volume over u4: as a function of u4 it is a cubic between the levels
+    u4 = (b - a_123 . v) / a4 at which the cut passes a vertex v of the 3-D box, so Gauss-Legendre with
+    3 nodes per piece integrates it exactly."""
+    a = np.asarray(a, float)
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    w3 = np.prod(hi[:3] - lo[:3])
+    vol3 = lambda z: w3 * exact_3d(a[:3], b - a[3] * z, lo[:3], hi[:3])  # noqa: E731
+    if a[3] == 0:
+        return vol3(lo[3]) / w3
+    verts = np.array(np.meshgrid(*[(lo[i], hi[i]) for i in range(3)], indexing="ij")).reshape(3, -1).T
+    breaks = (b - verts @ a[:3]) / a[3]
+    return _gauss_legendre_pieces(vol3, breaks, lo[3], hi[3]) / np.prod(hi - lo)
+
+
+def test_exact_4d_reference_on_known_values():
+    """The m = 4 reference itself: the unit cube cut u1 + u2 + u3 + u4 >= t has the Irwin-Hall tail
+    1 - t^4 / 24 for t <= 1 and 1/2 at t = 2 (symmetry); a cut along one axis is its 1-D length."""
+    one, zero = np.ones(4), np.zeros(4)
+    for t in (0.3, 0.7, 1.0):
+        assert abs(exact_4d(one, t, zero, one) - (1 - t ** 4 / 24)) <= 1e-13
+    assert abs(exact_4d(one, 2.0, zero, one) - 0.5) <= 1e-13
+    assert abs(exact_4d([0.0, 0.0, 0.0, 2.0], 0.5, zero, one) - 0.75) <= 1e-13
+    assert abs(exact_4d([0.0, 3.0, 0.0, 0.0], 0.5, zero, one) - 5 / 6) <= 1e-13
+
+
 # ---------------------------------------------------------------- cases
 def random_case(rng, m):
     lo = rng.uniform(-2.0, 0.5, m)
@@ -110,6 +149,7 @@ def special_cases():
         ("tiny_coef_3d", [1.0, 1e-9, -0.7], 0.1, lo3, hi3),
         ("tiny_coef_2d", [1e-9, -0.8], 0.3, lo2, hi2),
         ("tiny_coef_4d", [0.5, -1.2, 1e-9 * 0.5, 0.9], -0.2, lo4, hi4),
+        ("small_coef_4d", [0.5, -1.2, 0.03, 0.9], -0.2, lo4, hi4),      # c_3 / max c = 8e-4: above rel_tol
         ("near_tol_below_2d", [3e-6, 1.0], -0.5, lo2, hi2),
         ("near_tol_above_2d", [3e-5, 1.0], -0.5, lo2, hi2),
         ("all_negative_3d", [-0.3, -1.1, -0.6], -1.0, lo3, hi3),
@@ -148,11 +188,10 @@ def test_fraction_matches_monte_carlo(label, a, b, lo, hi):
     assert abs(got - p) <= 5 * se + 1e-3, (label, got, p, se)
 
 
-@pytest.mark.parametrize("label,a,b,lo,hi", [c for c in ALL_CASES if len(c[1]) in (1, 2, 3)],
-                         ids=[c[0] for c in ALL_CASES if len(c[1]) in (1, 2, 3)])
+@pytest.mark.parametrize("label,a,b,lo,hi", ALL_CASES, ids=[c[0] for c in ALL_CASES])
 def test_fraction_matches_exact_geometry(label, a, b, lo, hi):
     m = len(a)
-    ref = {1: exact_1d, 2: exact_2d, 3: exact_3d}[m](np.asarray(a, float), b, np.asarray(lo, float),
+    ref = {1: exact_1d, 2: exact_2d, 3: exact_3d, 4: exact_4d}[m](np.asarray(a, float), b, np.asarray(lo, float),
                                                        np.asarray(hi, float))
     got = frac(a, b, lo, hi)
     assert abs(got - ref) <= 1e-9, (label, got, ref)
