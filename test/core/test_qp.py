@@ -151,12 +151,17 @@ def _persistent_sequence():
 
 
 def test_persistent_osqp_matches_closed_form():
-    """Regression: a carried warm start once made OSQP stop at its iteration limit on the barely
-    feasible PROBLEMS[511] after [315] and [306] (a spurious infeasible)."""
+    """One interleaved sweep of every problem through one PersistentOSQP per m: every infeasible problem
+    gives None, every feasible one a solution equal to the closed form (>= 900 of them). Regression: a
+    carried warm start once made OSQP stop at its iteration limit on the barely feasible PROBLEMS[511]
+    after [315] and [306] (a spurious infeasible)."""
+    n_solved = 0
     for idx, u, ok, sol in _persistent_sequence():
         assert (sol is None) == (not ok), (idx, ok, sol)
         if ok:
+            n_solved += 1
             np.testing.assert_allclose(sol, u, atol=1e-6, rtol=0, err_msg=f"problem {idx}")
+    assert n_solved >= 900
 
 
 def test_persistent_osqp_minimal_repro_is_solved_fresh():
@@ -168,18 +173,6 @@ def test_persistent_osqp_minimal_repro_is_solved_fresh():
         sol = s.solve(*PROBLEMS[511])
     assert ok and sol is not None
     np.testing.assert_allclose(sol, u, atol=1e-6, rtol=0)
-
-
-def test_persistent_osqp_returned_solutions_and_infeasibility():
-    """Same sequence: every returned solution matches, every infeasible problem gives None."""
-    n_solved = 0
-    for idx, u, ok, sol in _persistent_sequence():
-        if not ok:
-            assert sol is None, idx
-        elif sol is not None:
-            n_solved += 1
-            np.testing.assert_allclose(sol, u, atol=1e-6, rtol=0, err_msg=f"problem {idx}")
-    assert n_solved >= 900
 
 
 def test_library_qpsolvers_wrapper_matches_closed_form():

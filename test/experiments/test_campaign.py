@@ -153,7 +153,7 @@ def test_ray_arguments():
 @pytest.fixture(scope="module")
 def ray_cluster():
     """A real Ray head on 127.0.0.1 (2 CPUs, its own auth token), `ray stop --force` at the end."""
-    pytest.importorskip("ray")
+    import ray  # noqa: F401  (a dependency in requirements.txt: its absence fails here, it is never skipped)
     ray_bin = str(Path(sys.executable).with_name("ray"))
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))

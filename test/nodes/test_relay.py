@@ -34,7 +34,10 @@ def test_relay_republishes_unchanged_after_the_emulated_compute(ctx, busy_ms):
         ex.spin_once(timeout_sec=0.01)
     t_got, data = got[0]
     assert data == [0.25, -1.5]
-    assert (t_got - t_pub) * 1e3 >= busy_ms
+    if busy_ms:
+        assert (t_got - t_pub) * 1e3 >= busy_ms                 # the busy-wait ran before the republish
+    else:
+        assert relay.busy_s == 0.0                              # no busy-wait: published straight from the callback
     ex.shutdown()
     relay.destroy_node()
     helper.destroy_node()

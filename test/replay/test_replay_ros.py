@@ -6,11 +6,10 @@ within the offline replay's tolerance (1e-9 per input; measured: max |du| 1.35e-
 the same selected policies and no nominal left unanswered. Each nominal waits for its answer
 (lockstep, the default), so a stall of this shared machine delays the replay but changes nothing the
 node sees (its clock is the bag's). All three bags run in CI: the double integrator ~17 s, the node's
-start-up included, the highway 22-30 s, the quadrotor 25-65 s (it compiles slowly);
-``PLCBF_REPLAY_ROS_QUICK=1`` keeps only the double integrator (a quick local run).
+start-up included, the highway 22-30 s, the quadrotor 25-65 s (it compiles slowly); none is ever skipped
+(a quick local run selects one: ``-k double_integrator``).
 """
 import json
-import os
 import re
 from pathlib import Path
 
@@ -28,8 +27,6 @@ from plcbf_ros.testing import replay_bag_ros  # noqa: E402
 REPO = Path(__file__).resolve().parents[2]
 DATA = REPO / "test" / "data"
 TOL = 1e-9
-QUICK = os.environ.get("PLCBF_REPLAY_ROS_QUICK", "") not in ("", "0")
-SLOW = pytest.mark.skipif(QUICK, reason="PLCBF_REPLAY_ROS_QUICK=1: the highway and quadrotor bags are left out")
 
 
 def _recorded(bag):
@@ -43,8 +40,7 @@ def _recorded(bag):
     return selected, [a for a in answers if "cmd" in a and a.get("status_code") == "0"]
 
 
-@pytest.mark.parametrize("scenario", ["double_integrator", pytest.param("highway", marks=SLOW),
-                                      pytest.param("quadrotor", marks=SLOW)])
+@pytest.mark.parametrize("scenario", ["double_integrator", "highway", "quadrotor"])
 def test_golden_bag_replays_over_ros(scenario, launch_domain_id):
     bag = DATA / f"{scenario}.mcap"
     report = replay_bag_ros(bag, tol=TOL, domain_id=launch_domain_id)
