@@ -81,12 +81,29 @@ def restore_params(di_filter):
 
 
 # ROS isolation for the in-process and multi-process ROS tests: every test process talks DDS only on
-# localhost and on its own domain (derived from the pid), so parallel runs of the suite (or other users
-# on the machine) never see each other's topics. The variables are set before any ``rclpy.init``.
-IN_PROCESS_DOMAIN_ID = 1 + os.getpid() % 200
-# The multi-process launcher tests use different domains than the in-process tests (and each other).
-LAUNCH_DOMAIN_ID = 1 + (IN_PROCESS_DOMAIN_ID + 99) % 200
-QUADROTOR_LAUNCH_DOMAIN_ID = 1 + (IN_PROCESS_DOMAIN_ID + 49) % 200
+# localhost and on its own domains, so parallel runs of the suite (or other users on the machine) never see
+# each other's topics. The variables are set before any ``rclpy.init``. Four kinds of domain (in-process
+# nodes, the launcher tests, the quadrotor launcher test, the node fuzzer) sit 50 apart; under pytest-xdist
+# the run is named by its controller (PYTEST_XDIST_TESTRUNUID, shared by the workers) and worker gw<i> takes
+# offset i, so no two workers of one run share a domain (up to 50 workers); without xdist the pid names the run.
+DOMAIN_KINDS = ("in_process", "launch", "quadrotor_launch", "fuzz")
+
+
+def _domain_ids():
+    worker = os.environ.get("PYTEST_XDIST_WORKER", "")
+    if worker.startswith("gw"):
+        run, index = int(os.environ.get("PYTEST_XDIST_TESTRUNUID", "0") or "0", 16), int(worker[2:])
+    else:
+        run, index = os.getpid(), 0
+    assert index < 50, f"at most 50 xdist workers keep their ROS domains apart (got {worker})"
+    return {kind: 1 + (run + 50 * k + index) % 200 for k, kind in enumerate(DOMAIN_KINDS)}
+
+
+DOMAIN_IDS = _domain_ids()
+IN_PROCESS_DOMAIN_ID = DOMAIN_IDS["in_process"]
+LAUNCH_DOMAIN_ID = DOMAIN_IDS["launch"]
+QUADROTOR_LAUNCH_DOMAIN_ID = DOMAIN_IDS["quadrotor_launch"]
+FUZZ_DOMAIN_ID = DOMAIN_IDS["fuzz"]
 
 
 @pytest.fixture(scope="session")

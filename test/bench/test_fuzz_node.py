@@ -22,7 +22,7 @@ def _load(name, path):
 fuzz = _load("fuzz_node_bench", REPO / "bench" / "fuzz_node.py")
 # A domain of its own: not the in-process, launch or quadrotor-launch domains of test/conftest.py.
 _ros_ids = _load("ros_conftest_ids", REPO / "test" / "conftest.py")
-FUZZ_DOMAIN_ID = 1 + (_ros_ids.IN_PROCESS_DOMAIN_ID + 149) % 200
+FUZZ_DOMAIN_ID = _ros_ids.FUZZ_DOMAIN_ID
 FIXED_CLOCK_NS = 1_700_000_000_123_456_789
 
 
