@@ -112,10 +112,10 @@ class Managed:
         self.pub_state.publish(conv.joint_state_from_state(x, ["px", "py", "vx", "vy"], None))
         self.spin_until(lambda: rt.inputs["state"].stamp != s0, what="state (best-effort publisher)")
 
-    def nominal(self, expect_cmd: bool):
+    def nominal(self, expect_cmd: bool, u=U_NOM):
         n = len(self.cmds)
         msg = Float64MultiArray()
-        msg.data = array.array("d", U_NOM)
+        msg.data = array.array("d", u)
         self.pub_nominal.publish(msg)
         if expect_cmd:
             self.spin_until(lambda: len(self.cmds) > n, what="cmd")
@@ -141,9 +141,9 @@ def managed(ros_isolation):
         rclpy.try_shutdown(context=context)
 
 
-def _reference(**overrides):
+def _reference(u_nom=U_NOM, **overrides):
     filt = load_filter(DI_CONFIG, overrides=overrides or None)
-    return filt.step(X_NEAR, make_snapshot(OBSTACLE, 1.0, filt.spec.max_obstacles), U_NOM)[0]
+    return filt.step(X_NEAR, make_snapshot(OBSTACLE, 1.0, filt.spec.max_obstacles), np.asarray(u_nom))[0]
 
 
 def test_unconfigured_node_has_no_filter_and_no_cmd(managed):
@@ -186,7 +186,21 @@ def test_deactivate_stops_cmd(managed):
     assert managed.transition(Transition.TRANSITION_DEACTIVATE)
     assert managed.state() == "inactive"
     n_diag = len(managed.diags)
+    n_cmd = len(managed.cmds)
     managed.nominal(expect_cmd=False)
+    # Positive check: once active again, a later nominal (another value) gets exactly one answer, its own:
+    # the nominal taken while inactive was dropped, neither answered late nor queued.
+    assert managed.transition(Transition.TRANSITION_ACTIVATE)
+    managed.feed_state()
+    u_later = np.array([0.3, -0.2])
+    cmd = managed.nominal(expect_cmd=True, u=u_later)
+    managed.spin_for(QUIET_S)
+    assert len(managed.cmds) == n_cmd + 1, managed.cmds[n_cmd:]
+    ref = _reference(u_later)
+    assert np.linalg.norm(ref - _reference()) > 1e-3              # the two nominals' answers differ
+    np.testing.assert_allclose(cmd, ref, rtol=0, atol=1e-12)
+    assert managed.transition(Transition.TRANSITION_DEACTIVATE)
+    assert managed.state() == "inactive"
     managed.spin_until(lambda: any("inactive" in d.message for d in managed.diags[n_diag:]), what="inactive")
     d = next(d for d in managed.diags[n_diag:] if "inactive" in d.message)
     assert (d.level[0] if isinstance(d.level, bytes) else int(d.level)) == 1       # WARN
