@@ -6,10 +6,21 @@ spirit of Nav2's collision monitor: stale or invalid data never yields a NaN or 
 yields the configured fallback with an error reason, and good data restores normal operation.
 
 Fallback command (``fallback_mode``):
-  * ``safest_policy``: the control of the policy with the largest H_T, evaluated on the latest
-    good state (even if stale), the latest good obstacles and the nominal path while it is fresh;
-    the fixed command if no state was ever received or that evaluation fails.
+  * ``safest_policy``: the control of the policy with the largest H_T, evaluated with the latest good
+    obstacles and the nominal path while it is fresh, on a state chosen by ``stale_state_rule``:
+      - ``predict`` (default): the latest good state advanced from its receipt to now through the
+        commands published since (core/predict.py predict_through), so that a policy is run closed
+        loop on the predicted state, never held open loop; once that prediction spans more than the
+        certificate's horizon (horizon_steps x dt), the model's safe action at the predicted state
+        (core/predict.py safe_action: hover, brake or stop) instead;
+      - ``last_state``: the latest good state as it was received (a stale state then yields the same
+        command on every call: the policy's control held open loop).
+    The fixed command if no state was ever received or that evaluation fails.
   * ``command``: always the fixed ``fallback_command``.
+
+Deadlines (DeadlineMonitor): every published command is checked against ``control_period``: an answer
+later than that after its nominal was sent is a deadline miss, and no command for more than
+``stall_periods`` periods is a stall (a named event with its start and length).
 
 Clock jumps: every call carries the node time t. A time earlier than the latest one seen (sim time
 looping a bag, a system clock stepped back) or later by more than ``clock_jump_threshold`` (sim time
@@ -20,6 +31,7 @@ fallback is published; the count and the last jump are reported (``clock_jumps``
 """
 from __future__ import annotations
 
+import collections
 import dataclasses
 import time
 from typing import Optional
@@ -30,6 +42,8 @@ from .core.snapshot import make_snapshot
 from .core.status import Status
 
 FALLBACK_MODES = ("safest_policy", "command")
+STALE_STATE_RULES = ("predict", "last_state")
+STEP_WINDOW = 1000                   # filter steps over which DeadlineMonitor's step p99 is taken
 # 'filter': cmd = the filtered command; 'shadow': everything is computed and reported (Decision.shadow_u),
 # but cmd carries the nominal (how a team evaluates a filter on a robot before trusting it);
 # 'pass_through': no filtering, cmd = the nominal. In both, the nominal is clipped to the input box (every
@@ -90,6 +104,10 @@ class Decision:
     shadow_u: Optional[np.ndarray] = None   # shadow mode: the filtered command that was NOT applied
     state_age: Optional[float] = None       # s, age of the state message at the decision (None: unstamped)
     predicted: bool = False      # the state was advanced by state_age before filtering (predict_state_to_now)
+    # on a fallback, what u is: 'policy_predicted' (the policy's control at the predicted state),
+    # 'policy_last_state' (at the last good state as received), 'safe_action' (the model's, past the
+    # horizon), 'command' (fallback_command)
+    fallback_rule: str = ""
 
     @property
     def level(self) -> int:
@@ -126,6 +144,8 @@ def decision_values(d: Decision, u, policy_names) -> dict:
         values["shadow_cmd"] = [float(v) for v in d.shadow_u]
         values["shadow_intervening"] = d.u_nom is None or bool(
             np.linalg.norm(np.asarray(d.shadow_u) - d.u_nom) > INTERVENTION_TOL)
+    if d.fallback:
+        values["fallback_rule"] = d.fallback_rule or "command"
     values["state_age_s"] = "n/a" if d.state_age is None else float(d.state_age)
     values["state_predicted"] = bool(d.predicted)
     return values
@@ -236,7 +256,9 @@ class FilterRuntime:
     def __init__(self, safety_filter, timeouts: dict, fallback_mode: str = "safest_policy",
                  fallback_command=None, default_friction: float = 1.0, mode: str = "filter",
                  predict_state: bool = False, plausibility: Optional[Plausibility] = None,
-                 clock_jump_threshold: float = 0.0):
+                 clock_jump_threshold: float = 0.0, stale_state_rule: str = "predict"):
+        if stale_state_rule not in STALE_STATE_RULES:
+            raise ValueError(f"stale_state_rule: unknown '{stale_state_rule}' (known: {list(STALE_STATE_RULES)})")
         if mode not in MODES:
             raise ValueError(f"mode: unknown '{mode}' (known: {list(MODES)})")
         if fallback_mode not in FALLBACK_MODES:
@@ -274,12 +296,19 @@ class FilterRuntime:
         self.plausibility = Plausibility() if plausibility is None else plausibility
         self.state_stamp: Optional[float] = None    # header stamp of the last good state (None: unstamped)
         self.predictor = None
-        if predict_state:
+        self.stale_state_rule = stale_state_rule
+        spec = safety_filter.spec
+        self.horizon_s = float(getattr(spec, "horizon_steps", 0) * getattr(spec, "dt", 0.0)) or np.inf
+        # (node time, command) of every command decided since shortly before the last good state
+        self.sent: collections.deque = collections.deque()
+        if predict_state or (fallback_mode == "safest_policy" and stale_state_rule == "predict"
+                             and hasattr(spec.model, "f")):
             from .core.predict import make_predictor
 
             self.predictor = make_predictor(safety_filter.spec.model)
             x0 = np.zeros(safety_filter.spec.model.n)
             self.predictor(x0, np.zeros(self.m), 0.0, 1.0)       # compile now, not on the first command
+        self.predict_state = bool(predict_state)
 
     # ----------------------------------------------------------------------------- time
     def _clock(self, t: float) -> None:
@@ -346,7 +375,7 @@ class FilterRuntime:
         """(state to filter, its age, predicted?): with predict_state the state advanced by its age
         (clipped to [0, state_timeout]) under the last command published (core/predict.py)."""
         x, age = self.inputs["state"].value, self.state_age(t)
-        if self.predictor is None or age is None or self.last_decision is None:
+        if not self.predict_state or age is None or self.last_decision is None:
             return x, age, False
         bound = self.timeouts["state"] if self.timeouts["state"] > 0 else np.inf
         a = float(np.clip(age, 0.0, bound))
@@ -453,9 +482,19 @@ class FilterRuntime:
         x = self.inputs["state"].value
         path = None if t is None else self._path(t)
         dropped = 0
+        rule = "command"
         if self.fallback_mode == "safest_policy" and x is not None:
             try:
                 t0 = time.perf_counter()
+                x, rule = self._fallback_state(t)
+                if rule == "safe_action":
+                    from .core.predict import safe_action
+
+                    u = safe_action(self.filter.spec.model, x)
+                    detail = (f"{detail}; the last good state is {t - self.inputs['state'].stamp:.3f} s old, past the "
+                              f"certificate's horizon {self.horizon_s:g} s: the model's safe action")
+                    return Decision(self._finite(u), status, detail, None, (time.perf_counter() - t0) * 1e3, u_nom,
+                                    fallback=True, fallback_rule=rule)
                 snap = self._snapshot()
                 dropped = self.obstacles_dropped
                 if hasattr(self.filter, "step_with_state"):
@@ -469,12 +508,45 @@ class FilterRuntime:
                 cand = np.asarray(info.u_policy)[best]
                 if np.all(np.isfinite(cand)):
                     u, policy = cand, best
+                else:
+                    rule = "command"
             except Exception as exc:  # never let the fallback itself fail
                 detail = f"{detail}; safest-policy fallback failed ({exc!r}), fixed command used"
-                info = None
+                info, rule = None, "command"
         return Decision(self._finite(u), status, detail, info, ms, u_nom, dropped,
                         0 if path is None or info is None else min(len(path), self.filter.spec.max_path),
-                        fallback=True, policy=policy)
+                        fallback=True, policy=policy, fallback_rule=rule)
+
+    def _fallback_state(self, t: Optional[float]):
+        """(state, rule) for the safest-policy fallback (the stale-state rule, module docstring).
+
+        'predict': the last good state advanced from its receipt (node time) to ``t`` through the commands
+        decided since (``sent``); 'safe_action' when that spans more than the horizon (the predicted state
+        is returned for the model's braking law); a non-finite prediction falls back to the received state."""
+        st = self.inputs["state"]
+        if self.stale_state_rule == "last_state" or t is None or st.stamp is None or self.predictor is None:
+            return st.value, "policy_last_state"
+        from .core.predict import predict_through
+
+        mu = self.inputs["friction"].value
+        xp = predict_through(self.predictor, st.value, st.stamp, list(self.sent), t,
+                             self.default_friction if mu is None else mu, getattr(self.filter.spec, "dt", 0.05))
+        if not np.all(np.isfinite(xp)):
+            return st.value, "policy_last_state"
+        return xp, ("safe_action" if t - st.stamp > self.horizon_s else "policy_predicted")
+
+    def _note_sent(self, d: Decision, t: float) -> None:
+        """Remember the command decided at ``t`` (what predict_through integrates); forget the ones that ended
+        before the last good state was received."""
+        sent = self.sent
+        if sent and t < sent[-1][0]:          # the clock went back: the old time line is of no use
+            sent.clear()
+        sent.append((t, np.asarray(d.u, float).copy()))
+        stamp = self.inputs["state"].stamp
+        while len(sent) > 1 and stamp is not None and sent[1][0] <= stamp:
+            sent.popleft()
+        while len(sent) > 10000:              # a state that never comes: bounded memory
+            sent.popleft()
 
     def _boxed(self, u):
         """The nominal as published by the unfiltered modes: finite (else the fallback) and clipped to the box."""
@@ -526,6 +598,7 @@ class FilterRuntime:
                 d = self.fallback(Status.INTERNAL_ERROR, f"filter step raised {exc!r}", u_nom, t)
         d.mode = self.mode
         self.last_decision = d
+        self._note_sent(d, t)
         return d
 
     def periodic(self, t: float):
@@ -541,6 +614,7 @@ class FilterRuntime:
             d = self.fallback(Status.STALE_NOMINAL,
                               f"nominal is {t - self.last_nominal_stamp:.3f} s old "
                               f"(nominal_timeout {self.timeouts['nominal']} s)", t=t)
+            self._note_sent(d, t)
             return d, d.status, d.detail
         problem = self.input_problem(t)
         if problem is not None:
@@ -548,3 +622,79 @@ class FilterRuntime:
         if self.last_decision is not None:
             return None, self.last_decision.status, self.last_decision.detail
         return None, Status.OK, "ready"
+
+
+@dataclasses.dataclass
+class Stall:
+    """No command for longer than ``stall_periods`` control periods: from ``start`` (node time of the last
+    command before it) for ``length`` seconds, ended by the command published at start + length."""
+
+    start: float
+    length: float
+
+    def describe(self) -> str:
+        return f"no command for {self.length:.3f} s from t = {self.start:.3f} s (node clock)"
+
+
+class DeadlineMonitor:
+    """Per published command: whether it met the deadline, the gap since the previous one, stalls, and the
+    filter step's p99 (ROS-free; the node feeds it node-clock times).
+
+    Args:
+      control_period: the deadline [s] (> 0): an answer published more than this after its nominal
+        command was sent misses it, and so does every nominal skipped unanswered (overload_policy
+        'newest') that was older than this when the answer went out.
+      stall_periods: k; a gap between two published commands longer than k x control_period is a stall.
+    """
+
+    def __init__(self, control_period: float, stall_periods: float = 5.0, window: int = STEP_WINDOW):
+        for key, v in (("control_period", control_period), ("stall_periods", stall_periods)):
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0 or not np.isfinite(v):
+                raise ValueError(f"{key}: must be a finite number > 0, got {v!r}")
+        if stall_periods < 1:
+            raise ValueError(f"stall_periods: must be >= 1 (a gap of one period is on time), got {stall_periods}")
+        self.period, self.stall_periods = float(control_period), float(stall_periods)
+        self.commands = self.answers = self.deadline_misses = 0
+        self.longest_gap = 0.0
+        self.stalls: list = []
+        self._last: Optional[float] = None
+        self._steps: collections.deque = collections.deque(maxlen=int(window))
+
+    @property
+    def stall_after(self) -> float:
+        return self.stall_periods * self.period
+
+    def on_command(self, t_pub: float, sent: Optional[float] = None, skipped_sent=(), step_ms=None) -> dict:
+        """One command published at ``t_pub``. ``sent``: when the nominal it answers was sent (None: a
+        command of the status timer, no deadline of its own); ``skipped_sent``: when each nominal skipped for
+        it was sent; ``step_ms``: the filter step's time. Returns the /diagnostics values of this command."""
+        self.commands += 1
+        gap = None if self._last is None or t_pub < self._last else t_pub - self._last
+        values = {"control_period_s": self.period}
+        if gap is not None:
+            self.longest_gap = max(self.longest_gap, gap)
+            values["cmd_gap_ms"] = gap * 1e3
+            if gap > self.stall_after:
+                stall = Stall(self._last, gap)
+                self.stalls.append(stall)
+                values.update(stall_s=gap, stall_start_s=stall.start)
+        self._last = t_pub
+        if sent is not None:
+            self.answers += 1
+            age = max(0.0, t_pub - float(sent))
+            met = age <= self.period
+            self.deadline_misses += (not met) + sum(t_pub - float(s) > self.period for s in skipped_sent)
+            values.update(deadline_met=met, answer_age_ms=age * 1e3)
+        if step_ms is not None and np.isfinite(step_ms):
+            self._steps.append(float(step_ms))
+        values.update(self.totals())
+        return values
+
+    def totals(self) -> dict:
+        """The cumulative values every /diagnostics message carries."""
+        values = {"deadline_misses": self.deadline_misses, "longest_cmd_gap_ms": self.longest_gap * 1e3,
+                  "stalls": len(self.stalls),
+                  "step_ms_p99": float(np.percentile(self._steps, 99)) if self._steps else "n/a"}
+        if self.stalls:
+            values["last_stall"] = self.stalls[-1].describe()
+        return values

@@ -24,7 +24,8 @@ from visualization_msgs.msg import MarkerArray
 from ..config import ConfigError, build_filter, NODE_ONLY_KEYS
 from ..core.status import Status
 from ..ros import conversions as conv
-from ..runtime import FALLBACK_MODES, MODES, Decision, FilterRuntime, Plausibility, StatusLog, decision_values
+from ..runtime import (FALLBACK_MODES, MODES, STALE_STATE_RULES, DeadlineMonitor, Decision, FilterRuntime,
+                       Plausibility, StatusLog, decision_values)
 from .common import (StartupError, check_realtime_priority, declare_defaults, now_s, parameters_as_dict,
                      qos_by_name, set_realtime_priority)
 
@@ -51,6 +52,15 @@ NODE_DEFAULTS = {
     # s: with use_sim_time, node time advancing more than this between two callbacks is a forward clock
     # jump (0: not detected); a backward jump is always detected. Either drops the timed inputs (runtime.py).
     "clock_jump_threshold": 1.0,
+    # s: the deadline of an answer, counted from when its nominal command was sent (runtime.DeadlineMonitor);
+    # the nominal's period (plcbf-launch passes the scenario's)
+    "control_period": 0.05,
+    # k: no command for more than k control periods is a stall (a named event in /diagnostics)
+    "stall_periods": 5.0,
+    # what the safest-policy fallback evaluates (runtime.STALE_STATE_RULES): 'predict' the last good state
+    # advanced through the commands sent since (the model's safe action past the horizon), 'last_state' the
+    # state as received (its control then held open loop while the state stays stale)
+    "stale_state_rule": "predict",
 }
 PLAUSIBILITY_KEYS = ("position_max", "speed_max", "obstacle_radius_max", "obstacle_speed_max", "friction_min",
                      "friction_max")
@@ -115,7 +125,9 @@ class SafetyFilterBody:
             runtime = FilterRuntime(filt, timeouts, self.cfg["fallback_mode"], fb, mode=self.cfg["mode"],
                                     predict_state=self.cfg["predict_state_to_now"],
                                     plausibility=Plausibility(**{k: self.cfg[k] for k in PLAUSIBILITY_KEYS}),
-                                    clock_jump_threshold=self._forward_jump_threshold())
+                                    clock_jump_threshold=self._forward_jump_threshold(),
+                                    stale_state_rule=self.cfg["stale_state_rule"])
+            monitor = DeadlineMonitor(self.cfg["control_period"], self.cfg["stall_periods"])
         except (ConfigError, ValueError) as exc:
             msg = str(exc)
             if all(k in NODE_DEFAULTS for k in params):     # nothing from a params file at all
@@ -123,7 +135,7 @@ class SafetyFilterBody:
                 msg += (f" (no filter parameters reached node '{self.get_fully_qualified_name()}': a --params-file "
                         f"block must be keyed '/**/{name}' (any namespace) or by this fully qualified name)")
             raise StartupError(self.get_name(), msg) from None
-        self._core_cfg, self.filter, self.runtime = core_cfg, filt, runtime
+        self._core_cfg, self.filter, self.runtime, self.deadlines = core_cfg, filt, runtime, monitor
         model = self.filter.spec.model
         self.state_names = list(model.state_names)
         # JIT warm-up before anything is subscribed: the first real command is not late.
@@ -245,6 +257,9 @@ class SafetyFilterBody:
             raise ConfigError(f"lifecycle: must be true or false, got {self.cfg['lifecycle']!r}")
         if not isinstance(self.cfg["predict_state_to_now"], bool):
             raise ConfigError(f"predict_state_to_now: must be true or false, got {self.cfg['predict_state_to_now']!r}")
+        if self.cfg["stale_state_rule"] not in STALE_STATE_RULES:
+            raise ConfigError(f"stale_state_rule: unknown '{self.cfg['stale_state_rule']}' (known: "
+                              f"{list(STALE_STATE_RULES)})")
         if self.cfg["fallback_mode"] not in FALLBACK_MODES:
             raise ConfigError(f"fallback_mode: unknown '{self.cfg['fallback_mode']}' (known: {list(FALLBACK_MODES)})")
         for k in ("rollout_marker_period", "status_period", "warn_throttle"):
@@ -360,9 +375,22 @@ class SafetyFilterBody:
         except conv.MessageError as exc:
             self.get_logger().error(f"nominal_path ignored: {exc}", throttle_duration_sec=float(self.cfg["warn_throttle"]))
 
-    def _newest_nominal(self, msg):
+    def _sent_time(self, info, t: float) -> float:
+        """When a nominal was sent, on the node clock: its DDS source timestamp on the system clock (the
+        same host's clock as the node's), else (sim time, no timestamp, one from another clock) ``t``."""
+        try:
+            ns = int(info["source_timestamp"]) if info is not None else 0
+        except (KeyError, TypeError, ValueError):
+            ns = 0
+        if ns <= 0 or (self.has_parameter("use_sim_time") and self.get_parameter("use_sim_time").value):
+            return t
+        sent = ns * 1e-9
+        return sent if t - 3600.0 < sent <= t + 0.01 else t
+
+    def _newest_nominal(self, msg, sent_times=None):
         """Overload policy 'newest': take every nominal already queued behind ``msg`` and keep the newest
-        (a stale command is never filtered after a newer one exists). Returns (message, how many skipped)."""
+        (a stale command is never filtered after a newer one exists). Returns (message, how many skipped);
+        ``sent_times`` (a list) gets the message info of every message taken (oldest first)."""
         skipped = 0
         if self.cfg["overload_policy"] == "newest":
             handle = self._nominal_sub.handle
@@ -376,6 +404,8 @@ class SafetyFilterBody:
                 if taken is None:
                     break
                 msg, skipped = taken[0], skipped + 1
+                if sent_times is not None:
+                    sent_times.append(taken[1] if len(taken) > 1 else None)
         return msg, skipped
 
     def _count_nominals(self, t: float, received: int, skipped: int) -> dict:
@@ -392,13 +422,16 @@ class SafetyFilterBody:
                 "nominal_dropped_now": skipped, "nominal_rate_hz": len(rx) / RATE_WINDOW_S,
                 "answer_rate_hz": len(ans) / RATE_WINDOW_S}
 
-    def _on_nominal(self, msg):
+    def _on_nominal(self, msg, info=None):
         t_in = time.perf_counter()
         t = self._time()
         if t is None or not self.active:      # an inactive managed node publishes no cmd
             return
-        msg, skipped = self._newest_nominal(msg)
+        infos = [info]
+        msg, skipped = self._newest_nominal(msg, infos)
         load = self._count_nominals(t, 1 + skipped, skipped)
+        sent = [self._sent_time(i, t) for i in infos]      # the answered one last, the skipped ones before
+        load["_deadline"] = (sent[-1], sent[:-1])
         try:
             u_nom = conv.command_from_msg(msg, self.filter.m)
         except conv.MessageError as exc:
@@ -440,6 +473,10 @@ class SafetyFilterBody:
                        "fallback_command published"
             u = self.runtime.fallback_command.copy()
         self.pub_cmd.publish(conv.command_to_msg(u, self._cmd_msg))
+        t_pub = now_s(self)
+        sent, skipped = (load or {}).pop("_deadline", (None, ()))
+        timing = self.deadlines.on_command(t_pub, sent, skipped, d.solve_ms if d.info is not None else None)
+        load = {**(load or {}), **timing}
         latency = None if t_in is None else (time.perf_counter() - t_in) * 1e3
         if d.shadow_u is not None:
             self.pub_shadow.publish(conv.command_to_msg(d.shadow_u))
@@ -472,6 +509,10 @@ class SafetyFilterBody:
     def _publish_extras(self, d: Decision, u, latency=None, load=None):
         what = decision_values(d, u, self.filter.policy_names)
         what.update(load or {})
+        if "stall_s" in what:        # a named event: logged once, and in this command's /diagnostics
+            self.get_logger().warn(f"STALL: {self.deadlines.stalls[-1].describe()} (> {self.deadlines.stall_after:g} s"
+                                   f" = stall_periods x control_period); {self.deadlines.deadline_misses} deadline "
+                                   "misses so far")
         self.pub_diag.publish(self._diagnostics(d.status, d.detail, d, u, latency, what))
         throttle = float(self.cfg["warn_throttle"])
         change = self._status_log.update(d.status)     # log transitions only; /diagnostics carries the state
@@ -510,6 +551,7 @@ class SafetyFilterBody:
                   "nominal_dropped": int(getattr(self, "nominal_dropped", 0)),
                   "messages_unreadable": int(getattr(self, "messages_unreadable", 0)),
                   "clock_jumps": int(self.runtime.clock_jumps)}
+        values.update(self.deadlines.totals())
         if self.runtime.last_clock_jump:
             values["last_clock_jump"] = self.runtime.last_clock_jump
         values.update(what or {})       # selected_policy, intervening, ... (runtime.decision_values)
@@ -531,7 +573,11 @@ class SafetyFilterBody:
             values["nominal"] = [float(v) for v in d.u_nom]
         msg = DiagnosticArray()
         msg.header.stamp = self.get_clock().now().to_msg()
+        late = "stall_s" in values or values.get("deadline_met") is False
+        if "stall_s" in values:
+            detail = f"{detail}; STALL: {self.deadlines.stalls[-1].describe()}"
         msg.status = [conv.diagnostic_status(f"{self.get_name()}: {METHOD_TITLES.get(values['method'], values['method'])} safety filter", self.get_fully_qualified_name(),
                                              max(rt.mode_level(self.runtime.mode, status),
-                                                 rt.LEVEL_OK if self.active else rt.LEVEL_WARN), detail, values)]
+                                                 rt.LEVEL_OK if self.active and not late else rt.LEVEL_WARN),
+                                             detail, values)]
         return msg

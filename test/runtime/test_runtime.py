@@ -191,12 +191,12 @@ def test_exception_in_filter_step_is_internal_error(filt, monkeypatch):
     assert np.array_equal(d.u, [0.1, 0.1])               # safest-policy evaluation failed too
     assert "fixed command" in d.detail
     # stale-state fallback whose evaluation raises: fixed command, never a raise
-    d = rt.on_nominal(U_NOM, 20.0)
+    d = rt.on_nominal(U_NOM, 10.6)
     assert d.status == Status.STALE_STATE and np.array_equal(d.u, [0.1, 0.1])
 
 
 def test_periodic_stale_nominal(filt):
-    rt = _fed(filt, t=10.0)
+    rt = _fed(filt, t=10.0, stale_state_rule="last_state")
     decision, status, detail = rt.periodic(10.0)
     assert decision is None and status == Status.STALE_NOMINAL and "first nominal" in detail
     rt.on_nominal(U_NOM, 10.1)
@@ -251,7 +251,7 @@ def test_status_log_states_transitions_once():
 # ------------------------------------------ what /diagnostics says about the published command
 
 def test_diagnostics_of_a_fallback_describe_the_fallback_not_the_last_qp(filt):
-    rt = _fed(filt, t=10.0)
+    rt = _fed(filt, t=10.0, stale_state_rule="last_state")
     ok = rt.on_nominal(U_NOM, 10.01)                      # a QP step first: 'last QP' values exist
     d = rt.on_nominal(U_NOM, 10.6)                        # stale state: the safest policy's control
     v = decision_values(d, d.u, filt.policy_names)
