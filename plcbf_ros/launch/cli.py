@@ -31,7 +31,7 @@ import numpy as np
 
 from .children import (Interrupted, NodeFailure, check_nodes, not_ready, signals_interrupt, start_node,
                               stop_nodes)
-from .report import Progress, command_accounting, progress_line, status_counts, summary_lines
+from .report import Progress, command_accounting, deadline_summary, progress_line, status_counts, summary_lines
 from .metadata import RUN_METADATA, run_metadata
 
 EXIT_OK, EXIT_COLLIDED, EXIT_FAILED = 0, 1, 3
@@ -46,17 +46,22 @@ def isolated_env(domain_id=None) -> dict:
     return env
 
 
-def filter_args(params: Path) -> list:
+def filter_args(params: Path, control_period=None) -> list:
     """The safety_filter's --ros-args: the params file, and its folder as config_dir (rclpy does not tell a
-    node its params file, so file names in it are resolved from there first), unless the file sets one."""
+    node its params file, so file names in it are resolved from there first), unless the file sets one;
+    ``control_period`` (the nominal's wall period) unless the file sets one."""
     from ..config import load_yaml, node_parameters
 
     args = ["--params-file", str(params)]
     try:
-        own = "config_dir" in node_parameters(load_yaml(params), "safety_filter", str(params))
+        block = node_parameters(load_yaml(params), "safety_filter", str(params))
     except ValueError:        # the node reports a broken file itself
-        own = False
-    return args if own else args + ["-p", f"config_dir:={params.resolve().parent}"]
+        block = {}
+    if "config_dir" not in block:
+        args += ["-p", f"config_dir:={params.resolve().parent}"]
+    if control_period is not None and "control_period" not in block:
+        args += ["-p", f"control_period:={float(control_period)!r}"]
+    return args
 
 
 def _input_box(params: Path):
@@ -154,7 +159,7 @@ class _Session:
         then the planner."""
         if not quiet:
             print("  starting safety_filter: imports, then the JIT compile of its filter step (a few to 20 s)")
-        self.start("safety_filter", filter_args(self.params))
+        self.start("safety_filter", filter_args(self.params, self.world.dt / float(rate_factor)))
         self.wait_for("/diagnostics", "safety_filter", "published no /diagnostics", 90.0, 0.1)
         # The simulator first: it publishes its initial state but only advances once commands flow, so
         # the recorder, once it has its state, records the episode from t = 0 (starting the planner
@@ -288,6 +293,7 @@ def _summary(session: _Session, codes: dict, interrupted_by, failure, wall_s: fl
     node_lat = [float(d["node_latency_ms"]) for d in diags if d.get("node_latency_ms", "n/a") != "n/a"]
     dropped = [int(d["obstacles_dropped"]) for d in diags if "obstacles_dropped" in d]
     e2e = list(rec.e2e_ms)
+    timing = deadline_summary(diags)
     return {
         "scenario": session.scenario,
         # without the simulator's summary (it died) whether it collided is unknown: None
@@ -304,6 +310,9 @@ def _summary(session: _Session, codes: dict, interrupted_by, failure, wall_s: fl
         "e2e_ms_p50": float(np.percentile(e2e, 50)) if e2e else None,
         "e2e_ms_p99": float(np.percentile(e2e, 99)) if e2e else None,
         "missed_commands": accounting["missed_commands"],
+        **timing,
+        "cmd_timeouts": sim.get("cmd_timeouts"),
+        "brake_steps_without_cmd": sim.get("brake_steps_without_cmd"),
         "nominals_dropped": accounting["nominals_dropped"],
         "timer_commands": accounting["timer_commands"],
         "startup_unanswered_nominals": int(rec.startup_unanswered),
@@ -336,7 +345,8 @@ def _plot(session: _Session, summary: dict) -> None:
         note = (f"run FAILED: {f['message'].split('; see ')[0]} (episode time {f.get('episode_time_s')} s)" if f
                 else f"run interrupted by {summary['interrupted_by']}" if summary["interrupted"] else None)
         plot_run(out / "run.png", world, states, session.diags, session.selected, steps=summary["steps"],
-                 clearance=clearance, input_box=_input_box(session.params), note=note)
+                 clearance=clearance, input_box=_input_box(session.params), note=note,
+                 stalls=summary.get("stalls") or [], misses=summary.get("deadline_miss_times_s") or [])
         summary["plot"] = str(out / "run.png")
     except Exception as exc:  # noqa: BLE001
         summary["plot_error"] = repr(exc)

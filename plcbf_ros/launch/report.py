@@ -60,6 +60,36 @@ def command_accounting(nominals: int, cmds: int, startup_unanswered: int, diags)
     return {"nominals_dropped": dropped, "timer_commands": timer, "missed_commands": max(0, missed)}
 
 
+def _float(value):
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        return None
+
+
+def deadline_summary(diags) -> dict:
+    """Deadlines from the filter's command diagnostics (runtime.DeadlineMonitor's values): the control
+    period, the deadline misses (its last cumulative count), the longest gap between commands, the filter
+    step p99 it reports, and each stall as an event ``{"t_s", "length_s"}`` in simulated time (the
+    launcher's ``_t`` of the command that ended it, less its length). ``deadline_miss_times_s``: when each
+    late answer went out (at most 200, for run.png). None where the filter reports no such key."""
+    commands = [d for d in diags if "cmd" in d]
+    total = [d for d in diags if "deadline_misses" in d]
+    stalls = []
+    for d in commands:
+        length, t = _float(d.get("stall_s")), _float(d.get("_t"))
+        if length is not None:
+            stalls.append({"t_s": None if t is None else round(max(0.0, t - length), 3), "length_s": round(length, 3)})
+    gaps = [g for g in (_float(d.get("longest_cmd_gap_ms")) for d in total) if g is not None]
+    late = [_float(d.get("_t")) for d in commands if d.get("deadline_met") == "False"]
+    return {"control_period_s": _float(commands[-1].get("control_period_s")) if commands else None,
+            "deadline_misses": _count(total[-1]["deadline_misses"]) if total else None,
+            "longest_cmd_gap_ms": max(gaps) if gaps else None,
+            "step_ms_p99_filter": _float(total[-1].get("step_ms_p99")) if total else None,
+            "stalls": stalls,
+            "deadline_miss_times_s": [t for t in late if t is not None][:200]}
+
+
 def progress_line(scenario: str, wall_s: float, states: int, cmds: int, last_diag: dict | None) -> str:
     if cmds == 0:
         return (f"  [{scenario}] {wall_s:5.1f} s wall | state msgs {states:5d} | waiting for the first command "
@@ -122,6 +152,16 @@ def summary_lines(s: dict) -> list:
     lines += [first,
               f"  filter p50/p99 {_ms(s['filter_ms_p50'])}/{_ms(s['filter_ms_p99'])} ms, e2e p99 "
               f"{_ms(s['e2e_ms_p99'])} ms, missed={s['missed_commands']} dropped={s.get('nominals_dropped', 0)}"]
+    if s.get("deadline_misses") is not None:
+        period = s.get("control_period_s")
+        gap = s.get("longest_cmd_gap_ms")
+        lines.append(f"  deadlines: period {'n/a' if period is None else f'{period * 1e3:.0f}'} ms, "
+                     f"missed {s['deadline_misses']}, longest gap between commands "
+                     f"{'n/a' if gap is None else f'{gap:.0f}'} ms, stalls {len(s.get('stalls') or [])}"
+                     + (f", robot command timeouts {s['cmd_timeouts']}" if s.get("cmd_timeouts") else ""))
+    for st in s.get("stalls") or []:
+        when = "?" if st.get("t_s") is None else f"{st['t_s']:.2f}"
+        lines.append(f"  STALL: no command for {st['length_s']:.2f} s from episode time {when} s")
     counts = s.get("status_counts") or {}
     if counts:
         lines.append("  status: " + ", ".join(f"{k} x{n}" for k, n in counts.items()))

@@ -84,10 +84,12 @@ def _title(series: dict, window) -> str:
 
 
 def plot_run(path, world, traj: np.ndarray, diags: list, selected: list = None, steps=None, clearance=None,
-             input_box=None, note=None) -> None:
+             input_box=None, note=None, stalls=(), misses=()) -> None:
     """``steps``: simulated steps of the run (the tracks of moving obstacles); default len(traj) - 1.
     ``clearance``: the simulator's true clearance per published state; ``input_box``: (names, lower, upper);
-    ``note``: a second title line (how a failed or interrupted run ended).
+    ``note``: a second title line (how a failed or interrupted run ended). ``stalls``: [{"t_s", "length_s"}]
+    (report.deadline_summary), shaded in purple on the time panels; ``misses``: the times of late answers,
+    ticks along the top of the selected_policy panel.
     Where the filter changed a command, a bottom row repeats the selected_policy, intervention and
     certificate panels over the intervention window (``intervention_window``)."""
     dt = float(world.dt)
@@ -98,10 +100,12 @@ def plot_run(path, world, traj: np.ndarray, diags: list, selected: list = None, 
     fig = plt.figure(figsize=(14, 11 if window is None else 14.5))
     grid = fig.add_gridspec(rows, 6, height_ratios=[1.25, 1.0, 1.0, 1.0][:rows])
     _trajectory(fig.add_subplot(grid[0, :]), world, traj, steps)
-    _selected_panel(fig.add_subplot(grid[1, :3]), series, dt)     # its red bands already mark the changes
-    _intervention_panel(fig.add_subplot(grid[1, 3:]), series, input_box, shade=window)
-    _certificate_panel(fig.add_subplot(grid[2, :3]), series, clearance, dt, shade=window)
-    _speed_panel(fig.add_subplot(grid[2, 3:]), world, traj, dt, shade=window)
+    sel_ax = _selected_panel(fig.add_subplot(grid[1, :3]), series, dt)     # its red bands mark the changes
+    timed = [sel_ax, _intervention_panel(fig.add_subplot(grid[1, 3:]), series, input_box, shade=window)]
+    cert = _certificate_panel(fig.add_subplot(grid[2, :3]), series, clearance, dt, shade=window)
+    timed += list(cert) if isinstance(cert, (list, tuple)) else [cert]
+    timed.append(_speed_panel(fig.add_subplot(grid[2, 3:]), world, traj, dt, shade=window))
+    mark_timing(timed, sel_ax, stalls, misses)
     if window is not None:        # the same panels over the window, without legends (the same marks)
         _zoom([_selected_panel(fig.add_subplot(grid[3, :2]), series, dt, legend=False)], window,
               "zoom: selected_policy, changed commands in red", fit_y=False)
@@ -114,6 +118,23 @@ def plot_run(path, world, traj: np.ndarray, diags: list, selected: list = None, 
     fig.tight_layout()
     fig.savefig(path, dpi=90)
     plt.close(fig)
+
+
+def mark_timing(axes, miss_ax, stalls, misses) -> None:
+    """Each stall as a purple band (labelled once) on every time panel in ``axes``; each deadline miss as a
+    purple tick along the top of ``miss_ax``."""
+    for ax in axes:
+        if ax is None:
+            continue
+        for k, st in enumerate(stalls):
+            if st.get("t_s") is not None:
+                ax.axvspan(st["t_s"], st["t_s"] + st["length_s"], color="purple", alpha=0.25, lw=0,
+                           label=f"stall ({len(stalls)}): no command" if k == 0 and ax is miss_ax else None)
+    if miss_ax is not None and len(misses):
+        miss_ax.plot(misses, np.full(len(misses), 1.0), "|", color="purple", ms=10, mew=1.2,
+                     transform=miss_ax.get_xaxis_transform(), label=f"late answer ({len(misses)})")
+    if miss_ax is not None and (stalls or len(misses)):
+        miss_ax.legend(fontsize=7, loc="lower right")
 
 
 def _shade(ax, window) -> None:

@@ -2,8 +2,11 @@
 
 Publishes state (JointState), obstacles inside the sensing range (PointCloud2), friction
 (Float64), /clock (simulated time) and ~/clearance (Float64, true clearance to the nearest
-obstacle). Subscribes cmd (Float64MultiArray) and holds the last command; without a fresh command
-(cmd_timeout, wall seconds) the robot brakes. Simulated time only advances once the first command
+obstacle). Subscribes cmd (Float64MultiArray) and holds the last command, like a robot's controller; without a
+fresh command for ``cmd_timeout`` wall seconds it applies ``timeout_action`` (``safe_action``: the
+world's brake law on the true state, hover for the quadrotor; ``hold``: keeps the last command, what a
+robot without a command timeout does; cmd_timeout 0 also holds), the model of a ros2_control
+controller's command timeout or PX4's offboard-loss failsafe. Simulated time only advances once the first command
 has arrived, so start-up order does not matter. The episode ends on collision (if
 stop_on_collision), goal reached, or max_steps; the node then writes ``summary_path`` (JSON) and exits.
 """
@@ -25,7 +28,11 @@ from ..ros import conversions as conv
 from ..scenarios import get_scenario
 from .common import StartupError, declare_defaults, qos_by_name
 
-DEFAULTS = {"scenario": "double_integrator", "layout_seed": -1, "rate_factor": 1.0, "cmd_timeout": 0.5, "max_steps": 800,
+TIMEOUT_ACTIONS = ("safe_action", "hold")
+DEFAULTS = {"scenario": "double_integrator", "layout_seed": -1, "rate_factor": 1.0,
+            "cmd_timeout": 0.5,            # wall s without a command before timeout_action (0: never)
+            "timeout_action": "safe_action",   # safe_action (world.brake) | hold (keep the last command)
+            "max_steps": 800,
             "stop_on_collision": True, "stop_on_goal": True, "summary_path": "", "frame_id": "map",
             "publish_clock": True}
 
@@ -39,6 +46,10 @@ class SimulatorNode(Node):
             self.world = get_scenario(p["scenario"]).world(int(p["layout_seed"]))
             if not p["rate_factor"] > 0:
                 raise ValueError(f"rate_factor: must be > 0, got {p['rate_factor']}")
+            if p["timeout_action"] not in TIMEOUT_ACTIONS:
+                raise ValueError(f"timeout_action: unknown '{p['timeout_action']}' (known: {list(TIMEOUT_ACTIONS)})")
+            if isinstance(p["cmd_timeout"], bool) or not float(p["cmd_timeout"]) >= 0:
+                raise ValueError(f"cmd_timeout: must be a number of seconds >= 0 (0: never), got {p['cmd_timeout']}")
         except ValueError as exc:
             raise StartupError(self.get_name(), str(exc)) from None
         self.p = p
@@ -55,6 +66,8 @@ class SimulatorNode(Node):
         self.world.step(self.x, np.zeros(len(self.world.input_names)))
         self.world.brake(self.x)
         self.brake_steps = 0
+        self.cmd_timeouts = 0          # times the command stream timed out (each a run of brake steps)
+        self._braking_since = 0
         self.done = Future()
         self.pub_state = self.create_publisher(JointState, "state", qos_by_name("reliable", "state_qos"))
         self.pub_obs = self.create_publisher(PointCloud2, "obstacles", 10)
@@ -90,9 +103,16 @@ class SimulatorNode(Node):
         if self.done.done():
             return
         if self.started:
-            fresh = time.monotonic() - self.u_stamp <= float(self.p["cmd_timeout"])
+            timeout = float(self.p["cmd_timeout"])
+            fresh = timeout <= 0 or self.p["timeout_action"] == "hold" or \
+                time.monotonic() - self.u_stamp <= timeout
             u = self.u if fresh else self.world.brake(self.x)
+            if not fresh and self.brake_steps == self._braking_since:
+                self.cmd_timeouts += 1
+                self.get_logger().warn(f"no command for {timeout:g} s: {self.p['timeout_action']} "
+                                       f"(t = {self.t:.2f} s)")
             self.brake_steps += 0 if fresh else 1
+            self._braking_since = self.brake_steps if fresh else self._braking_since
             self.x = self.world.step(self.x, u)
             self.t += self.world.dt
             self.steps += 1
@@ -111,7 +131,7 @@ class SimulatorNode(Node):
         return {"scenario": self.p["scenario"], "collided": bool(self.collided),
                 "min_clearance_m": float(self.min_clearance), "steps": int(self.steps), "sim_time_s": self.t,
                 "goal_reached": bool(self.world.goal_reached(self.x) if goal is None else goal),
-                "brake_steps_without_cmd": int(self.brake_steps), "final_state": [float(v) for v in self.x]}
+                "brake_steps_without_cmd": int(self.brake_steps), "cmd_timeouts": int(self.cmd_timeouts), "final_state": [float(v) for v in self.x]}
 
     def finish(self, goal=None):
         if self.done.done():

@@ -273,3 +273,52 @@ def test_run_png_says_when_the_filter_never_intervened(tmp_path, monkeypatch):
     assert not [ax for ax in fig.axes if ax.get_title().startswith("zoom:")]
     fig = _figure(tmp_path, monkeypatch, diags, note="run FAILED: simulator killed by SIGKILL")
     assert fig._suptitle.get_text().splitlines()[1] == "run FAILED: simulator killed by SIGKILL"
+
+
+def test_filter_args_pass_the_control_period_unless_the_file_sets_one(tmp_path):
+    params = tmp_path / "p.yaml"
+    params.write_text("/**/safety_filter:\n  ros__parameters:\n    config_dir: /x\n")
+    assert filter_args(params, 0.025) == ["--params-file", str(params), "-p", "control_period:=0.025"]
+    params.write_text("/**/safety_filter:\n  ros__parameters:\n    config_dir: /x\n    control_period: 0.1\n")
+    assert filter_args(params, 0.025) == ["--params-file", str(params)]
+
+
+def _timed(t, gap_ms, misses, met="True", stall=None, longest=None):
+    d = _diag("0", "stop", "0.0,0.0", "0.0,0.0")
+    d.update({"_t": t, "cmd_gap_ms": repr(gap_ms), "deadline_misses": str(misses), "deadline_met": met,
+              "control_period_s": "0.05", "step_ms_p99": "7.5", "stalls": "0" if stall is None else "1",
+              "longest_cmd_gap_ms": repr(longest if longest is not None else gap_ms)})
+    if stall is not None:
+        d["stall_s"] = repr(stall)
+    return d
+
+
+def test_a_stall_is_named_in_the_summary_with_its_time_and_length():
+    """A 1.5 s freeze: 30 nominals never answered in time (the filter's count), one command ending it."""
+    diags = [_timed(1.0, 50.0, 0), _timed(1.05, 50.0, 1, met="False"), {"status_code": "0", "deadline_misses": "1"},
+             _timed(2.6, 1500.0, 31, stall=1.5), _timed(2.65, 50.0, 31, longest=1500.0)]
+    from plcbf_ros.launch.report import deadline_summary
+
+    t = deadline_summary(diags)
+    assert t["deadline_misses"] == 31 and t["longest_cmd_gap_ms"] == 1500.0 and t["control_period_s"] == 0.05
+    assert t["stalls"] == [{"t_s": 1.1, "length_s": 1.5}] and t["deadline_miss_times_s"] == [1.05]
+    assert t["step_ms_p99_filter"] == 7.5
+    text = "\n".join(summary_lines(dict(SUMMARY, nominals_dropped=30, **t)))
+    assert "deadlines: period 50 ms, missed 31, longest gap between commands 1500 ms, stalls 1" in text
+    assert "STALL: no command for 1.50 s from episode time 1.10 s" in text
+    assert "stall" not in "\n".join(summary_lines(SUMMARY)).lower()      # an older summary: no deadline line
+    assert deadline_summary([_diag("0", "stop", "0,0")])["deadline_misses"] is None
+
+
+def test_run_png_marks_stalls_and_late_answers(tmp_path, monkeypatch):
+    figs = []
+    monkeypatch.setattr(plots.plt, "close", figs.append)
+    world = DoubleIntegratorWorld()
+    diags = [_diag("0", "stop", "0.1,0.0", "0.0,0.0")] * 5
+    plots.plot_run(tmp_path / "run.png", world, np.zeros((5, 4)), diags, clearance=[1.0] * 5,
+                   stalls=[{"t_s": 0.05, "length_s": 0.1}], misses=[0.2])
+    (fig,) = figs
+    texts = _legend_texts(fig)
+    assert "stall (1): no command" in texts and "late answer (1)" in texts
+    bands = [p for ax in fig.axes for p in ax.patches if p.get_facecolor()[:3] == pytest.approx((0.5, 0.0, 0.5), abs=0.01)]
+    assert len(bands) >= 4          # the stall on every time panel
