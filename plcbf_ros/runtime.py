@@ -645,6 +645,10 @@ class DeadlineMonitor:
         command was sent misses it, and so does every nominal skipped unanswered (overload_policy
         'newest') that was older than this when the answer went out.
       stall_periods: k; a gap between two published commands longer than k x control_period is a stall.
+
+    ``periods_without_cmd`` counts the control periods that passed with no new command, round(gap / period)
+    - 1 per gap: a frozen process cannot count the nominals its middleware never delivered (a publisher
+    keeps only its history depth for a reader that does not answer), but the gap shows them.
     """
 
     def __init__(self, control_period: float, stall_periods: float = 5.0, window: int = STEP_WINDOW):
@@ -654,7 +658,7 @@ class DeadlineMonitor:
         if stall_periods < 1:
             raise ValueError(f"stall_periods: must be >= 1 (a gap of one period is on time), got {stall_periods}")
         self.period, self.stall_periods = float(control_period), float(stall_periods)
-        self.commands = self.answers = self.deadline_misses = 0
+        self.commands = self.answers = self.deadline_misses = self.periods_without_cmd = 0
         self.longest_gap = 0.0
         self.stalls: list = []
         self._last: Optional[float] = None
@@ -674,6 +678,7 @@ class DeadlineMonitor:
         if gap is not None:
             self.longest_gap = max(self.longest_gap, gap)
             values["cmd_gap_ms"] = gap * 1e3
+            self.periods_without_cmd += max(0, int(np.floor(gap / self.period + 0.5)) - 1)
             if gap > self.stall_after:
                 stall = Stall(self._last, gap)
                 self.stalls.append(stall)
@@ -692,7 +697,8 @@ class DeadlineMonitor:
 
     def totals(self) -> dict:
         """The cumulative values every /diagnostics message carries."""
-        values = {"deadline_misses": self.deadline_misses, "longest_cmd_gap_ms": self.longest_gap * 1e3,
+        values = {"deadline_misses": self.deadline_misses, "periods_without_cmd": self.periods_without_cmd,
+                  "longest_cmd_gap_ms": self.longest_gap * 1e3,
                   "stalls": len(self.stalls),
                   "step_ms_p99": float(np.percentile(self._steps, 99)) if self._steps else "n/a"}
         if self.stalls:

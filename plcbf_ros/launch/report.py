@@ -69,7 +69,8 @@ def _float(value):
 
 def deadline_summary(diags) -> dict:
     """Deadlines from the filter's command diagnostics (runtime.DeadlineMonitor's values): the control
-    period, the deadline misses (its last cumulative count), the longest gap between commands, the filter
+    period, the deadline misses and the periods without a command (its last cumulative counts), the longest
+    gap between commands, the filter
     step p99 it reports, and each stall as an event ``{"t_s", "length_s"}`` in simulated time (the
     launcher's ``_t`` of the command that ended it, less its length). ``deadline_miss_times_s``: when each
     late answer went out (at most 200, for run.png). None where the filter reports no such key."""
@@ -84,6 +85,7 @@ def deadline_summary(diags) -> dict:
     late = [_float(d.get("_t")) for d in commands if d.get("deadline_met") == "False"]
     return {"control_period_s": _float(commands[-1].get("control_period_s")) if commands else None,
             "deadline_misses": _count(total[-1]["deadline_misses"]) if total else None,
+            "periods_without_cmd": _count(total[-1].get("periods_without_cmd")) if total else None,
             "longest_cmd_gap_ms": max(gaps) if gaps else None,
             "step_ms_p99_filter": _float(total[-1].get("step_ms_p99")) if total else None,
             "stalls": stalls,
@@ -156,7 +158,8 @@ def summary_lines(s: dict) -> list:
         period = s.get("control_period_s")
         gap = s.get("longest_cmd_gap_ms")
         lines.append(f"  deadlines: period {'n/a' if period is None else f'{period * 1e3:.0f}'} ms, "
-                     f"missed {s['deadline_misses']}, longest gap between commands "
+                     f"missed {s['deadline_misses']}, periods without a command "
+                     f"{s.get('periods_without_cmd', 'n/a')}, longest gap between commands "
                      f"{'n/a' if gap is None else f'{gap:.0f}'} ms, stalls {len(s.get('stalls') or [])}"
                      + (f", robot command timeouts {s['cmd_timeouts']}" if s.get("cmd_timeouts") else ""))
     for st in s.get("stalls") or []:

@@ -283,11 +283,12 @@ def test_filter_args_pass_the_control_period_unless_the_file_sets_one(tmp_path):
     assert filter_args(params, 0.025) == ["--params-file", str(params)]
 
 
-def _timed(t, gap_ms, misses, met="True", stall=None, longest=None):
+def _timed(t, gap_ms, misses, met="True", stall=None, longest=None, periods=0):
     d = _diag("0", "stop", "0.0,0.0", "0.0,0.0")
     d.update({"_t": t, "cmd_gap_ms": repr(gap_ms), "deadline_misses": str(misses), "deadline_met": met,
               "control_period_s": "0.05", "step_ms_p99": "7.5", "stalls": "0" if stall is None else "1",
-              "longest_cmd_gap_ms": repr(longest if longest is not None else gap_ms)})
+              "longest_cmd_gap_ms": repr(longest if longest is not None else gap_ms),
+              "periods_without_cmd": str(periods)})
     if stall is not None:
         d["stall_s"] = repr(stall)
     return d
@@ -296,7 +297,7 @@ def _timed(t, gap_ms, misses, met="True", stall=None, longest=None):
 def test_a_stall_is_named_in_the_summary_with_its_time_and_length():
     """A 1.5 s freeze: 30 nominals never answered in time (the filter's count), one command ending it."""
     diags = [_timed(1.0, 50.0, 0), _timed(1.05, 50.0, 1, met="False"), {"status_code": "0", "deadline_misses": "1"},
-             _timed(2.6, 1500.0, 31, stall=1.5), _timed(2.65, 50.0, 31, longest=1500.0)]
+             _timed(2.6, 1500.0, 31, stall=1.5, periods=29), _timed(2.65, 50.0, 31, longest=1500.0, periods=29)]
     from plcbf_ros.launch.report import deadline_summary
 
     t = deadline_summary(diags)
@@ -304,7 +305,9 @@ def test_a_stall_is_named_in_the_summary_with_its_time_and_length():
     assert t["stalls"] == [{"t_s": 1.1, "length_s": 1.5}] and t["deadline_miss_times_s"] == [1.05]
     assert t["step_ms_p99_filter"] == 7.5
     text = "\n".join(summary_lines(dict(SUMMARY, nominals_dropped=30, **t)))
-    assert "deadlines: period 50 ms, missed 31, longest gap between commands 1500 ms, stalls 1" in text
+    assert t["periods_without_cmd"] == 29
+    assert ("deadlines: period 50 ms, missed 31, periods without a command 29, longest gap between commands "
+            "1500 ms, stalls 1") in text
     assert "STALL: no command for 1.50 s from episode time 1.10 s" in text
     assert "stall" not in "\n".join(summary_lines(SUMMARY)).lower()      # an older summary: no deadline line
     assert deadline_summary([_diag("0", "stop", "0,0")])["deadline_misses"] is None

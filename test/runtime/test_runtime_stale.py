@@ -150,6 +150,7 @@ def test_deadline_misses_gaps_and_stalls():
     v = m.on_command(2.79, sent=2.78, skipped_sent=skipped)
     assert v["stall_s"] == pytest.approx(1.5) and v["stall_start_s"] == pytest.approx(1.29)
     assert v["stalls"] == 1 and v["longest_cmd_gap_ms"] == pytest.approx(1500.0)
+    assert v["periods_without_cmd"] == 4 + 29            # the 0.24 s gap (round(4.8) - 1) and the freeze
     assert v["deadline_misses"] == 1 + sum(2.79 - s > 0.05 for s in skipped) == 30
     assert "1.500 s" in v["last_stall"]
     v = m.on_command(2.80)                                # a status-timer command: a gap, no deadline
