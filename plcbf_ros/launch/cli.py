@@ -154,7 +154,7 @@ class _Session:
             if time.monotonic() > ready_by:
                 raise not_ready(name, self.out, what, limit_s)
 
-    def bring_up(self, steps_cap: int, seed: int, rate_factor: float, quiet: bool) -> None:
+    def bring_up(self, steps_cap: int, seed: int, rate_factor: float, quiet: bool, sim_params=None) -> None:
         """The filter (ready once it reports status), then the simulator (once the recorder has its state),
         then the planner."""
         if not quiet:
@@ -166,7 +166,8 @@ class _Session:
         # first let the loop run for a second before the recorder had matched the simulator).
         self.start("simulator", ["-p", f"scenario:={self.scenario}", "-p", f"max_steps:={steps_cap}",
                                  "-p", f"layout_seed:={int(seed)}", "-p", f"rate_factor:={float(rate_factor)}",
-                                 "-p", f"summary_path:={self.sim_path}"])
+                                 "-p", f"summary_path:={self.sim_path}"]
+                   + [a for k, v in (sim_params or {}).items() for a in ("-p", f"{k}:={v}")])
         self.wait_for("/state", "simulator", "published no state", 60.0, 0.05)
         self.start("nominal_planner", ["-p", f"scenario:={self.scenario}", "-p", f"layout_seed:={int(seed)}",
                                        "-p", "wait_for_subscribers:=2"])
@@ -207,13 +208,13 @@ class _Session:
 
 
 def run(scenario: str, out: Path, duration: float, params_file=None, rate_factor: float = 1.0,
-        max_steps=None, domain_id=None, quiet=False, seed: int = -1, on_tick=None) -> dict:
+        max_steps=None, domain_id=None, quiet=False, seed: int = -1, on_tick=None, sim_params=None) -> dict:
     """Run one episode over ROS; returns the summary dict (also written to out/summary.json).
 
     ``on_tick(procs, received, sim_time_s)``, if given, is called on every turn of the episode loop (all
     three children started) with the children ({name: (Popen, log)}), the recorder's message counts per
     topic and the simulated time of the newest state (None before the first): a hook for tests and
-    supervisors.
+    supervisors. ``sim_params``: extra simulator parameters {name: value} (e.g. cmd_timeout, timeout_action).
     """
     from ..config import resolve_path
     from ..scenarios import get_scenario
@@ -240,7 +241,7 @@ def run(scenario: str, out: Path, duration: float, params_file=None, rate_factor
         try:
             try:
                 session = _Session(scenario, world, out, params, env, seed)
-                session.bring_up(steps_cap, seed, rate_factor, quiet)
+                session.bring_up(steps_cap, seed, rate_factor, quiet, sim_params or {})
                 session.episode(60.0 + 2.0 * duration / rate_factor, progress, quiet, on_tick)
             finally:
                 disarm()     # from here on a signal is noted, not raised: the clean-up runs to its end

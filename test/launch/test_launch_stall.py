@@ -24,8 +24,10 @@ STOP_AFTER_CMDS = 40       # 2 s of commands at 20 Hz: the loop is running and t
 CASES = {"highway": 8.0, "quadrotor": 6.0}     # simulated seconds
 
 
-def _params(case: str, tmp: Path) -> str:
+def _params(case: str, tmp: Path, filter_params=None) -> str:
     text = (REPO / "config" / f"{case}.yaml").read_text()
+    for k, v in (filter_params or {}).items():           # appended to the ros__parameters block
+        text = text.rstrip("\n") + f"\n    {k}: {v}\n"
     if case == "quadrotor":
         assert "library_count: 0" in text
         text = text.replace("library_count: 0", "library_count: 8")
@@ -34,7 +36,7 @@ def _params(case: str, tmp: Path) -> str:
     return str(path)
 
 
-def stalled_run(case: str, tmp: Path, domain_id: int, extra_sim_args=None):
+def stalled_run(case: str, tmp: Path, domain_id: int, filter_params=None, sim_params=None):
     """run() with the filter frozen for STALL_S; returns (summary, out, what the hook saw)."""
     from plcbf_ros.launch.cli import run
 
@@ -54,8 +56,8 @@ def stalled_run(case: str, tmp: Path, domain_id: int, extra_sim_args=None):
         with pytest.MonkeyPatch.context() as mp:       # run() exports the domain to this process: restore it
             mp.setenv("ROS_DOMAIN_ID", str(domain_id))
             mp.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-            summary = run(case, out, CASES[case], params_file=_params(case, tmp), rate_factor=1.0,
-                          domain_id=domain_id, quiet=True, on_tick=on_tick)
+            summary = run(case, out, CASES[case], params_file=_params(case, tmp, filter_params), rate_factor=1.0,
+                          domain_id=domain_id, quiet=True, on_tick=on_tick, sim_params=sim_params)
     finally:
         if "stopped" in seen and "continued" not in seen:     # never leave a stopped process behind
             os.kill(seen["pid"], signal.SIGCONT)
