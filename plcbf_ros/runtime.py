@@ -645,13 +645,19 @@ class DeadlineMonitor:
         command was sent misses it, and so does every nominal skipped unanswered (overload_policy
         'newest') that was older than this when the answer went out.
       stall_periods: k; a gap between two published commands longer than k x control_period is a stall.
+      keepalive: s, the status timer's period: a gap that ends at, or starts from, a command of the status
+        timer (the nominal was stale; the timer repeats the fallback this often) is counted less this much,
+        so a silent planner is not taken for a stalled filter, while a frozen filter (its timer late too)
+        still is. A gap in the nominal stream with nominal_timeout 0 (no timer commands) reads as a stall:
+        the robot got no command.
 
     ``periods_without_cmd`` counts the control periods that passed with no new command, round(gap / period)
     - 1 per gap: a frozen process cannot count the nominals its middleware never delivered (a publisher
     keeps only its history depth for a reader that does not answer), but the gap shows them.
     """
 
-    def __init__(self, control_period: float, stall_periods: float = 5.0, window: int = STEP_WINDOW):
+    def __init__(self, control_period: float, stall_periods: float = 5.0, window: int = STEP_WINDOW,
+                 keepalive: float = 0.0):
         for key, v in (("control_period", control_period), ("stall_periods", stall_periods)):
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0 or not np.isfinite(v):
                 raise ValueError(f"{key}: must be a finite number > 0, got {v!r}")
@@ -661,7 +667,9 @@ class DeadlineMonitor:
         self.commands = self.answers = self.deadline_misses = self.periods_without_cmd = 0
         self.longest_gap = 0.0
         self.stalls: list = []
+        self.keepalive = float(keepalive)
         self._last: Optional[float] = None
+        self._last_timer = False
         self._steps: collections.deque = collections.deque(maxlen=int(window))
 
     @property
@@ -675,15 +683,18 @@ class DeadlineMonitor:
         self.commands += 1
         gap = None if self._last is None or t_pub < self._last else t_pub - self._last
         values = {"control_period_s": self.period}
+        timer = sent is None
         if gap is not None:
-            self.longest_gap = max(self.longest_gap, gap)
             values["cmd_gap_ms"] = gap * 1e3
-            self.periods_without_cmd += max(0, int(np.floor(gap / self.period + 0.5)) - 1)
-            if gap > self.stall_after:
+            late = gap - (self.keepalive if timer or self._last_timer else 0.0)
+            if late > 0:
+                self.longest_gap = max(self.longest_gap, late)
+                self.periods_without_cmd += max(0, int(np.floor(late / self.period + 0.5)) - 1)
+            if late > self.stall_after:
                 stall = Stall(self._last, gap)
                 self.stalls.append(stall)
                 values.update(stall_s=gap, stall_start_s=stall.start)
-        self._last = t_pub
+        self._last, self._last_timer = t_pub, timer
         if sent is not None:
             self.answers += 1
             age = max(0.0, t_pub - float(sent))

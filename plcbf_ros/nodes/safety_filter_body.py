@@ -127,7 +127,8 @@ class SafetyFilterBody:
                                     plausibility=Plausibility(**{k: self.cfg[k] for k in PLAUSIBILITY_KEYS}),
                                     clock_jump_threshold=self._forward_jump_threshold(),
                                     stale_state_rule=self.cfg["stale_state_rule"])
-            monitor = DeadlineMonitor(self.cfg["control_period"], self.cfg["stall_periods"])
+            monitor = DeadlineMonitor(self.cfg["control_period"], self.cfg["stall_periods"],
+                                      keepalive=float(self.cfg["status_period"]))
         except (ConfigError, ValueError) as exc:
             msg = str(exc)
             if all(k in NODE_DEFAULTS for k in params):     # nothing from a params file at all
@@ -422,7 +423,7 @@ class SafetyFilterBody:
                 "nominal_dropped_now": skipped, "nominal_rate_hz": len(rx) / RATE_WINDOW_S,
                 "answer_rate_hz": len(ans) / RATE_WINDOW_S}
 
-    def _on_nominal(self, msg, info=None):
+    def _on_nominal(self, msg, info):
         t_in = time.perf_counter()
         t = self._time()
         if t is None or not self.active:      # an inactive managed node publishes no cmd

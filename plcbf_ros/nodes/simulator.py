@@ -29,8 +29,14 @@ from ..scenarios import get_scenario
 from .common import StartupError, declare_defaults, qos_by_name
 
 TIMEOUT_ACTIONS = ("safe_action", "hold")
+# The robot's command timeout per scenario [simulated s; wall s = this / rate_factor]. The quadrotor's commands are motor forces (torques):
+# a command held for 0.5 s after its filter froze tumbled it (roll/pitch rates of 5 rad/s), so its
+# controller gives up after 3 periods; a car's rate commands and a point mass's accelerations tolerate 0.5 s.
+CMD_TIMEOUTS = {"quadrotor": 0.15}
+DEFAULT_CMD_TIMEOUT = 0.5
 DEFAULTS = {"scenario": "double_integrator", "layout_seed": -1, "rate_factor": 1.0,
-            "cmd_timeout": 0.5,            # wall s without a command before timeout_action (0: never)
+            "cmd_timeout": -1.0,           # wall s without a command before timeout_action (0: never; < 0: the
+                                           # scenario's, CMD_TIMEOUTS)
             "timeout_action": "safe_action",   # safe_action (world.brake) | hold (keep the last command)
             "max_steps": 800,
             "stop_on_collision": True, "stop_on_goal": True, "summary_path": "", "frame_id": "map",
@@ -48,8 +54,12 @@ class SimulatorNode(Node):
                 raise ValueError(f"rate_factor: must be > 0, got {p['rate_factor']}")
             if p["timeout_action"] not in TIMEOUT_ACTIONS:
                 raise ValueError(f"timeout_action: unknown '{p['timeout_action']}' (known: {list(TIMEOUT_ACTIONS)})")
-            if isinstance(p["cmd_timeout"], bool) or not float(p["cmd_timeout"]) >= 0:
-                raise ValueError(f"cmd_timeout: must be a number of seconds >= 0 (0: never), got {p['cmd_timeout']}")
+            if isinstance(p["cmd_timeout"], bool) or not isinstance(p["cmd_timeout"], (int, float)) \
+                    or not np.isfinite(p["cmd_timeout"]):
+                raise ValueError(f"cmd_timeout: must be a number of seconds (0: never, < 0: the scenario's), "
+                                 f"got {p['cmd_timeout']!r}")
+            if p["cmd_timeout"] < 0:
+                p["cmd_timeout"] = CMD_TIMEOUTS.get(p["scenario"], DEFAULT_CMD_TIMEOUT) / float(p["rate_factor"])
         except ValueError as exc:
             raise StartupError(self.get_name(), str(exc)) from None
         self.p = p
@@ -76,7 +86,8 @@ class SimulatorNode(Node):
         self.pub_clock = self.create_publisher(Clock, "/clock", 10) if p["publish_clock"] else None
         self.create_subscription(Float64MultiArray, "cmd", self._on_cmd, 10)
         self.create_timer(self.world.dt / float(p["rate_factor"]), self._tick)
-        self.get_logger().info(f"simulating '{p['scenario']}' at {1.0 / self.world.dt:.0f} Hz x {p['rate_factor']}")
+        self.get_logger().info(f"simulating '{p['scenario']}' at {1.0 / self.world.dt:.0f} Hz x {p['rate_factor']}, "
+                               f"cmd_timeout {p['cmd_timeout']:g} s then {p['timeout_action']}")
 
     def _on_cmd(self, msg):
         try:

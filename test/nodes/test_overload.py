@@ -110,6 +110,10 @@ def test_newest_answers_the_newest_and_counts_the_rest(ros_isolation, loop):
     assert sum(int(d["nominal_dropped_now"]) for d in diags) == dropped
     assert int(diags[-1]["nominal_received"]) == n
     assert float(diags[-1]["nominal_rate_hz"]) >= float(diags[-1]["answer_rate_hz"]) > 0
+    # every nominal waited >= 0.5 s unspun (control_period 0.05 s): each one, answered or skipped, missed its
+    # deadline, measured from its DDS source timestamp (a callback-entry clock would see none of it)
+    assert int(diags[-1]["deadline_misses"]) == n, diags[-1]
+    assert diags[0]["deadline_met"] == "False" and float(diags[0]["answer_age_ms"]) >= 500.0
 
 
 @pytest.mark.parametrize("loop", ["lean", "executor"])
@@ -117,3 +121,4 @@ def test_every_answers_each_in_order(ros_isolation, loop):
     answers, diags = _run("every", loop)
     assert [round(a / 0.01) for a in answers] == list(range(1, QUEUED["every"] + 1))
     assert int(diags[-1]["nominal_dropped"]) == 0
+    assert int(diags[-1]["deadline_misses"]) == QUEUED["every"]          # each answered >= 0.5 s late

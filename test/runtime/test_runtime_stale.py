@@ -159,6 +159,20 @@ def test_deadline_misses_gaps_and_stalls():
     assert "cmd_gap_ms" not in v and v["stalls"] == 1
 
 
+def test_a_silent_planner_is_not_a_stalled_filter():
+    """The status timer repeats the fallback every keepalive s while the nominal is stale: those gaps, and the
+    one to the first answer after it, are not stalls; a timer command 1.5 s late (a frozen process) is."""
+    m = DeadlineMonitor(0.05, stall_periods=5, keepalive=0.5)
+    m.on_command(1.0, sent=1.0)
+    for t in (1.3, 1.8, 2.3):                             # nominal stale after 0.3 s: timer commands
+        v = m.on_command(t)
+    v = m.on_command(2.75, sent=2.74)                     # the planner is back
+    assert v["stalls"] == 0 and v["periods_without_cmd"] == 0 and v["longest_cmd_gap_ms"] == 0.0
+    v = m.on_command(4.75)                                # the next timer command, 1.5 s after the last tick
+    assert v["stalls"] == 1 and v["stall_s"] == pytest.approx(2.0)
+    assert v["periods_without_cmd"] == round(1.5 / 0.05) - 1
+
+
 def test_step_p99_over_the_window():
     m = DeadlineMonitor(0.05, window=100)
     for k in range(1, 201):
