@@ -686,9 +686,9 @@ class DeadlineMonitor:
         timer = sent is None
         if gap is not None:
             values["cmd_gap_ms"] = gap * 1e3
+            self.longest_gap = max(self.longest_gap, gap)
             late = gap - (self.keepalive if timer or self._last_timer else 0.0)
             if late > 0:
-                self.longest_gap = max(self.longest_gap, late)
                 self.periods_without_cmd += max(0, int(np.floor(late / self.period + 0.5)) - 1)
             if late > self.stall_after:
                 stall = Stall(self._last, gap)

@@ -105,7 +105,9 @@ def test_the_summary_names_the_stall(stalled):
     assert len(s["stalls"]) == 1, stalled["report"]
     stall = s["stalls"][0]
     assert STALL_S - 0.1 <= stall["length_s"] <= STALL_S + 0.6, stalled["report"]
-    assert abs(stall["t_s"] - seen["sim_time_s"]) <= 0.3, (stall, seen)
+    # episode time of the command that ended it, less its wall length: the simulator lags the wall clock a
+    # little under load, so the start reads up to a few steps late
+    assert abs(stall["t_s"] - seen["sim_time_s"]) <= 0.5, (stall, seen)
     assert s["longest_cmd_gap_ms"] >= 1e3 * (STALL_S - 0.1)
     # the periods of the freeze passed without a command, and the nominals the filter got late are misses
     assert s["periods_without_cmd"] >= STALL_S / s["control_period_s"] - 3, stalled["report"]

@@ -167,7 +167,8 @@ def test_a_silent_planner_is_not_a_stalled_filter():
     for t in (1.3, 1.8, 2.3):                             # nominal stale after 0.3 s: timer commands
         v = m.on_command(t)
     v = m.on_command(2.75, sent=2.74)                     # the planner is back
-    assert v["stalls"] == 0 and v["periods_without_cmd"] == 0 and v["longest_cmd_gap_ms"] == 0.0
+    assert v["stalls"] == 0 and v["periods_without_cmd"] == 0
+    assert v["longest_cmd_gap_ms"] == pytest.approx(500.0)    # what the robot saw, all the same
     v = m.on_command(4.75)                                # the next timer command, 1.5 s after the last tick
     assert v["stalls"] == 1 and v["stall_s"] == pytest.approx(2.0)
     assert v["periods_without_cmd"] == round(1.5 / 0.05) - 1
