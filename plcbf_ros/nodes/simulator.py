@@ -29,7 +29,8 @@ from ..scenarios import get_scenario
 from .common import StartupError, declare_defaults, qos_by_name
 
 TIMEOUT_ACTIONS = ("safe_action", "hold")
-# The robot's command timeout per scenario [simulated s; wall s = this / rate_factor]. The quadrotor's commands are motor forces (torques):
+# The robot's command timeout per scenario [wall s, whatever the rate_factor: a faster-than-real-time
+# run gets more periods of slack, so that the node's scheduling jitter on a loaded machine does not fire it]. The quadrotor's commands are motor forces (torques):
 # a command held for 0.5 s after its filter froze tumbled it (roll/pitch rates of 5 rad/s), so its
 # controller gives up after 3 periods; a car's rate commands and a point mass's accelerations tolerate 0.5 s.
 CMD_TIMEOUTS = {"quadrotor": 0.15}
@@ -59,7 +60,7 @@ class SimulatorNode(Node):
                 raise ValueError(f"cmd_timeout: must be a number of seconds (0: never, < 0: the scenario's), "
                                  f"got {p['cmd_timeout']!r}")
             if p["cmd_timeout"] < 0:
-                p["cmd_timeout"] = CMD_TIMEOUTS.get(p["scenario"], DEFAULT_CMD_TIMEOUT) / float(p["rate_factor"])
+                p["cmd_timeout"] = CMD_TIMEOUTS.get(p["scenario"], DEFAULT_CMD_TIMEOUT)
         except ValueError as exc:
             raise StartupError(self.get_name(), str(exc)) from None
         self.p = p
