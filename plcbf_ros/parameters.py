@@ -38,6 +38,7 @@ EXECUTORS = ("lean", "single")
 OVERLOAD_POLICIES = ("newest", "every")
 MODES = ("filter", "shadow", "pass_through")
 FALLBACK_MODES = ("safest_policy", "command")
+STALE_STATE_RULES = ("predict", "last_state")
 
 INPUTS = ("state", "obstacles", "friction", "nominal")
 DOCS_BEGIN, DOCS_END = "<!-- parameters:begin -->", "<!-- parameters:end -->"
@@ -223,6 +224,14 @@ _NODE = [
     _n("frame_id", str, "map", "marker frame when the state message names none", nonempty=True),
     _n("warn_throttle", float, 2.0, "throttle of repeated input-error log messages", live=True, low=0.0,
        low_open=True, unit="s"),
+    _n("control_period", float, 0.05, "the deadline of an answer, counted from when its nominal command was sent "
+       "(the nominal's period; `plcbf-launch` passes the scenario's); late answers are counted in /diagnostics "
+       "([real-time contract](#the-real-time-contract))", low=0.0, low_open=True, unit="s"),
+    _n("stall_periods", float, 5.0, "no command for more than this many control periods is a stall, a named event "
+       "in /diagnostics and the launcher summary", low=1.0),
+    _n("stale_state_rule", str, "predict", "what the safest-policy fallback evaluates: `predict` the last good state "
+       "advanced through the commands sent since (the model's safe action once that spans more than the horizon), "
+       "`last_state` the state as received", choices=STALE_STATE_RULES),
     _n("executor", str, "lean", "`lean`: our single-thread spin loop (`plcbf_ros/nodes/lean_spin.py`); "
        "`single`: rclpy's SingleThreadedExecutor", choices=EXECUTORS),
     _n("realtime_priority", int, 0, "0 = normal scheduling; 1..99 = SCHED_FIFO for the node's threads, as "

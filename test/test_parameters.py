@@ -56,6 +56,7 @@ def test_key_tables_are_views_of_the_schema():
 
 def test_node_choices_equal_the_runtime_ones():
     assert parameters.MODES == runtime.MODES and parameters.FALLBACK_MODES == runtime.FALLBACK_MODES
+    assert parameters.STALE_STATE_RULES == runtime.STALE_STATE_RULES
 
 
 def test_every_entry_is_complete():
