@@ -19,15 +19,9 @@
     obstacle_box: [2.0, 98.0, 2.0, 98.0]   # dynamic obstacles predicted to bounce off the arena walls (one mirror reflection)
     verify_step: true         # exact rollout check of the QP input, backtracking toward the policy (methods/pl_cbf.py, verify_step); pl_cbf / pcbf only
     robot_radius: 2.3         # m: 1.0 m airframe + 1.3 m safety margin (research code)
-    # limited sensing (docs/methods.md, sensing frontier): dynamic obstacles are reported within 13 m
-    # (surface distance) and move at <= 4.5 m/s; each rollout keeps clear of what may come from beyond
-    # the range over its first second (the whole 4 s horizon is infeasible: 13 m - 2.3 m < 4.5 m/s x 4 s)
-    sensing_range: 13.0
-    unseen_obstacle_speed: 4.5
-    unseen_obstacle_radius: 0.0
-    unseen_obstacle_window: 1.0
-    uncertified_selection: latest_violation   # nothing certified: the policy that violates latest (docs/methods.md)
-    uncertified_hysteresis: 0.25              # s: keep the previous choice unless another violates 0.25 s later
+    # Limited sensing (sensing_range, unseen_obstacle_*: docs/methods.md, sensing frontier) and
+    # uncertified_selection: latest_violation are available but off here: with this library on 50 seed-0
+    # trials, latest_violation raised collisions from 4 to 12 (docs/reproduce.md, recommended configuration)
     max_obstacles: 28         # 16 static + 12 sensed dynamic (nearest kept beyond; at most 9 were sensed at once in Table II)
     max_path: 16              # waypoints of nominal_path kept (newest)
     fallback_command: [0.0, 0.0, 0.0, 0.0]   # hover thrust, no torque
