@@ -67,7 +67,8 @@ class Report:
     compared: recorded ok answers whose nominal the replay could compute; matched: of those, the ones with
     |du| <= tolerance (per input) and the same selected policy; unmatched_nominal: recorded answers to a
     nominal the replay had no inputs for; missing_outputs: recorded nominals (after the node's first
-    answer) that the node never answered; policy_mismatches: compared answers with another selected policy;
+    answer) that the node never answered, less those it reported passing over (``nominal_dropped_now``,
+    its overload policy; counted in dropped_by_node); policy_mismatches: compared answers with another selected policy;
     differences: the compared commands that differ (|du| > tolerance, another policy, or a replayed fallback);
     realigned: identical ones the replay reproduced with an earlier or later state (see compare).
     """
@@ -80,6 +81,7 @@ class Report:
     matched: int = 0
     unmatched_nominal: int = 0
     missing_outputs: int = 0
+    dropped_by_node: int = 0        # nominals the node reported passing over (nominal_dropped_now)
     policy_mismatches: int = 0
     realigned: int = 0
     max_abs_error: float = 0.0
@@ -182,6 +184,7 @@ def compare(bag_path, params_path=None, tol: float = 1e-9, overrides=None, max_p
     nominals = []         # every recorded nominal, in order
     recorded = []         # (log time, nominal, cmd, selected policy) of the node's ok answers
     answered = set()      # nominals the node answered (any status)
+    node_dropped = 0      # nominals the node reported overtaken by a newer one (nominal_dropped_now)
     t0 = None
     for topic, _type, t, msg in read_bag(bag_path, topics=list(TOPIC_TYPES)):
         t0 = t if t0 is None else t0
@@ -206,6 +209,7 @@ def compare(bag_path, params_path=None, tol: float = 1e-9, overrides=None, max_p
                     continue
                 key = tuple(float(v) for v in vals["nominal"].split(","))
                 answered.add(key)
+                node_dropped += int(float(vals.get("nominal_dropped_now", 0) or 0))   # overtaken (overload policy)
                 if vals.get("status_code") == "0" and vals.get("mode", "filter") == "filter":
                     recorded.append((t, key, np.array([float(v) for v in vals["cmd"].split(",")]),
                                      vals.get("selected_policy")))
@@ -250,7 +254,9 @@ def compare(bag_path, params_path=None, tol: float = 1e-9, overrides=None, max_p
             report.differences.append(Difference(i, (t - t0) * 1e-9, list(u_nom), u_node.tolist(), u_rep.tolist(), du,
                                                  policy, policy_rep, status_rep))
     seen = [k for k, n in enumerate(nominals) if n in answered]     # start-up and shut-down are not missing
-    report.missing_outputs = sum(n not in answered for n in nominals[seen[0]:seen[-1]]) if seen else 0
+    unanswered = sum(n not in answered for n in nominals[seen[0]:seen[-1]]) if seen else 0
+    report.dropped_by_node = node_dropped
+    report.missing_outputs = max(0, unanswered - node_dropped)    # the node's own drops are not missing
     return report
 
 

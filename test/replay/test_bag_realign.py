@@ -79,3 +79,38 @@ def test_answer_logged_before_its_nominal_is_still_compared(tmp_path, di_shipped
     bag, _ = _bag(tmp_path, di_shipped, X_OLD, ["old", "answer", "nominal", "new"])
     report = rp.compare(bag)
     assert report.passed and report.compared == 1 and report.unmatched_nominal == 0, report.summary()
+
+
+@pytest.mark.parametrize("dropped_now,missing", [(1, 0), (0, 1)])
+def test_a_nominal_the_node_reported_overtaken_is_not_missing(tmp_path, di_shipped, dropped_now, missing):
+    """Three nominals; the node answers the first and the third, the third saying it passed over one
+    (``nominal_dropped_now``, overload policy 'newest'): nothing is missing. Without that count the
+    middle one is a missing output and the replay fails."""
+    cfg = tmp_path / "cfg"
+    cfg.mkdir()
+    shutil.copy(CONFIG / "double_integrator.yaml", cfg / "params.yaml")
+    shutil.copy(CONFIG / "double_integrator_library.yaml", cfg / "double_integrator_library.yaml")
+    snap = make_snapshot(OBSTACLE, 1.0, di_shipped.spec.max_obstacles)
+    noms = [np.array([0.5, 0.0]), np.array([0.4, 0.0]), np.array([0.3, 0.0])]
+
+    def answer(u_nom, dropped):
+        u, info = di_shipped.step(X_OLD, snap, u_nom)
+        values = {"status_code": int(info.status), "nominal": u_nom, "cmd": np.asarray(u),
+                  "selected_policy": di_shipped.policy_names[int(info.selected)], "nominal_dropped_now": dropped}
+        return DiagnosticArray(status=[conv.diagnostic_status("safety_filter: PL-CBF safety filter", "/sf", 0, "ok",
+                                                              values)])
+
+    path = tmp_path / "run.mcap"
+    with BagWriter(path) as bag:
+        bag.add_metadata(RUN_METADATA, run_metadata("double_integrator", cfg / "params.yaml", -1))
+        bag.write_msg("/obstacles", conv.obstacles_to_cloud(OBSTACLE, "map", None), 1)
+        bag.write_msg("/state", conv.joint_state_from_state(X_OLD, NAMES, None), 2)
+        bag.write_msg("/nominal_cmd", conv.command_to_msg(noms[0]), 3)
+        bag.write_msg("/diagnostics", answer(noms[0], 0), 4)
+        bag.write_msg("/nominal_cmd", conv.command_to_msg(noms[1]), 5)
+        bag.write_msg("/nominal_cmd", conv.command_to_msg(noms[2]), 6)
+        bag.write_msg("/diagnostics", answer(noms[2], dropped_now), 7)
+    report = rp.compare(path)
+    assert report.compared == 2 and report.matched == 2
+    assert report.missing_outputs == missing and report.dropped_by_node == dropped_now
+    assert report.passed == (missing == 0), report.summary()
