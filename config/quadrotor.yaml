@@ -21,7 +21,8 @@
     robot_radius: 2.3         # m: 1.0 m airframe + 1.3 m safety margin (research code)
     # Limited sensing (sensing_range, unseen_obstacle_*: docs/methods.md, sensing frontier) and
     # uncertified_selection: latest_violation are available but off here: with this library on 50 seed-0
-    # trials, latest_violation raised collisions from 4 to 12 (docs/reproduce.md, recommended configuration)
+    # trials, latest_violation raised collisions from 4 to 12 (docs/reproduce.md, recommended configuration:
+    # this file collides in 4/100 seed-0 trials at 13 m sensing, the paper's configuration in 9/100)
     max_obstacles: 28         # 16 static + 12 sensed dynamic (nearest kept beyond; at most 9 were sensed at once in Table II)
     max_path: 16              # waypoints of nominal_path kept (newest)
     fallback_command: [0.0, 0.0, 0.0, 0.0]   # hover thrust, no torque

@@ -226,8 +226,11 @@ def test_pl_cbf_only_keys_at_their_defaults_are_accepted():
 
 
 def test_gatekeeper_key_with_mps_names_the_key():
+    """Another method's key is an error unless at its default (a node declares every key, so it passes
+    them all: parameters.SCHEMA)."""
     with pytest.raises(ConfigError, match=r"^gatekeeper_switch_steps:"):
-        load_filter(CONFIG, overrides={"method": "mps", "backup_policy": "stop", "gatekeeper_switch_steps": 5})
+        load_filter(CONFIG, overrides={"method": "mps", "backup_policy": "stop", "gatekeeper_switch_steps": 7})
+    load_filter(CONFIG, overrides={"method": "mps", "backup_policy": "stop", "gatekeeper_switch_steps": 5})
 
 
 def test_unknown_method_names_the_key():
