@@ -145,8 +145,12 @@ def harness(ros_isolation):
     rclpy.init()
     filter_node = helper = ex = None
     try:
+        # The tests send nominals at their own pace, so deadlines are not what they check (control_period
+        # 5 s), and they compare the fallback with the safest policy at the last state as received
+        # (stale_state_rule last_state; the default 'predict' rule: test/runtime/test_runtime_stale.py).
         filter_node = SafetyFilterNode(parameter_overrides=_overrides(state_timeout=STATE_TIMEOUT,
-                                                                      nominal_timeout=0.0))
+                                                                      nominal_timeout=0.0, control_period=5.0,
+                                                                      stale_state_rule="last_state"))
         helper = rclpy.create_node("filter_node_test_helper")
         ex = SingleThreadedExecutor()
         ex.add_node(filter_node)

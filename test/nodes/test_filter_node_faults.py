@@ -41,7 +41,10 @@ WAIT_S = 20.0
 
 @pytest.fixture(scope="module")
 def node_io(ros_isolation):
-    changes = {"fallback_command": [2.0, -2.0], "state_timeout": 60.0, "nominal_timeout": 0.0, "status_period": 0.1}
+    # last_state: the fallbacks are compared with the safest policy at the state as received (the default
+    # 'predict' rule is tested in test/runtime/test_runtime_stale.py); nominals come at the tests' own pace
+    changes = {"fallback_command": [2.0, -2.0], "state_timeout": 60.0, "nominal_timeout": 0.0, "status_period": 0.1,
+               "stale_state_rule": "last_state", "control_period": 5.0}
 
     def make():
         params = [p for p in overrides_from_file(DI_CONFIG, "safety_filter") if p.name not in changes]
