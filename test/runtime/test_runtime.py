@@ -185,6 +185,7 @@ def test_exception_in_filter_step_is_internal_error(filt, monkeypatch):
         raise RuntimeError("boom")
 
     monkeypatch.setattr(filt, "step", boom)
+    monkeypatch.setattr(filt, "step_with_state", boom)    # the fallback's evaluation (no commitment) too
     d = rt.on_nominal(U_NOM, 10.01)                       # must not raise
     assert d.status == Status.INTERNAL_ERROR
     assert "boom" in d.detail

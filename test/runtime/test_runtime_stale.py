@@ -68,7 +68,14 @@ def test_stale_state_is_filtered_at_the_predicted_state(filt, monkeypatch):
         seen.append(np.array(x, float))
         return step(x, *a, **k)
 
+    step_with_state = filt.step_with_state
+
+    def spy_with_state(state, x, *a, **k):     # the fallback's evaluation, without committing state
+        seen.append(np.array(x, float))
+        return step_with_state(state, x, *a, **k)
+
     monkeypatch.setattr(filt, "step", spy)
+    monkeypatch.setattr(filt, "step_with_state", spy_with_state)
     d = rt.on_nominal(np.array([0.5, 0.0]), 10.7)              # 0.7 s > state_timeout: stale
     assert d.status == Status.STALE_STATE and d.fallback and d.fallback_rule == "policy_predicted"
     x_ref = _di_exact(X_NEAR, 10.0, sent, 10.7)
