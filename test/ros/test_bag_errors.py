@@ -131,7 +131,7 @@ def test_command_line_exit_code_and_no_traceback(tmp_path):
     """The installed entry point's path (a fresh interpreter), on a truncated bag."""
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(GOLDEN.read_bytes()[:5000])
-    proc = subprocess.run([sys.executable, "-m", "plcbf_ros.replay.offline", str(cut)], cwd=REPO,
+    proc = subprocess.run([sys.executable, "-m", "plcbf_ros.replay", str(cut)], cwd=REPO,
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2, proc.stderr
     assert proc.stdout == "" and proc.stderr.count("\n") == 1 and "Traceback" not in proc.stderr
