@@ -108,6 +108,10 @@ class Decision:
     # 'policy_last_state' (at the last good state as received), 'safe_action' (the model's, past the
     # horizon), 'command' (fallback_command)
     fallback_rule: str = ""
+    # header stamps (s) of the state and obstacle messages this decision used (None: unstamped or none):
+    # the replay picks the very messages by them (replay/offline.py)
+    state_stamp: Optional[float] = None
+    obstacles_stamp: Optional[float] = None
 
     @property
     def level(self) -> int:
@@ -148,6 +152,8 @@ def decision_values(d: Decision, u, policy_names) -> dict:
         values["fallback_rule"] = d.fallback_rule or "command"
     values["state_age_s"] = "n/a" if d.state_age is None else float(d.state_age)
     values["state_predicted"] = bool(d.predicted)
+    values["state_stamp"] = "n/a" if d.state_stamp is None else float(d.state_stamp)
+    values["obstacles_stamp"] = "n/a" if d.obstacles_stamp is None else float(d.obstacles_stamp)
     return values
 
 
@@ -295,6 +301,7 @@ class FilterRuntime:
         self.mode = mode
         self.plausibility = Plausibility() if plausibility is None else plausibility
         self.state_stamp: Optional[float] = None    # header stamp of the last good state (None: unstamped)
+        self.obstacles_stamp: Optional[float] = None    # and of the last good obstacle set
         self.predictor = None
         self.stale_state_rule = stale_state_rule
         spec = safety_filter.spec
@@ -335,6 +342,8 @@ class FilterRuntime:
                 inp.stamp = t                 # untimed (e.g. a static map): kept on the new time line
         if "state" in dropped:
             self.state_stamp = None
+        if "obstacles" in dropped:
+            self.obstacles_stamp = None
         if self.last_nominal_stamp is not None:
             self.last_nominal_stamp = t      # the nominal timeout counts from the jump
         self.last_clock_jump = (f"time jumped {'back' if back else 'ahead'} {abs(t - last):.3f} s "
@@ -386,7 +395,8 @@ class FilterRuntime:
                                        self.default_friction if mu is None else mu))
         return (xp, age, True) if np.all(np.isfinite(xp)) else (x, age, False)
 
-    def on_obstacles(self, obstacles, t: float):
+    def on_obstacles(self, obstacles, t: float, stamp: Optional[float] = None):
+        """A cloud received at node time t; ``stamp``: its header time (None or <= 0: unstamped)."""
         self._clock(t)
         obs = np.asarray(obstacles, float).reshape(-1, 7)
         bad = ~np.isfinite(obs)
@@ -400,6 +410,7 @@ class FilterRuntime:
             self._bad("obstacles", Status.BAD_CLOUD, why)
             return
         self._good("obstacles", obs, t)
+        self.obstacles_stamp = None if stamp is None or stamp <= 0 else float(stamp)
 
     def on_friction(self, mu: float, t: float):
         self._clock(t)
@@ -603,6 +614,7 @@ class FilterRuntime:
             except Exception as exc:
                 d = self.fallback(Status.INTERNAL_ERROR, f"filter step raised {exc!r}", u_nom, t)
         d.mode = self.mode
+        d.state_stamp, d.obstacles_stamp = self.state_stamp, self.obstacles_stamp
         self.last_decision = d
         self._note_sent(d, t)
         return d

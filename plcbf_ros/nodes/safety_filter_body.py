@@ -293,7 +293,8 @@ class SafetyFilterBody:
         if t is None:
             return
         try:
-            self.runtime.on_obstacles(conv.obstacles_from_cloud(msg), t)
+            stamp = msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec
+            self.runtime.on_obstacles(conv.obstacles_from_cloud(msg), t, stamp)
         except conv.MessageError as exc:
             self._input_error("obstacles", exc, Status.NONFINITE_SNAPSHOT)
 

@@ -180,6 +180,7 @@ def compare(bag_path, params_path=None, tol: float = 1e-9, overrides=None, max_p
     mu = 1.0
     seq = {"/state": [], "/obstacles": [], "/friction": []}    # every recorded value of these, in order
     times = {topic: [] for topic in seq}                        # and their log times
+    by_stamp = {"/state": {}, "/obstacles": {}}    # header stamp (s) -> index in seq (the last with it)
     inputs = {}           # nominal (exact floats) -> [(log time, latest index in seq per topic, plan, path)]
     nominals = []         # every recorded nominal, in order
     recorded = []         # (log time, nominal, cmd, selected policy) of the node's ok answers
@@ -196,6 +197,8 @@ def compare(bag_path, params_path=None, tol: float = 1e-9, overrides=None, max_p
         if topic in seq:
             seq[topic].append({"/state": x, "/obstacles": obstacles, "/friction": mu}[topic])
             times[topic].append(t)
+            if topic in by_stamp:
+                by_stamp[topic][msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec] = len(seq[topic]) - 1
         elif topic == "/nominal_cmd":
             key = tuple(float(v) for v in conv.command_from_msg(msg, filt.m))
             nominals.append(key)
@@ -211,8 +214,9 @@ def compare(bag_path, params_path=None, tol: float = 1e-9, overrides=None, max_p
                 answered.add(key)
                 node_dropped += int(float(vals.get("nominal_dropped_now", 0) or 0))   # overtaken (overload policy)
                 if vals.get("status_code") == "0" and vals.get("mode", "filter") == "filter":
+                    used = (_stamp(vals.get("state_stamp")), _stamp(vals.get("obstacles_stamp")))
                     recorded.append((t, key, np.array([float(v) for v in vals["cmd"].split(",")]),
-                                     vals.get("selected_policy")))
+                                     vals.get("selected_policy"), used))
 
     def step(u_nom, ks, plan, path):
         xk, obstacles = seq["/state"][ks[0]], seq["/obstacles"][ks[1]]
@@ -229,13 +233,18 @@ def compare(bag_path, params_path=None, tol: float = 1e-9, overrides=None, max_p
                     max_policy_mismatches=max_policy_mismatches, max_missing=max_missing)
     # The node's OK commands (fallbacks depend on its input timing, not on the filter), each against the
     # newest arrival of its nominal value recorded before the answer (a value can recur), else the first.
-    for i, (t, u_nom, u_node, policy) in enumerate(recorded):
+    for i, (t, u_nom, u_node, policy, used) in enumerate(recorded):
         arrivals = inputs.get(u_nom, [])
         if not arrivals:
             report.unmatched_nominal += 1
             continue
         before = [inp for inp in arrivals if inp[0] <= t]     # a busy recorder can log the answer first
         _, latest, plan, path = before[-1] if before else arrivals[0]
+        # The node names the state and obstacle messages it used by their header stamps: take those.
+        latest = list(latest)
+        for j, (topic, stamp) in enumerate(zip(("/state", "/obstacles"), used)):
+            latest[j] = by_stamp[topic].get(stamp, latest[j])
+        latest = tuple(latest)
         rep = step(u_nom, latest, plan, path)
         if not fits(u_node, policy, rep):
             other = next((r for r in (step(u_nom, ks, plan, path) for ks in _neighbours(latest, seq, times, t))
@@ -258,6 +267,14 @@ def compare(bag_path, params_path=None, tol: float = 1e-9, overrides=None, max_p
     report.dropped_by_node = node_dropped
     report.missing_outputs = max(0, unanswered - node_dropped)    # the node's own drops are not missing
     return report
+
+
+def _stamp(value):
+    """A header stamp reported in /diagnostics ('n/a', absent or unparsable: None)."""
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        return None
 
 
 def _neighbours(latest, seq, times, t_answer):

@@ -114,3 +114,36 @@ def test_a_nominal_the_node_reported_overtaken_is_not_missing(tmp_path, di_shipp
     assert report.compared == 2 and report.matched == 2
     assert report.missing_outputs == missing and report.dropped_by_node == dropped_now
     assert report.passed == (missing == 0), report.summary()
+
+
+@pytest.mark.parametrize("named", [True, False])
+def test_the_state_the_node_names_by_its_stamp_is_the_one_replayed(tmp_path, di_shipped, named):
+    """Six states logged before the nominal; the node (long behind) answered with the first. Its
+    /diagnostics name that state's header stamp (``state_stamp``), and the replay takes that message:
+    identical. Without the stamp ('n/a') the first state lies beyond the realignment window (two back)
+    and the command is a difference."""
+    cfg = tmp_path / "cfg"
+    cfg.mkdir()
+    shutil.copy(CONFIG / "double_integrator.yaml", cfg / "params.yaml")
+    shutil.copy(CONFIG / "double_integrator_library.yaml", cfg / "double_integrator_library.yaml")
+    snap = make_snapshot(OBSTACLE, 1.0, di_shipped.spec.max_obstacles)
+    states = [X_OLD + np.array([0.15 * k, 0.0, 0.0, 0.0]) for k in range(6)]
+    stamps_ns = [1_000_000_000 * (k + 1) + 250_000_000 for k in range(6)]
+    u, info = di_shipped.step(states[0], snap, U_NOM)
+    u_last = np.asarray(di_shipped.step(states[-1], snap, U_NOM)[0])
+    assert np.max(np.abs(np.asarray(u) - u_last)) > 1e-6       # the states give different commands
+    values = {"status_code": int(info.status), "nominal": U_NOM, "cmd": np.asarray(u),
+              "selected_policy": di_shipped.policy_names[int(info.selected)],
+              "state_stamp": stamps_ns[0] * 1e-9 if named else "n/a", "obstacles_stamp": 0.5 if named else "n/a"}
+    path = tmp_path / "run.mcap"
+    with BagWriter(path) as bag:
+        bag.add_metadata(RUN_METADATA, run_metadata("double_integrator", cfg / "params.yaml", -1))
+        bag.write_msg("/obstacles", conv.obstacles_to_cloud(OBSTACLE, "map", 500_000_000), 1)
+        for k, (x, ns) in enumerate(zip(states, stamps_ns)):
+            bag.write_msg("/state", conv.joint_state_from_state(x, NAMES, ns), 2 + k)
+        bag.write_msg("/nominal_cmd", conv.command_to_msg(U_NOM), 10)
+        bag.write_msg("/diagnostics", DiagnosticArray(status=[conv.diagnostic_status(
+            "safety_filter: PL-CBF safety filter", "/sf", 0, "ok", values)]), 11)
+    report = rp.compare(path)
+    assert report.compared == 1
+    assert report.passed == named and report.matched == int(named), report.summary()
