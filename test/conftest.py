@@ -8,12 +8,19 @@ raising would break every filter step.
 Missing ROS packages (rclpy, the message packages, rosbags, mcap_ros2) stop the session with one message
 saying what to install, unless ``PLCBF_TESTS_WITHOUT_ROS=1`` is set (test/required_packages.py).
 """
-from plcbf_ros.precision import enable_x64
+import os
+from pathlib import Path
+
+# One persistent XLA compilation cache for the session and every process it starts (nodes, launchers,
+# Ray workers inherit the environment): the same filter compiled again (another fixture, another node
+# start) is read back instead of compiled (~30 s for the quadrotor step). Inside the checkout, so a
+# clean clone starts empty; the tracing still runs each time.
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(Path(__file__).resolve().parents[1] / ".jax_cache"))
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
+
+from plcbf_ros.precision import enable_x64  # noqa: E402
 
 enable_x64()
-
-import os  # noqa: E402
-from pathlib import Path  # noqa: E402
 
 import pytest  # noqa: E402
 

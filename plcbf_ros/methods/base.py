@@ -9,6 +9,7 @@ replaced by the backup's own input, and the command is always finite and inside 
 from __future__ import annotations
 
 import dataclasses
+import threading
 import time
 from typing import NamedTuple
 
@@ -277,10 +278,9 @@ class HostFilter:
         """Run ``jitted(*args)`` (which returns _pack(pure(*args))) and unpack on the host: (u, FilterInfo),
         or with leaves=True the list of output leaves (methods that return more, e.g. their state)."""
         if self._layout is None:
-            shapes = jax.eval_shape(pure, *args)
-            self._layout = _layout_of(jax.tree_util.tree_leaves(shapes))
-        # One device-to-host copy of one flat buffer (13 separate leaves cost ~0.2 ms here).
-        flat = np.asarray(jitted(*args))
+            flat, self._layout = _first_call(jitted, pure, args)
+        else:    # One device-to-host copy of one flat buffer (13 separate leaves cost ~0.2 ms here).
+            flat = np.asarray(jitted(*args))
         return _unpack_leaves(flat, self._layout) if leaves else _unpack(flat, self._layout)
 
     def timed_step(self, x, snapshot, u_nom, plan=None, path=None):
@@ -290,9 +290,28 @@ class HostFilter:
         return u, info, (time.perf_counter() - t0) * 1e3
 
 
+_TRACED = threading.local()     # the layout _pack saw when it was last traced (on this thread)
+
+
+def _first_call(jitted, pure, args):
+    """(flat output, layout) of the first call of ``jitted`` (= _pack(pure(*args))).
+
+    The layout is the one _pack recorded while this call traced it, so the step is traced once; tracing
+    the large quadrotor step a second time (jax.eval_shape) cost ~5 s per filter. ``pure`` is traced
+    with eval_shape only when this call did not trace (jitted already traced elsewhere)."""
+    _TRACED.layout = None
+    flat = np.asarray(jitted(*args))
+    layout = _TRACED.layout
+    if layout is None or (layout[-1][1] if layout else 0) != flat.size:
+        layout = _layout_of(jax.tree_util.tree_leaves(jax.eval_shape(pure, *args)))
+    return flat, layout
+
+
 def _pack(out):
-    """(u, FilterInfo) -> one flat float buffer (bools and small ints are exact in it)."""
+    """(u, FilterInfo) -> one flat float buffer (bools and small ints are exact in it). At trace time it
+    records the leaves' layout for _first_call."""
     leaves = jax.tree_util.tree_leaves(out)
+    _TRACED.layout = _layout_of(leaves)
     dtype = jnp.result_type(float)
     return jnp.concatenate([jnp.ravel(leaf).astype(dtype) for leaf in leaves])
 

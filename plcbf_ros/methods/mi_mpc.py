@@ -90,7 +90,7 @@ from ..core import constraints
 from ..core.rollout import batched_values
 from ..core.snapshot import Snapshot
 from ..core.status import Status
-from .base import FilterInfo, FilterParams, FilterSpec, HostFilter, _all_finite, _context, _layout_of, _pack
+from .base import FilterInfo, FilterParams, FilterSpec, HostFilter, _all_finite, _context, _first_call, _pack
 from .contract import StepInputs
 
 
@@ -313,9 +313,9 @@ class MIMPCFilter(HostFilter):
         """The jitted part of a step (NumPy leaves): rollouts, H_i, pi_i(x) and the linearised rows."""
         args = self._inputs(x, snapshot, u_nom, plan, path)
         if self._an_layout is None:
-            shapes = jax.eval_shape(self._pure, *args)
-            self._an_layout = _layout_of(jax.tree_util.tree_leaves(shapes))
-        flat = np.asarray(self._analyze_packed(*args))
+            flat, self._an_layout = _first_call(self._analyze_packed, lambda *a: ((), self._pure(*a)), args)
+        else:
+            flat = np.asarray(self._analyze_packed(*args))
         leaves = [flat[a:b].reshape(shape) if dt is None else flat[a:b].reshape(shape).astype(dt)
                   for a, b, shape, dt in self._an_layout]
         return Analysis(*leaves)
