@@ -664,14 +664,15 @@ class DeadlineMonitor:
         'newest') that was older than this when the answer went out.
       stall_periods: k; a gap between two published commands longer than k x control_period is a stall.
       keepalive: s, the status timer's period: a gap that ends at, or starts from, a command of the status
-        timer (the nominal was stale; the timer repeats the fallback this often) is counted less this much,
-        so a silent planner is not taken for a stalled filter, while a frozen filter (its timer late too)
-        still is. A gap in the nominal stream with nominal_timeout 0 (no timer commands) reads as a stall:
-        the robot got no command.
+        timer (the nominal was stale; the timer repeats the fallback this often) is less this much when it
+        is judged a stall, so a silent planner is not taken for a stalled filter, while a frozen filter (its
+        timer late too) still is. A gap in the nominal stream with nominal_timeout 0 (no timer commands)
+        reads as a stall: the robot got no command.
 
     ``periods_without_cmd`` counts the control periods that passed with no new command, round(gap / period)
-    - 1 per gap: a frozen process cannot count the nominals its middleware never delivered (a publisher
-    keeps only its history depth for a reader that does not answer), but the gap shows them.
+    - 1 per gap, whatever the cause (a frozen filter or a silent planner): what the robot lived through. A
+    frozen process cannot count the nominals its middleware never delivered (a publisher keeps only its
+    history depth for a reader that does not answer), but the gap shows them.
     """
 
     def __init__(self, control_period: float, stall_periods: float = 5.0, window: int = STEP_WINDOW,
@@ -705,9 +706,8 @@ class DeadlineMonitor:
         if gap is not None:
             values["cmd_gap_ms"] = gap * 1e3
             self.longest_gap = max(self.longest_gap, gap)
+            self.periods_without_cmd += max(0, int(np.floor(gap / self.period + 0.5)) - 1)
             late = gap - (self.keepalive if timer or self._last_timer else 0.0)
-            if late > 0:
-                self.periods_without_cmd += max(0, int(np.floor(late / self.period + 0.5)) - 1)
             if late > self.stall_after:
                 stall = Stall(self._last, gap)
                 self.stalls.append(stall)

@@ -168,17 +168,28 @@ def test_deadline_misses_gaps_and_stalls():
 
 def test_a_silent_planner_is_not_a_stalled_filter():
     """The status timer repeats the fallback every keepalive s while the nominal is stale: those gaps, and the
-    one to the first answer after it, are not stalls; a timer command 1.5 s late (a frozen process) is."""
+    one to the first answer after it, are not stalls; a timer command 1.5 s late (a frozen process) is. The
+    periods without a command count every gap alike (what the robot saw)."""
     m = DeadlineMonitor(0.05, stall_periods=5, keepalive=0.5)
     m.on_command(1.0, sent=1.0)
     for t in (1.3, 1.8, 2.3):                             # nominal stale after 0.3 s: timer commands
         v = m.on_command(t)
     v = m.on_command(2.75, sent=2.74)                     # the planner is back
-    assert v["stalls"] == 0 and v["periods_without_cmd"] == 0
-    assert v["longest_cmd_gap_ms"] == pytest.approx(500.0)    # what the robot saw, all the same
+    assert v["stalls"] == 0
+    assert v["periods_without_cmd"] == 5 + 9 + 9 + 8      # round(gap / 0.05) - 1 for 0.3, 0.5, 0.5, 0.45 s
+    assert v["longest_cmd_gap_ms"] == pytest.approx(500.0)
     v = m.on_command(4.75)                                # the next timer command, 1.5 s after the last tick
     assert v["stalls"] == 1 and v["stall_s"] == pytest.approx(2.0)
-    assert v["periods_without_cmd"] == round(1.5 / 0.05) - 1
+    assert v["periods_without_cmd"] == 31 + round(2.0 / 0.05) - 1
+
+
+def test_a_freeze_ended_by_a_timer_command_counts_all_its_periods():
+    """A filter frozen 1.5 s after an answer; on resuming its overdue status timer fires before the queued
+    nominals are read: the gap ends at a timer command, and all its periods are still counted."""
+    m = DeadlineMonitor(0.05, stall_periods=5, keepalive=0.4)
+    m.on_command(2.0, sent=2.0)
+    v = m.on_command(3.51)
+    assert v["stalls"] == 1 and v["periods_without_cmd"] == round(1.51 / 0.05) - 1
 
 
 def test_step_p99_over_the_window():
