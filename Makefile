@@ -26,7 +26,7 @@ demo: $(STAMP)
 	$(PY) -m plcbf_ros.launch $(SCENARIO) --duration $(DEMO_DURATION)
 
 test: $(STAMP)
-	$(PY) -m pytest -q --durations=15 test
+	$(PY) -m pytest -q -n auto --dist loadscope --durations=15 test
 
 bench: $(STAMP)
 	$(PY) bench/filter_step.py --scenario double_integrator
