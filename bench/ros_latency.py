@@ -56,6 +56,7 @@ def collect_diagnostics(outfile: str) -> int:
     from diagnostic_msgs.msg import DiagnosticArray
 
     from plcbf_ros.nodes.common import qos_by_name
+    from plcbf_ros.runtime import given
 
     rclpy.init()
     node = rclpy.create_node("latency_bench_diagnostics")
@@ -63,7 +64,7 @@ def collect_diagnostics(outfile: str) -> int:
 
     def on_diag(msg):
         for st in msg.status:
-            vals = {kv.key: kv.value for kv in st.values}
+            vals = given({kv.key: kv.value for kv in st.values})
             if "solve_time_ms" in vals and "nominal" in vals:
                 got[vals["nominal"]] = (float(vals["solve_time_ms"]), _float_or_nan(vals.get("node_latency_ms")))
 

@@ -24,36 +24,67 @@ FILTER_KEYS = parameters.filter_keys()
 NODE_ONLY_KEYS = frozenset(parameters.names("node"))
 
 
-def _search_dirs(base_dir):
-    dirs = []
-    if base_dir is not None:
-        dirs.append(Path(base_dir))
-    dirs.append(Path.cwd())
-    dirs.append(Path.cwd() / "config")
-    dirs.append(Path(__file__).resolve().parents[2] / "config")   # source checkout
+# Where the shipped configs (config/*.yaml) are, besides the folders a caller names: the source checkout
+# (this file's package's parent), then an install's share/plcbf_ros/config: the ament index (colcon),
+# sys.prefix (a venv or system pip install), the user base (pip --user). setup.py installs them there.
+CHECKOUT_CONFIG = Path(__file__).resolve().parents[1] / "config"
+
+
+def shipped_config_dirs() -> list:
+    """The folders that may hold the shipped configs, in the order tried (existing or not)."""
+    import site
+    import sys
+
+    dirs = [CHECKOUT_CONFIG]
     try:
         from ament_index_python.packages import get_package_share_directory
 
         dirs.append(Path(get_package_share_directory("plcbf_ros")) / "config")
     except Exception:  # no ament index (plain Python use)
         pass
-    import sys
-
     dirs.append(Path(sys.prefix) / "share" / "plcbf_ros" / "config")
-    return dirs
+    user_base = getattr(site, "USER_BASE", None)
+    if user_base:
+        dirs.append(Path(user_base) / "share" / "plcbf_ros" / "config")
+    out = []
+    for d in dirs:
+        if d not in out:
+            out.append(d)
+    return out
+
+
+def _search_dirs(base_dir):
+    dirs = []
+    if base_dir is not None:
+        dirs.append(Path(base_dir))
+    dirs.append(Path.cwd())
+    dirs.append(Path.cwd() / "config")
+    return dirs + shipped_config_dirs()
 
 
 def resolve_path(name: str, base_dir=None, key: str = "library_file") -> Path:
-    """Resolve a file name: absolute, else relative to the config file, cwd, or the package share."""
-    p = Path(os.path.expanduser(name))
+    """Resolve a file name: absolute, else relative to ``base_dir`` (the config file's folder or the node's
+    config_dir), the working directory (and its config/), or the shipped configs (shipped_config_dirs).
+    A name starting with ``config/`` (as the README writes the shipped ones) is also looked up without it
+    in the shipped config folders, so ``load_filter("config/quadrotor.yaml")`` works outside the checkout."""
+    p = Path(os.path.expanduser(str(name)))
     if p.is_absolute():
         if p.is_file():
             return p
         raise ConfigError(f"{key}: file not found: {p}")
-    for d in _search_dirs(base_dir):
-        if (d / p).is_file():
-            return (d / p).resolve()
-    raise ConfigError(f"{key}: file '{name}' not found (looked in {[str(d) for d in _search_dirs(base_dir)]})")
+    dirs = _search_dirs(base_dir)
+    candidates = [d / p for d in dirs]
+    if p.parts[:1] == ("config",) and len(p.parts) > 1:
+        candidates += [d / Path(*p.parts[1:]) for d in shipped_config_dirs()]
+    for c in candidates:
+        if c.is_file():
+            return c.resolve()
+    hint = ""
+    if key == "library_file":
+        hint = ("; a relative library_file is looked up beside the node's config_dir first: start the node with "
+                "-p config_dir:=<the folder of your files> (ros2 run ... --ros-args --params-file f.yaml -p "
+                "config_dir:=$(dirname f.yaml)), or give an absolute path")
+    raise ConfigError(f"{key}: file '{name}' not found (looked in {[str(d) for d in dirs]}){hint}")
 
 
 def load_yaml(path, key: str = "file"):
@@ -224,6 +255,8 @@ def load_filter(path, node_name: str = "safety_filter", overrides=None):
     """Build a filter (any method) from a ROS 2 parameters file (its ``safety_filter: ros__parameters``
     block). ``overrides`` replace keys; an override of None removes the key."""
     path = Path(path)
+    if not path.is_file() and not path.is_absolute():
+        path = resolve_path(str(path), key="config")       # a shipped config named as in the README
     params = dict(node_parameters(load_yaml(path, key=str(path)), node_name, str(path)))
     for k, v in (overrides or {}).items():
         if v is None:

@@ -58,11 +58,23 @@ INTERVENTION_TOL = 1e-9
 
 
 def level_of(status: Status) -> int:
+    """OK for nominal operation; WARN for the filter's own fallbacks and for a node still waiting for its
+    first nominal command (a normal state at start-up, but a planner wired to the wrong topic looks the
+    same); ERROR for every input fault and internal error."""
     if status == Status.OK:
         return LEVEL_OK
-    if status in (Status.NO_SAFE_POLICY, Status.QP_INFEASIBLE):
+    if status in (Status.NO_SAFE_POLICY, Status.QP_INFEASIBLE, Status.WAITING_FOR_NOMINAL):
         return LEVEL_WARN
     return LEVEL_ERROR
+
+
+def status_line(status: Status, detail: str) -> str:
+    """'<reason>: <detail>' for a log line, without repeating the reason where the detail already starts
+    with it (the filter step's details do)."""
+    reason = status.reason
+    if not detail or detail == reason:
+        return reason
+    return detail if detail.startswith(reason) else f"{reason}: {detail}"
 
 
 class StatusLog:
@@ -84,6 +96,14 @@ class StatusLog:
         if level == LEVEL_OK:
             return "recovered"
         return "warn" if level == LEVEL_WARN else "error"
+
+
+# The detail of a filter step's status (what /diagnostics' message says; the reason is its own key).
+_STEP_DETAILS = {
+    Status.OK: "ok: policy '{name}'",
+    Status.NO_SAFE_POLICY: "no policy certified (H_T <= 0 for all): the QP with policy '{name}', the largest H_T",
+    Status.QP_INFEASIBLE: "no input in the box meets policy '{name}''s CBF constraint: its own control applied",
+}
 
 
 @dataclasses.dataclass
@@ -155,6 +175,50 @@ def decision_values(d: Decision, u, policy_names) -> dict:
     values["state_stamp"] = "n/a" if d.state_stamp is None else float(d.state_stamp)
     values["obstacles_stamp"] = "n/a" if d.obstacles_stamp is None else float(d.obstacles_stamp)
     return values
+
+
+# Every key of the safety filter's /diagnostics values, in the order published, besides one
+# ``H.<policy>`` and one ``volume.<policy>`` per policy (diagnostic_keys). Every message carries all of
+# them, a command answer or a status-timer tick alike; a key without a value in a message reads 'n/a'
+# (a monitor's rows keep their places; given() takes the 'n/a' out again for a reader).
+DIAGNOSTIC_KEYS = (
+    "status_code", "reason", "method", "active", "nominal_dropped", "messages_unreadable", "clock_jumps",
+    "last_clock_jump",
+    # runtime.DeadlineMonitor: cumulative, then per command
+    "deadline_misses", "periods_without_cmd", "longest_cmd_gap_ms", "stalls", "step_ms_p99", "last_stall",
+    "control_period_s", "cmd_gap_ms", "stall_s", "stall_start_s", "deadline_met", "answer_age_ms",
+    # decision_values
+    "selected_policy", "intervening", "intervention_norm", "fallback", "qp_feasible", "verify_scale", "mode",
+    "shadow_cmd", "shadow_intervening", "fallback_rule", "state_age_s", "state_predicted", "state_stamp",
+    "obstacles_stamp",
+    # the nominal counters of an answer (nodes/safety_filter_body.py _count_nominals)
+    "nominal_received", "nominal_dropped_now", "nominal_rate_hz", "answer_rate_hz",
+    # a filter step's
+    "obstacles_dropped", "path_points", "solve_time_ms", "node_latency_ms", "no_safe_policy",
+    "cmd", "nominal",
+)
+NOT_GIVEN = "n/a"
+
+
+def diagnostic_keys(policy_names) -> tuple:
+    """DIAGNOSTIC_KEYS and the per-policy ones (``H.<name>``, ``volume.<name>``), in the order published."""
+    i = DIAGNOSTIC_KEYS.index("cmd")
+    return (DIAGNOSTIC_KEYS[:i] + tuple(f"H.{n}" for n in policy_names) + tuple(f"volume.{n}" for n in policy_names)
+            + DIAGNOSTIC_KEYS[i:])
+
+
+def every_key(values: dict, keys) -> dict:
+    """``values`` on the key set ``keys`` (diagnostic_keys): in that order, 'n/a' where a key has no value.
+    A key outside ``keys`` is kept at the end (a new key missing from DIAGNOSTIC_KEYS; the tests catch it)."""
+    out = {k: values.get(k, NOT_GIVEN) for k in keys}
+    out.update((k, v) for k, v in values.items() if k not in out)
+    return out
+
+
+def given(values: dict) -> dict:
+    """The values of one /diagnostics status that are given ('n/a' left out): what a reader tests keys on
+    (``"cmd" in given(v)``: a published command)."""
+    return {k: v for k, v in values.items() if v != NOT_GIVEN}
 
 
 def mode_level(mode: str, status: Status) -> int:
@@ -601,10 +665,9 @@ class FilterRuntime:
                 u, info = self.filter.step(x, snap, u_in, self._plan(t), path)
                 ms = (time.perf_counter() - t0) * 1e3
                 status = Status(int(info.status))
-                detail = status.reason
-                if status == Status.OK:
-                    detail = f"ok: policy '{self.filter.policy_names[int(info.selected)]}'"
-                elif bad_nominal:
+                name = self.filter.policy_names[int(info.selected)]
+                detail = _STEP_DETAILS.get(status, status.reason).format(name=name)
+                if bad_nominal and status != Status.OK:
                     detail = "nominal command unusable (size or non-finite); selected policy's control applied"
                 d = Decision(self._finite(u), status, detail, info, ms, None if bad_nominal else u_in,
                              self.obstacles_dropped, 0 if path is None else min(len(path), self.filter.spec.max_path),
@@ -627,8 +690,10 @@ class FilterRuntime:
         self._clock(t)
         if self.timeouts["nominal"] > 0 and (self.last_nominal_stamp is None
                                              or t - self.last_nominal_stamp > self.timeouts["nominal"]):
-            if self.last_nominal_stamp is None:
-                return None, Status.STALE_NOMINAL, "waiting for the first nominal command"
+            if self.last_nominal_stamp is None:      # idle, not a fault: nothing to publish yet
+                problem = self.input_problem(t)
+                note = "" if problem is None else f" (meanwhile: {status_line(*problem)})"
+                return None, Status.WAITING_FOR_NOMINAL, f"waiting for the first nominal command{note}"
             d = self.fallback(Status.STALE_NOMINAL,
                               f"nominal is {t - self.last_nominal_stamp:.3f} s old "
                               f"(nominal_timeout {self.timeouts['nominal']} s)", t=t)

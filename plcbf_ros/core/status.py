@@ -13,6 +13,7 @@ class Status(enum.IntEnum):
     NONFINITE_NOMINAL = 3     # nominal command had NaN/Inf; selected policy's control used as nominal
     NONFINITE_STATE = 4       # state had NaN/Inf: fallback command
     NONFINITE_SNAPSHOT = 5    # obstacles/friction had NaN/Inf: fallback command
+    WAITING_FOR_NOMINAL = 9   # no nominal command received yet (status timer only; nothing published)
     STALE_STATE = 10
     STALE_OBSTACLES = 11
     STALE_FRICTION = 12
@@ -43,6 +44,7 @@ _REASONS = {
     Status.NONFINITE_NOMINAL: "non-finite nominal",
     Status.NONFINITE_STATE: "non-finite state",
     Status.NONFINITE_SNAPSHOT: "non-finite obstacles or friction",
+    Status.WAITING_FOR_NOMINAL: "waiting for nominal",
     Status.STALE_STATE: "stale state",
     Status.STALE_OBSTACLES: "stale obstacles",
     Status.STALE_FRICTION: "stale friction",

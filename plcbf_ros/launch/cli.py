@@ -33,6 +33,7 @@ from .children import (Interrupted, NodeFailure, check_nodes, not_ready, signals
                               stop_nodes)
 from .report import Progress, command_accounting, deadline_summary, progress_line, status_counts, summary_lines
 from .metadata import RUN_METADATA, run_metadata
+from ..runtime import given
 
 EXIT_OK, EXIT_COLLIDED, EXIT_FAILED = 0, 1, 3
 FLUSH_PERIOD_S = 0.5       # the recorder's chunk is written to disk this often (BagWriter.flush)
@@ -80,7 +81,7 @@ def _input_box(params: Path):
 def _diag_values(msg) -> dict:
     for st in msg.status:
         if "safety_filter" in st.name or "PL-CBF" in st.name:
-            return {kv.key: kv.value for kv in st.values} | {"_level": st.level[0] if isinstance(st.level, bytes) else int(st.level)}
+            return given({kv.key: kv.value for kv in st.values}) | {"_level": st.level[0] if isinstance(st.level, bytes) else int(st.level)}
     return {}
 
 

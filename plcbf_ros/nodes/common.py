@@ -228,13 +228,45 @@ def spin_skipping_unreadable(ex, node) -> None:
                                     "writing?", throttle_duration_sec=2.0)
 
 
+def params_file_problem(args) -> str | None:
+    """What is wrong with a ``--params-file`` of the ROS arguments in ``args`` (sys.argv when None), or
+    None: rcl reports a missing or unreadable file as a 16-line RCLError traceback; this says it in one line."""
+    args = sys.argv if args is None else list(args)
+    for i, a in enumerate(args):
+        if a == "--params-file" or a.startswith("--params-file="):
+            path = a.partition("=")[2] if "=" in a else (args[i + 1] if i + 1 < len(args) else "")
+            if not path:
+                return "--params-file: no file given"
+            if not os.path.isfile(path):
+                return f"--params-file {path}: no such file"
+            if not os.access(path, os.R_OK):
+                return f"--params-file {path}: not readable"
+    return None
+
+
+def init_or_report(args=None) -> bool:
+    """rclpy.init(args); False (after one line on stderr) where the ROS arguments are bad: a missing params
+    file, or anything else rcl refuses (its first line, no traceback). The caller then exits with 2."""
+    name = os.path.splitext(os.path.basename(sys.argv[0] or "node"))[0]
+    problem = params_file_problem(args)
+    if problem is None:
+        try:
+            rclpy.init(args=args)
+            return True
+        except RuntimeError as exc:       # rclpy's RCLError: e.g. a params file rcl cannot parse
+            problem = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+    print(f"[{name}] startup failed: {problem}", file=sys.stderr, flush=True)
+    return False
+
+
 def spin_main(make_node, args=None, executor="single") -> int:
     """jazzy-style main: init, spin, catch Ctrl-C / external shutdown, destroy, try_shutdown.
 
     executor: 'single', 'events', 'lean' (nodes/lean_spin.py, spins the node in this thread with
     its ``lean_policy``) or a function node -> one of those (a node parameter).
     """
-    rclpy.init(args=args)
+    if not init_or_report(args):
+        return 2
     node = None
     code = 0
     try:

@@ -25,7 +25,8 @@ from .. import parameters as schema
 from ..config import ConfigError, build_filter, NODE_ONLY_KEYS
 from ..core.status import Status
 from ..ros import conversions as conv
-from ..runtime import DeadlineMonitor, Decision, FilterRuntime, Plausibility, StatusLog, decision_values
+from ..runtime import (DeadlineMonitor, Decision, FilterRuntime, Plausibility, StatusLog, decision_values,
+                       diagnostic_keys, every_key, status_line)
 from .common import (StartupError, declare_schema, integers_as_doubles, now_s, parameters_as_dict, plain_value,
                      qos_by_name, set_realtime_priority)
 
@@ -398,6 +399,8 @@ class SafetyFilterBody:
             self.pub_diag.publish(self._diagnostics(Status.OK, "inactive (lifecycle): no cmd published", None))
             return
         decision, status, detail = self.runtime.periodic(t)
+        if status == Status.WAITING_FOR_NOMINAL:      # name the topic: a planner on another one is the usual cause
+            detail = detail.replace("nominal command", f"nominal command on {self._nominal_sub.topic_name}", 1)
         if decision is not None:
             self._publish(decision)
         else:
@@ -463,9 +466,9 @@ class SafetyFilterBody:
         throttle = float(self.cfg["warn_throttle"])
         change = self._status_log.update(d.status)     # log transitions only; /diagnostics carries the state
         if change == "warn":      # one call site per severity (rclpy requires it); throttled against flapping
-            self.get_logger().warn(f"{d.status.reason}: {d.detail}", throttle_duration_sec=throttle)
+            self.get_logger().warn(status_line(d.status, d.detail), throttle_duration_sec=throttle)
         elif change == "error":
-            self.get_logger().error(f"{d.status.reason}: {d.detail}", throttle_duration_sec=throttle)
+            self.get_logger().error(status_line(d.status, d.detail), throttle_duration_sec=throttle)
         elif change == "recovered":
             self.get_logger().info(f"recovered: {d.detail}", throttle_duration_sec=throttle)
         self.pub_sel.publish(String(data=what["selected_policy"]))
@@ -489,11 +492,20 @@ class SafetyFilterBody:
                     self.pub_markers.publish(markers)
                     self.pub_path.publish(conv.path_from_positions(pos[sel], frame, stamp))
 
+    def _diagnostic_keys(self) -> tuple:
+        names = tuple(self.filter.policy_names)
+        if getattr(self, "_keys_for", None) != names:
+            self._keys_for, self._keys = names, diagnostic_keys(names)
+        return self._keys
+
     def _diagnostics(self, status: Status, detail: str, d, u=None, latency=None, what=None) -> DiagnosticArray:
+        """One DiagnosticArray on the node's fixed key set (runtime.diagnostic_keys): a status-timer tick
+        (``d`` None) carries the keys of a command answer too, 'n/a' where it has no value."""
         from .. import runtime as rt
 
         values = {"status_code": int(status), "reason": status.reason,
                   "method": getattr(self.filter, "method", "pl_cbf"), "active": self.active,
+                  "mode": self.runtime.mode, "nominal_received": int(getattr(self, "nominal_received", 0)),
                   "nominal_dropped": int(getattr(self, "nominal_dropped", 0)),
                   "messages_unreadable": int(getattr(self, "messages_unreadable", 0)),
                   "clock_jumps": int(self.runtime.clock_jumps)}
@@ -517,11 +529,12 @@ class SafetyFilterBody:
             values["cmd"] = [float(v) for v in u]
         if d is not None and d.u_nom is not None:
             values["nominal"] = [float(v) for v in d.u_nom]
-        msg = DiagnosticArray()
-        msg.header.stamp = self.get_clock().now().to_msg()
         late = "stall_s" in values or values.get("deadline_met") is False
         if "stall_s" in values:
             detail = f"{detail}; STALL: {self.deadlines.stalls[-1].describe()}"
+        values = every_key(values, self._diagnostic_keys())
+        msg = DiagnosticArray()
+        msg.header.stamp = self.get_clock().now().to_msg()
         msg.status = [conv.diagnostic_status(f"{self.get_name()}: {METHOD_TITLES.get(values['method'], values['method'])} safety filter", self.get_fully_qualified_name(),
                                              max(rt.mode_level(self.runtime.mode, status),
                                                  rt.LEVEL_OK if self.active and not late else rt.LEVEL_WARN),

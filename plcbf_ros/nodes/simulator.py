@@ -166,7 +166,10 @@ def main(args=None) -> int:
 
     configure_cpu_runtime()
     enable_x64()                 # the world's JAX dynamics integrate in float64
-    rclpy.init(args=args)
+    from .common import init_or_report
+
+    if not init_or_report(args):
+        return 2
     node = None
     try:
         node = SimulatorNode()

@@ -23,6 +23,7 @@ from typing import Optional
 import numpy as np
 
 from ..launch.metadata import RUN_METADATA
+from ..runtime import given
 
 
 class ReplayError(ValueError):
@@ -207,7 +208,7 @@ def compare(bag_path, params_path=None, tol: float = 1e-9, overrides=None, max_p
                 inputs.setdefault(key, []).append((t, latest, plan, path))
         elif topic == "/diagnostics":
             for st in msg.status:
-                vals = {kv.key: kv.value for kv in st.values}
+                vals = given({kv.key: kv.value for kv in st.values})
                 if "nominal" not in vals or "cmd" not in vals:
                     continue
                 key = tuple(float(v) for v in vals["nominal"].split(","))

@@ -41,6 +41,7 @@ from typing import Optional
 
 import numpy as np
 
+from ..runtime import given
 from .offline import RUN_METADATA, TOPIC_TYPES, Difference, Report, ReplayError, check_topics
 from .session import (Answer, Session, parse_answer, play, ros_context, ros_value,  # noqa: F401
                       spawn as spawn_node, stop as stop_node, wait_ready, write_params_file)
@@ -143,7 +144,7 @@ def read_episode(bag):
         t0 = t if t0 is None else t0
         if _topic == "/diagnostics":
             for st in msg.status:
-                a = parse_answer(t, {kv.key: kv.value for kv in st.values})
+                a = parse_answer(t, given({kv.key: kv.value for kv in st.values}))
                 if a is not None:
                     answers.append(a)
     return messages, nominals, answers, t0

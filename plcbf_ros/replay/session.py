@@ -18,6 +18,7 @@ from typing import Optional
 
 import numpy as np
 
+from ..runtime import given
 from .offline import TOPIC_TYPES, ReplayError
 
 PREROLL_S = 1.0             # bag seconds of /clock before the first message (the node's clock starts there)
@@ -154,7 +155,7 @@ class Session:
             if not st.name.endswith("safety filter"):
                 continue
             self.stamps.append(msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec)
-            a = parse_answer(now, {kv.key: kv.value for kv in st.values})
+            a = parse_answer(now, given({kv.key: kv.value for kv in st.values}))
             if a is not None:
                 self.answers.append(a)
 

@@ -152,7 +152,7 @@ def test_bag_replays_with_the_parameters_it_records(launched, capsys):
 def test_diagnostics_say_whether_the_command_was_changed(bag_messages):
     diags = [{kv.key: kv.value for kv in st.values} for topic, _, _, msg in bag_messages if topic == "/diagnostics"
              for st in msg.status]
-    answered = [d for d in diags if "nominal" in d and "cmd" in d]
+    answered = [d for d in diags if d.get("nominal", "n/a") != "n/a" and d.get("cmd", "n/a") != "n/a"]
     assert answered
     for d in answered:
         changed = max(abs(float(a) - float(b)) for a, b in zip(d["cmd"].split(","), d["nominal"].split(",")))

@@ -152,10 +152,10 @@ def test_node_on_sim_time_recovers_from_a_backward_jump(ros_isolation):
                 spin_until(lambda: n["state"].stamp == t and n["obstacles"].stamp == t, "inputs")
 
         def answer():
-            before = len(cmds), sum("cmd" in d for d in diags)
+            before = len(cmds), sum(d.get("cmd", "n/a") != "n/a" for d in diags)
             pubs["nominal"].publish(conv.command_to_msg(U_NOM))
-            spin_until(lambda: len(cmds) > before[0] and sum("cmd" in d for d in diags) > before[1], "answer")
-            return cmds[-1], [d for d in diags if "cmd" in d][-1]
+            spin_until(lambda: len(cmds) > before[0] and sum(d.get("cmd", "n/a") != "n/a" for d in diags) > before[1], "answer")
+            return cmds[-1], [d for d in diags if d.get("cmd", "n/a") != "n/a"][-1]
 
         at(100.0)
         u, d = answer()

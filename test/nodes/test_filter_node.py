@@ -129,7 +129,8 @@ class Harness:
 
 
 def _has_key(st, key):
-    return any(kv.key == key for kv in st.values)
+    """Whether the status gives ``key`` a value (every message carries every key; 'n/a': none)."""
+    return any(kv.key == key and kv.value != "n/a" for kv in st.values)
 
 
 def _values(st):

@@ -87,7 +87,7 @@ def _answer(io, n_cmd, n_diag):
     carrying the values its diagnostic reports."""
     for d in io["diags"][n_diag:]:
         v = _values(d)
-        if "cmd" in v and v["status_code"] != str(int(Status.STALE_NOMINAL)):
+        if v.get("cmd", "n/a") != "n/a" and v["status_code"] != str(int(Status.STALE_NOMINAL)):
             published = [c for c in io["cmds"][n_cmd:] if ",".join(repr(float(x)) for x in c) == v["cmd"]]
             return (published[0], d) if published else None
     return None
@@ -152,10 +152,10 @@ def test_stale_nominal_makes_the_status_timer_publish_the_fallback(node_io, di_s
         # no further nominal: once it is 0.3 s old (node clock) the timer publishes a command by itself
         stale = str(int(Status.STALE_NOMINAL))
         node_io["spin_until"](lambda: len(node_io["cmds"]) > n_cmd and any(
-            "cmd" in _values(d) and _values(d)["status_code"] == stale for d in node_io["diags"][n_diag:]),
+            _values(d).get("cmd", "n/a") != "n/a" and _values(d)["status_code"] == stale for d in node_io["diags"][n_diag:]),
             "the timer's fallback command")
         timer_cmd = node_io["cmds"][n_cmd]
-        diag = next(d for d in node_io["diags"][n_diag:] if "cmd" in _values(d))
+        diag = next(d for d in node_io["diags"][n_diag:] if _values(d).get("cmd", "n/a") != "n/a")
     finally:
         node.set_parameters([Parameter("nominal_timeout", value=0.0)])
     v = _values(diag)
@@ -168,7 +168,7 @@ def test_stale_nominal_makes_the_status_timer_publish_the_fallback(node_io, di_s
     assert v["selected_policy"] == di_shipped.policy_names[best] == "stop"
     assert v["fallback"] == "True" and v["qp_feasible"] == "n/a"
     assert v["intervening"] == "True" and v["intervention_norm"] == "n/a"      # no nominal to compare with
-    assert "nominal" not in v
+    assert v["nominal"] == "n/a"
 
 
 def test_a_runtime_that_raises_gives_internal_error_and_the_clipped_fallback_command(node_io, monkeypatch):

@@ -69,7 +69,7 @@ def test_lean_loop_filters_with_the_newest_state_first_and_defers_the_diagnostic
     cmds, diags = [], []
     helper.create_subscription(Float64MultiArray, "cmd", lambda m: cmds.append(np.array(m.data)), 50)
     helper.create_subscription(DiagnosticArray, "/diagnostics", lambda m: diags.extend(
-        s for s in m.status if s.hardware_id == FQN and any(kv.key == "cmd" for kv in s.values)), 50)
+        s for s in m.status if s.hardware_id == FQN and any(kv.key == "cmd" and kv.value != "n/a" for kv in s.values)), 50)
     pub_state = helper.create_publisher(JointState, "state", 10)
     pub_obs = helper.create_publisher(PointCloud2, "obstacles", 10)
     pub_nom = helper.create_publisher(Float64MultiArray, "nominal_cmd", 10)

@@ -74,9 +74,9 @@ def _command(h, x=X_NEAR, stamp=None):
     msg = Float64MultiArray()
     msg.data = array.array("d", U_NOM)
     h["nominal"].publish(msg)
-    h["spin_until"](lambda: len(h["cmds"]) > n_cmd and any(any(kv.key == "cmd" for kv in d.values)
+    h["spin_until"](lambda: len(h["cmds"]) > n_cmd and any(any(kv.key == "cmd" and kv.value != "n/a" for kv in d.values)
                                                            for d in h["diags"][n_diag:]), "cmd")
-    diag = next(d for d in h["diags"][n_diag:] if any(kv.key == "cmd" for kv in d.values))
+    diag = next(d for d in h["diags"][n_diag:] if any(kv.key == "cmd" and kv.value != "n/a" for kv in d.values))
     return h["cmds"][-1], {kv.key: kv.value for kv in diag.values}, diag
 
 

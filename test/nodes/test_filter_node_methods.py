@@ -92,14 +92,14 @@ def test_method_by_name_through_node(ctx, method):
         msg = Float64MultiArray()
         msg.data = array.array("d", U_NOM.tolist())
         pub_nom.publish(msg)
-        _spin_until(ex, lambda: cmds and any(any(kv.key == "cmd" for kv in d.values) for d in diags),
+        _spin_until(ex, lambda: cmds and any(any(kv.key == "cmd" and kv.value != "n/a" for kv in d.values) for d in diags),
                     "cmd and its diagnostics")
 
         cmd = cmds[-1]
         assert cmd.shape == (2,)
         assert np.all(np.isfinite(cmd))
         assert np.all(np.abs(cmd) <= A_MAX + 1e-12), cmd
-        diag = next(d for d in diags if any(kv.key == "cmd" for kv in d.values))
+        diag = next(d for d in diags if any(kv.key == "cmd" and kv.value != "n/a" for kv in d.values))
         v = _values(diag)
         assert v["method"] == method
         assert v["status_code"] in ("0", "1"), v          # filtered (OK or no certified policy), not a fault

@@ -89,8 +89,8 @@ def _send(h, key, msg):
 def _nominal(h, u):
     n = len(h["diags"])
     h["nominal"].publish(conv.command_to_msg(u))
-    h["spin_until"](lambda: any(any(kv.key == "cmd" for kv in d.values) for d in h["diags"][n:]), "diagnostics")
-    d = next(d for d in h["diags"][n:] if any(kv.key == "cmd" for kv in d.values))
+    h["spin_until"](lambda: any(any(kv.key == "cmd" and kv.value != "n/a" for kv in d.values) for d in h["diags"][n:]), "diagnostics")
+    d = next(d for d in h["diags"][n:] if any(kv.key == "cmd" and kv.value != "n/a" for kv in d.values))
     return {kv.key: kv.value for kv in d.values}
 
 

@@ -104,3 +104,22 @@ def test_invalid_parameter_value_makes_main_return_2(ros_isolation, capfd, monke
     err = capfd.readouterr().err
     assert code == 2, err
     assert f"[safety_filter] startup failed: {message}" in err and err.count("startup failed") == 1, err
+
+
+def test_a_missing_params_file_is_one_line_and_exit_2(tmp_path, ros_isolation):
+    missing = tmp_path / "no_such_params.yaml"
+    proc = subprocess.run([sys.executable, "-m", "plcbf_ros.nodes.safety_filter", "--ros-args", "--params-file",
+                           str(missing)], cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2, proc.stderr
+    assert proc.stderr == f"[safety_filter] startup failed: --params-file {missing}: no such file\n", proc.stderr
+
+
+def test_a_params_file_rcl_cannot_parse_is_reported_without_a_traceback(tmp_path, ros_isolation):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("a: [\n")
+    proc = subprocess.run([sys.executable, "-m", "plcbf_ros.nodes.safety_filter", "--ros-args", "--params-file",
+                           str(bad)], cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2, proc.stderr
+    ours = [ln for ln in proc.stderr.splitlines() if ln.startswith("[safety_filter] startup failed: ")]
+    assert len(ours) == 1 and "Couldn't parse params file" in ours[0], proc.stderr
+    assert "Traceback" not in proc.stderr

@@ -79,13 +79,13 @@ def _run(policy: str, loop: str):
             pub_nom.publish(conv.command_to_msg([0.01 * (i + 1), 0.0]))
         until(lambda: len(seen) == QUEUED[policy], "the nominals on the wire", spin_filter=False)
         time.sleep(0.5)          # the same delivery reaches the filter's reader (a bound, not a timing assert)
-        answered = lambda: sum("cmd" in d for d in diags)                # noqa: E731
+        answered = lambda: sum(d.get("cmd", "n/a") != "n/a" for d in diags)                # noqa: E731
         until(lambda: answers and answers[-1] == pytest.approx(0.01 * QUEUED[policy]) and answered() == len(answers),
               "the newest nominal's answer")
         for _ in range(20):      # anything still in flight
             spin_node()
             ex_helper.spin_once(timeout_sec=0.01)
-        return answers, [d for d in diags if "cmd" in d]
+        return answers, [d for d in diags if d.get("cmd", "n/a") != "n/a"]
     finally:
         if spinner is not None:
             spinner.destroy()

@@ -76,7 +76,7 @@ def test_nothing_before_first_clock_then_normal(ros_isolation):
         n_before = len(cmds)
         send_inputs()
         deadline = time.monotonic() + 10.0
-        while len(cmds) == n_before or not any(kv.key == "selected_policy" for d in diags for kv in d.values):
+        while len(cmds) == n_before or not any(kv.key == "selected_policy" and kv.value != "n/a" for d in diags for kv in d.values):
             assert time.monotonic() < deadline, "no command after /clock"
             pub_clock.publish(clock)
             ex.spin_once(timeout_sec=0.02)

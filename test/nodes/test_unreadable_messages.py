@@ -73,10 +73,10 @@ def test_lean_loop_skips_an_unreadable_nominal_and_answers_the_next(ros_isolatio
         pub_nom.publish(conv.command_to_msg([0.1, 0.0]))
         until(lambda: failed, "the failing take")
         pub_nom.publish(conv.command_to_msg([0.2, 0.0]))
-        until(lambda: cmds and any("cmd" in d for d in diags), "the next answer")
+        until(lambda: cmds and any(d.get("cmd", "n/a") != "n/a" for d in diags), "the next answer")
         assert cmds == [[0.2, 0.0]], cmds          # the unreadable one gave nothing, the next one an answer
         assert spinner.take_errors == 1
-        assert [d for d in diags if "cmd" in d][-1]["messages_unreadable"] == "1"
+        assert [d for d in diags if d.get("cmd", "n/a") != "n/a"][-1]["messages_unreadable"] == "1"
     finally:
         if spinner is not None:
             spinner.destroy()

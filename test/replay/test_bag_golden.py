@@ -47,7 +47,7 @@ def _recorded(bag):
             selected.append(msg.data)
         else:
             answers += [{kv.key: kv.value for kv in st.values} for st in msg.status]
-    return selected, [a for a in answers if "cmd" in a and a.get("status_code") == "0"]
+    return selected, [a for a in answers if a.get("cmd", "n/a") != "n/a" and a.get("status_code") == "0"]
 
 
 def test_golden_bags_are_small_and_recorded_by_plcbf_launch():

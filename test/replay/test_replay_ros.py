@@ -37,7 +37,7 @@ def _recorded(bag):
             answers += [{kv.key: kv.value for kv in st.values} for st in msg.status]
         else:
             selected.append(msg.data)
-    return selected, [a for a in answers if "cmd" in a and a.get("status_code") == "0"]
+    return selected, [a for a in answers if a.get("cmd", "n/a") != "n/a" and a.get("status_code") == "0"]
 
 
 @pytest.mark.parametrize("scenario", ["double_integrator", "highway", "quadrotor"])

@@ -10,7 +10,7 @@ import pytest
 
 from plcbf_ros.core.snapshot import make_snapshot
 from plcbf_ros.core.status import Status
-from plcbf_ros.runtime import LEVEL_ERROR, LEVEL_OK, FilterRuntime, decision_values
+from plcbf_ros.runtime import LEVEL_ERROR, LEVEL_OK, LEVEL_WARN, FilterRuntime, decision_values, level_of
 
 OBSTACLE = np.array([[0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]])
 # Heading at the obstacle: the filter intervenes (status OK, 'stop' has the largest H_T).
@@ -199,7 +199,9 @@ def test_exception_in_filter_step_is_internal_error(filt, monkeypatch):
 def test_periodic_stale_nominal(filt):
     rt = _fed(filt, t=10.0, stale_state_rule="last_state")
     decision, status, detail = rt.periodic(10.0)
-    assert decision is None and status == Status.STALE_NOMINAL and "first nominal" in detail
+    # idle, not a fault: WARN (a normal start-up, or a planner on another topic), nothing published
+    assert decision is None and status == Status.WAITING_FOR_NOMINAL and level_of(status) == LEVEL_WARN
+    assert detail == "waiting for the first nominal command"          # the inputs are good: nothing else to say
     rt.on_nominal(U_NOM, 10.1)
     decision, status, _ = rt.periodic(10.3)               # 0.2 s: fresh
     assert decision is None and status == Status.OK
@@ -208,6 +210,16 @@ def test_periodic_stale_nominal(filt):
     assert status == Status.STALE_NOMINAL and decision is not None
     assert decision.status == Status.STALE_NOMINAL and "nominal_timeout" in detail
     assert np.array_equal(decision.u, _safest(filt, X_NEAR))
+
+
+def test_waiting_for_the_first_nominal_names_the_missing_inputs_but_stays_a_warning(filt):
+    rt = _runtime(filt)
+    decision, status, detail = rt.periodic(10.0)
+    assert decision is None and status == Status.WAITING_FOR_NOMINAL and level_of(status) == LEVEL_WARN
+    assert detail == "waiting for the first nominal command (meanwhile: no state received yet)"
+    rt.on_state(X_NEAR, 10.0)
+    rt.on_obstacles(OBSTACLE, 10.0)
+    assert rt.periodic(10.1) == (None, Status.WAITING_FOR_NOMINAL, "waiting for the first nominal command")
 
 
 def test_periodic_disabled_nominal_timeout_reports_input_problems(filt):
@@ -296,3 +308,32 @@ def test_stale_nominal_fallback_has_no_nominal_and_intervenes(filt):
     v = decision_values(d, d.u, filt.policy_names)
     assert status == Status.STALE_NOMINAL and d.u_nom is None
     assert v["intervening"] is True and v["intervention_norm"] == "n/a" and v["selected_policy"] == "stop"
+
+
+def test_every_key_a_message_can_carry_is_in_the_fixed_key_set(filt):
+    """What decision_values and DeadlineMonitor report, for a step, a fallback, shadow mode and a stall, lies inside DIAGNOSTIC_KEYS (a new key left out of it would flicker in a monitor's rows);
+    every_key puts any such set in one order, 'n/a' where it has no value."""
+    from plcbf_ros.runtime import DIAGNOSTIC_KEYS, DeadlineMonitor, diagnostic_keys, every_key, given
+
+    rt = _fed(filt, t=10.0)
+    step = rt.on_nominal(U_NOM, 10.01)
+    fallback = rt.on_nominal(U_NOM, 10.6)                 # stale state
+    rt.on_state(X_NEAR, 10.6)
+    rt.mode = "shadow"
+    shadow = rt.on_nominal(U_NOM, 10.61)
+    assert step.status == Status.OK and fallback.fallback and shadow.shadow_u is not None
+    seen = set()
+    for d in (step, fallback, shadow):
+        seen |= set(decision_values(d, d.u, filt.policy_names))
+    mon = DeadlineMonitor(0.05, 2.0)
+    seen |= set(mon.on_command(1.0, 0.99))
+    seen |= set(mon.on_command(2.0, None))                # the status timer's command after a stall
+    seen |= set(mon.totals())
+    missing = seen - set(DIAGNOSTIC_KEYS)
+    assert not missing, missing
+    keys = diagnostic_keys(filt.policy_names)
+    assert len(set(keys)) == len(keys) == len(DIAGNOSTIC_KEYS) + 2 * len(filt.policy_names)
+    a = every_key(decision_values(step, step.u, filt.policy_names), keys)
+    b = every_key({"status_code": 13}, keys)
+    assert list(a) == list(b) == list(keys)
+    assert b["cmd"] == "n/a" and given(b) == {"status_code": 13}

@@ -110,3 +110,26 @@ def test_every_fallback_command_is_inside_the_box(di_shipped):
         d = rt.on_nominal(U_NOM, 1.0)                                   # no state yet: the fixed command
         assert d.status == Status.NO_STATE
         np.testing.assert_array_equal(d.u, [-0.5, 0.25])
+
+
+@pytest.mark.parametrize("x, status", [(X_UNCERTIFIED, Status.NO_SAFE_POLICY), (X_INSIDE, Status.QP_INFEASIBLE)])
+def test_the_log_line_of_a_filter_fallback_states_its_reason_once_and_names_the_policy(di_shipped, x, status):
+    """The log says '<reason>: <detail>'; the step's detail must add to the reason, not repeat it."""
+    from plcbf_ros.runtime import status_line
+
+    rt = _runtime(di_shipped)
+    rt.on_state(x, 10.0)
+    d = rt.on_nominal(U_NOM, 10.01)
+    _, info = _step(di_shipped, x, U_NOM)
+    assert d.status == status == Status(int(info.status))
+    line = status_line(d.status, d.detail)
+    assert line.startswith(status.reason + ": ") and line.count(status.reason) == 1, line
+    assert f"policy '{di_shipped.policy_names[int(info.selected)]}'" in line
+
+
+def test_status_line_keeps_a_detail_that_already_starts_with_its_reason():
+    from plcbf_ros.runtime import status_line
+
+    assert status_line(Status.NO_STATE, "no state received yet") == "no state received yet"
+    assert status_line(Status.QP_INFEASIBLE, "fallback: QP infeasible") == "fallback: QP infeasible"
+    assert status_line(Status.STALE_STATE, "state is 0.6 s old") == "stale state: state is 0.6 s old"

@@ -519,7 +519,7 @@ class CommandChecker:
         for st in msg.status:
             if "safety_filter" not in st.name:
                 continue
-            values = {kv.key: kv.value for kv in st.values}
+            values = {kv.key: kv.value for kv in st.values if kv.value != "n/a"}
             code = values.get("status_code")
             label = f"{code} {values.get('reason', '?')}"
             for key in ("nominal_received", "nominal_dropped"):
