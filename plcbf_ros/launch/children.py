@@ -33,22 +33,32 @@ def start_node(name, args, env, out: Path):
     """``python -m <node module> --ros-args <args>`` in its own session, output to out/<name>.log.
     Returns (Popen, open log file)."""
     log = open(log_path(out, name), "w")
-    cmd = [sys.executable, "-m", NODE_MODULES[name], "--ros-args", *args]
-    proc = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
-                            preexec_fn=_die_with_parent)
-    return proc, log
+    return spawn(["-m", NODE_MODULES[name], "--ros-args", *args], env, log), log
 
 
-def _die_with_parent() -> None:
-    """In the child before exec: SIGTERM when the launcher dies, even by SIGKILL (Linux prctl
-    PR_SET_PDEATHSIG; elsewhere nothing). The children run in their own sessions, so nothing else
-    would stop them."""
-    try:
-        import ctypes
+# Run first in the child: its parent-death signal (Linux prctl PR_SET_PDEATHSIG: SIGTERM when the launcher
+# dies, even by SIGKILL; the children run in their own sessions, so nothing else would stop them; kept
+# across exec), then exec Python with the child's own arguments. Setting it here rather than in a
+# preexec_fn keeps the launcher from fork()ing: with a preexec_fn, subprocess must fork and run Python in
+# the child, in a process where JAX's threads run (JAX warns "os.fork() was called ... will likely lead to
+# a deadlock"); without one it starts the child by vfork + exec, with no Python code between them.
+_CHILD_PRELUDE = """import ctypes, os, signal, sys
+try:
+    ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)
+except (OSError, AttributeError):
+    pass
+if os.getppid() != int(sys.argv[1]):
+    sys.exit(143)
+os.execv(sys.executable, [sys.executable, *sys.argv[2:]])
+"""
 
-        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)      # 1 = PR_SET_PDEATHSIG
-    except (OSError, AttributeError):
-        pass
+
+def spawn(python_args: list, env, log) -> subprocess.Popen:
+    """``python <python_args>`` in its own session, stdout and stderr to ``log``, that gets SIGTERM when this
+    process dies (_CHILD_PRELUDE; it exits at once with 143 if this process died before it could ask).
+    Started without fork() from Python (no preexec_fn): safe in a process that has imported JAX."""
+    cmd = [sys.executable, "-c", _CHILD_PRELUDE, str(os.getpid()), *python_args]
+    return subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
 
 
 def _signal_group(pid: int, sig) -> None:

@@ -31,7 +31,8 @@ import numpy as np
 
 from .children import (Interrupted, NodeFailure, check_nodes, not_ready, signals_interrupt, start_node,
                               stop_nodes)
-from .report import Progress, command_accounting, deadline_summary, progress_line, status_counts, summary_lines
+from .report import (Progress, command_accounting, deadline_summary, join_lines, progress_line, status_counts,
+                     summary_lines)
 from .metadata import RUN_METADATA, run_metadata
 from ..runtime import given
 
@@ -227,6 +228,9 @@ def run(scenario: str, out: Path, duration: float, params_file=None, *, rate_fac
     params = resolve_path(params_file or sc.filter_config, key="--params")
     env = isolated_env(domain_id)
     os.environ.update({k: env[k] for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")})
+    if not quiet:
+        for line in join_lines(int(env["ROS_DOMAIN_ID"])):
+            print(line, flush=True)
     import rclpy
     from rclpy.signals import SignalHandlerOptions
 
@@ -299,6 +303,7 @@ def _summary(session: _Session, codes: dict, interrupted_by, failure, wall_s: fl
     timing = deadline_summary(diags)
     return {
         "scenario": session.scenario,
+        "ros_domain_id": int(session.env["ROS_DOMAIN_ID"]),
         # without the simulator's summary (it died) whether it collided is unknown: None
         "collided": bool(sim["collided"]) if "collided" in sim else None,
         "min_clearance_m": sim.get("min_clearance_m"),

@@ -92,6 +92,15 @@ def deadline_summary(diags) -> dict:
             "deadline_miss_times_s": [t for t in late if t is not None][:200]}
 
 
+def join_lines(domain_id: int) -> list:
+    """How to see the launcher's topics from another terminal: its children talk on their own DDS domain,
+    on this host only (launch/cli.py isolated_env), which a shell must name to join."""
+    env = f"ROS_DOMAIN_ID={int(domain_id)} ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST"
+    return [f"  ROS domain: {int(domain_id)}, this host only (--domain-id N picks another); to join from another shell:",
+            f"    {env} ros2 topic echo /cmd",
+            f"    {env} plcbf-record -o my_run.mcap --all"]
+
+
 def progress_line(scenario: str, wall_s: float, states: int, cmds: int, last_diag: dict | None) -> str:
     if cmds == 0:
         return (f"  [{scenario}] {wall_s:5.1f} s wall | state msgs {states:5d} | waiting for the first command "

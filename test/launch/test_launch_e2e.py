@@ -165,3 +165,17 @@ def test_filter_log_has_no_error_from_the_shutdown(launched):
     log = (launched["out"] / "safety_filter.log").read_text()
     assert "ready:" in log
     assert "[ERROR]" not in log, log[-2000:]
+
+
+def test_the_launcher_prints_its_ros_domain_and_how_to_join_it(launched):
+    """Its children talk on a private domain: a user beside it must be told which, and how to join."""
+    out = launched["proc"].stdout
+    domain = launched["summary"]["ros_domain_id"]
+    assert 1 <= domain <= 200                                         # launch/cli.py isolated_env
+    assert f"ROS_DOMAIN_ID={domain} ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST ros2 topic echo /cmd" in out, out
+    assert f"ROS_DOMAIN_ID={domain} ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST plcbf-record -o" in out, out
+    assert out.index("ROS domain:") < out.index("| cmd")          # printed at the start, before the episode
+
+
+def test_the_launcher_never_forks_after_importing_jax(launched):
+    assert "os.fork() was called" not in launched["proc"].stderr, launched["report"]

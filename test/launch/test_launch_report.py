@@ -325,3 +325,13 @@ def test_run_png_marks_stalls_and_late_answers(tmp_path, monkeypatch):
     assert "stall (1): no command" in texts and "late answer (1)" in texts
     bands = [p for ax in fig.axes for p in ax.patches if p.get_facecolor()[:3] == pytest.approx((0.5, 0.0, 0.5), abs=0.01)]
     assert len(bands) >= 4          # the stall on every time panel
+
+
+def test_join_lines_name_the_domain_in_commands_that_can_be_pasted():
+    from plcbf_ros.launch.report import join_lines
+
+    lines = join_lines(42)
+    assert lines[0].startswith("  ROS domain: 42, this host only")
+    assert [ln.strip() for ln in lines[1:]] == [
+        "ROS_DOMAIN_ID=42 ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST ros2 topic echo /cmd",
+        "ROS_DOMAIN_ID=42 ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST plcbf-record -o my_run.mcap --all"]
