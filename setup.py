@@ -50,6 +50,7 @@ setup(
             "plcbf-record = plcbf_ros.ros.record_cli:main",
             "plcbf-golden = plcbf_ros.replay.golden:main",
             "plcbf-demo = plcbf_ros.experiments.demo:main",
+            "plcbf-policies = plcbf_ros.policies.catalogue:main",
         ],
     },
 )

@@ -59,6 +59,8 @@ class PolicyType:
       expand: optional (params dict, count) -> list of count params dicts: lets a library entry say
         ``count: P`` (e.g. P headings uniformly spaced on [0, 2 pi)).
       init_state: for stateful types, (params, ctx) -> s_0 (scalar) at the rollout start.
+      doc: parameter name -> (units, what it means): the policy catalogue (policies/catalogue.py,
+        docs/policies.md) is generated from it, the function's docstring and the schema.
     """
 
     fn: Callable
@@ -67,6 +69,7 @@ class PolicyType:
     defaults: dict = dataclasses.field(default_factory=dict)
     expand: Callable | None = None
     init_state: Callable | None = None
+    doc: dict = dataclasses.field(default_factory=dict)
 
     @property
     def stateful(self) -> bool:
@@ -79,12 +82,14 @@ POLICY_TYPES: dict = {}
 _VARIANTS: dict = {}
 
 
-def register_policy(type_name: str, schema: dict, models=None, defaults=None, expand=None, init_state=None):
-    """Decorator registering a policy function under ``type_name`` (for ``models``, or any model)."""
+def register_policy(type_name: str, schema: dict, models=None, defaults=None, expand=None, init_state=None,
+                    doc=None):
+    """Decorator registering a policy function under ``type_name`` (for ``models``, or any model);
+    ``doc``: {parameter: (units, meaning)} for every parameter of ``schema``."""
 
     def deco(fn):
         ptype = PolicyType(fn, dict(schema), None if models is None else tuple(models), dict(defaults or {}),
-                           expand, init_state)
+                           expand, init_state, dict(doc or {}))
         POLICY_TYPES.setdefault(type_name, ptype)
         for model_name in (ptype.models or (None,)):
             _VARIANTS[(type_name, model_name)] = ptype
@@ -111,7 +116,8 @@ def _models_of(type_name: str) -> list:
 # ----------------------------------------------------------------------------------------------
 # Generic policies
 # ----------------------------------------------------------------------------------------------
-@register_policy("nominal", schema={"hold_last": "scalar"}, defaults={"hold_last": 1.0})
+@register_policy("nominal", schema={"hold_last": "scalar"}, defaults={"hold_last": 1.0},
+                 doc={"hold_last": ("flag", "past the plan's end: 1 holds its last input, 0 gives zero input")})
 def nominal_plan(x, k, params, ctx: PolicyContext):
     """pi_nom: the nominal plan rolled out open loop (one row per filter step dt).
 
@@ -125,7 +131,7 @@ def nominal_plan(x, k, params, ctx: PolicyContext):
     return jnp.where(past_end & (params.get("hold_last", 1.0) < 0.5), 0.0, ctx.plan[idx])
 
 
-@register_policy("constant_input", schema={"u": "input"})
+@register_policy("constant_input", schema={"u": "input"}, doc={"u": ("input units", "the input applied")})
 def constant_input(x, k, params, ctx):
     """A constant input (e.g. the double integrator's pi_up = [0, +a_max]); clipped to the box."""
     return params["u"]

@@ -30,6 +30,12 @@ _B2_INV = np.linalg.inv(wrench_matrix(_AIRFRAME))
 ATTITUDE = {"a_max": "scalar", "k_ang": "scalar", "kd_ang": "scalar", "kp_z": "scalar", "kd_z": "scalar",
             "z_ref": "scalar"}
 ATTITUDE_DEFAULTS = {"a_max": 8.0, "k_ang": 10.0, "kd_ang": 4.0, "kp_z": 4.0, "kd_z": 3.0, "z_ref": 0.0}
+ATTITUDE_DOC = {"a_max": ("m/s^2", "planar acceleration limit (||a_xy|| saturated to it)"),
+                "k_ang": ("1/s^2", "attitude gain"), "kd_ang": ("1/s", "angular rate damping"),
+                "kp_z": ("1/s^2", "altitude gain"), "kd_z": ("1/s", "vertical velocity damping"),
+                "z_ref": ("m", "altitude held")}
+KP_V = ("1/s", "velocity tracking gain: a_xy = kp_v (v_des - v_xy)")
+KP_STOP = ("1/s", "braking gain without a path: a_xy = -kp_stop v_xy")
 QUAD = ("quadrotor",)
 
 
@@ -81,7 +87,9 @@ def _expand_headings(params: dict, count: int) -> list:
 
 @register_policy("heading", schema={"heading": "scalar", "speed": "scalar", "kp_v": "scalar", **ATTITUDE},
                  models=QUAD, defaults={"heading": 0.0, "speed": 3.0, "kp_v": 7.0, **ATTITUDE_DEFAULTS},
-                 expand=_expand_headings)
+                 expand=_expand_headings,
+                 doc={"heading": ("rad", "direction of flight from +x (with count: of the first policy)"),
+                      "speed": ("m/s", "speed flown"), "kp_v": KP_V, **ATTITUDE_DOC})
 def quad_heading(x, k, params, ctx):
     """Evasive maneuver: track v_des = speed (cos, sin)(heading), a_xy = kp_v (v_des - v_xy)."""
     v_des = params["speed"] * jnp.stack([jnp.cos(params["heading"]), jnp.sin(params["heading"])])
@@ -89,7 +97,8 @@ def quad_heading(x, k, params, ctx):
 
 
 @register_policy("stop", schema={"kp_v": "scalar", **ATTITUDE}, models=QUAD,
-                 defaults={"kp_v": 3.0, **ATTITUDE_DEFAULTS})
+                 defaults={"kp_v": 3.0, **ATTITUDE_DEFAULTS},
+                 doc={"kp_v": ("1/s", "braking gain: a_xy = -kp_v v_xy"), **ATTITUDE_DOC})
 def quad_stop(x, k, params, ctx):
     """Brake to hover: a_xy = -kp_v v_xy."""
     return accel_to_input(x, -params["kp_v"] * _v_xy(x), params)
@@ -122,7 +131,11 @@ def waypoint_velocity(p, target, prev, params):
 @register_policy("waypoint", schema={"v_max": "scalar", "kp_v": "scalar", "k_lat": "scalar", "v_lat_max": "scalar",
                                      "kp_stop": "scalar", **ATTITUDE},
                  models=QUAD, defaults={"v_max": 3.5, "kp_v": 7.0, "k_lat": 1.2, "v_lat_max": 2.5, "kp_stop": 3.0,
-                                        **ATTITUDE_DEFAULTS})
+                                        **ATTITUDE_DEFAULTS},
+                 doc={"v_max": ("m/s", "speed limit along and across the segment"), "kp_v": KP_V,
+                      "k_lat": ("1/s", "gain back onto the segment"),
+                      "v_lat_max": ("m/s", "limit of the speed back onto the segment"), "kp_stop": KP_STOP,
+                      **ATTITUDE_DOC})
 def quad_waypoint(x, k, params, ctx):
     """pi_nom: track the segment path[-2] -> path[-1] of the nominal planner's path (the target is kept
     over the whole rollout, so the rollout brakes to a stop at the current waypoint). With a single
@@ -146,7 +159,10 @@ def _retrace_init(params, ctx):
                                     **ATTITUDE},
                  models=QUAD, defaults={"speed": 2.8, "kp_v": 6.0, "threshold": 1.0, "kp_stop": 3.0,
                                         **ATTITUDE_DEFAULTS},
-                 init_state=_retrace_init)
+                 init_state=_retrace_init,
+                 doc={"speed": ("m/s", "speed flown back"), "kp_v": KP_V,
+                      "threshold": ("m", "distance at which the next earlier waypoint becomes the target"),
+                      "kp_stop": KP_STOP, **ATTITUDE_DOC})
 def quad_retrace(x, k, params, ctx, idx):
     """Retrace (the single fallback of the paper's baselines): fly back toward path[idx], starting at
     the previous waypoint; v_des = unit(target - p) min(speed, sqrt(2 a_max dist)), a_xy = kp_v (v_des - v);
@@ -202,7 +218,16 @@ def retreat_direction(x, params, ctx):
                  models=QUAD, defaults={"heading": 0.0, "speed": 3.0, "kp_v": 1.5, "switch_step": 1e6, "turn": 0.0,
                                         "speed2": 0.0, "reverse": 0.0, "spread": 2.0 * math.pi, "v_eps": 0.1,
                                         **ATTITUDE_DEFAULTS},
-                 expand=_expand_maneuvers, init_state=_maneuver_init)
+                 expand=_expand_maneuvers, init_state=_maneuver_init,
+                 doc={"heading": ("rad", "first-stage direction from +x (reverse = 1: turn from the retreat direction)"),
+                      "speed": ("m/s", "first-stage speed (0: stop and hover)"), "kp_v": KP_V,
+                      "switch_step": ("steps", "rollout step of the second stage (1e6: never)"),
+                      "turn": ("rad", "second-stage direction relative to the first"),
+                      "speed2": ("m/s", "second-stage speed (0: brake)"),
+                      "reverse": ("flag", "1: the first stage starts from the retreat direction"),
+                      "spread": ("rad", "with count: the fan of headings (2 pi: the whole circle)"),
+                      "v_eps": ("m/s", "speed below which the retreat is away from the path's target"),
+                      **ATTITUDE_DOC})
 def quad_maneuver(x, k, params, ctx, psi1):
     """Two-stage maneuver: a constant heading, stop/hover, swerve-then-brake and retreat are its cases.
     At k = 0 remember the first-stage direction psi_1 = heading, or with reverse = 1

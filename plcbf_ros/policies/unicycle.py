@@ -12,7 +12,8 @@ def unicycle_stop(x, k, params, ctx):
     return jnp.zeros(2, dtype=x.dtype)
 
 
-@register_policy("arc", schema={"v": "scalar", "omega": "scalar"}, models=("unicycle",))
+@register_policy("arc", schema={"v": "scalar", "omega": "scalar"}, models=("unicycle",),
+                 doc={"v": ("m/s", "forward speed"), "omega": ("rad/s", "turn rate (+: counter-clockwise)")})
 def unicycle_arc(x, k, params, ctx):
     """A constant forward speed and turn rate (a circular arc of radius v / omega)."""
     return jnp.stack([params["v"], params["omega"]]).astype(x.dtype)

@@ -38,18 +38,27 @@ def _lateral_steer(x, target_y, params, mu):
 
 LATERAL = {"kp": "scalar", "kd": "scalar", "a_frac": "scalar", "k_r": "scalar", "k_psi": "scalar",
            "k_delta": "scalar", "k_tau": "scalar"}
+TRACK_DOC = {"k_delta": ("1/s", "rate at which the steering angle tracks its target"),
+             "k_tau": ("1/s", "rate at which the wheel torque tracks its target")}
+LATERAL_DOC = {"kp": ("1/s^2", "lateral position gain toward the lane centre"),
+               "kd": ("1/s", "lateral velocity damping"),
+               "a_frac": ("-", "lateral acceleration limit as a fraction of mu g"),
+               "k_r": ("s", "yaw-rate feedback into the steering (rad per rad/s)"),
+               "k_psi": ("-", "heading feedback into the steering (rad per rad)"), **TRACK_DOC}
 LATERAL_DEFAULTS = {"kp": 4.0, "kd": 3.0, "a_frac": 1.2, "k_r": 0.3, "k_psi": 0.2, "k_delta": 20.0, "k_tau": 20.0}
 
 
 @register_policy("brake", schema={"tau_brake": "scalar", "k_delta": "scalar", "k_tau": "scalar"},
-                 models=("vehicle",), defaults={"tau_brake": -4000.0, "k_delta": 8.0, "k_tau": 20.0})
+                 models=("vehicle",), defaults={"tau_brake": -4000.0, "k_delta": 8.0, "k_tau": 20.0},
+                 doc={"tau_brake": ("N m", "the wheel torque target (negative: braking)"), **TRACK_DOC})
 def vehicle_brake(x, k, params, ctx):
     """pi_stop: maximum braking torque (friction-limited by eq. 25 in the model), wheel straight."""
     return _track(0.0, params["tau_brake"], x, params)
 
 
 @register_policy("lane_change", schema={"target_y": "scalar", **LATERAL}, models=("vehicle",),
-                 defaults=LATERAL_DEFAULTS)
+                 defaults=LATERAL_DEFAULTS,
+                 doc={"target_y": ("m", "lateral position py of the target lane's centre"), **LATERAL_DOC})
 def vehicle_lane_change(x, k, params, ctx):
     """pi_left / pi_right: change to the lane centred at target_y; zero torque holds the speed."""
     return _track(_lateral_steer(x, params["target_y"], params, ctx.mu), 0.0, x, params)
@@ -58,7 +67,12 @@ def vehicle_lane_change(x, k, params, ctx):
 @register_policy("plan_or_lane_keep", schema={"lane_width": "scalar", "v_ref": "scalar", "k_v": "scalar",
                                               "hold_last": "scalar", **LATERAL},
                  models=("vehicle",), defaults={**LATERAL_DEFAULTS, "lane_width": 4.0, "v_ref": 10.0, "k_v": 1.0,
-                                                "hold_last": 1.0})
+                                                "hold_last": 1.0},
+                 doc={"lane_width": ("m", "lane width: lane centres at multiples of it"),
+                      "v_ref": ("m/s", "speed kept without a plan"),
+                      "k_v": ("1/s", "speed gain: torque target k_v (v_ref - V) m r_wheel"),
+                      "hold_last": ("flag", "past the plan's end: 1 holds its last input, 0 gives zero input"),
+                      **LATERAL_DOC})
 def vehicle_nominal(x, k, params, ctx):
     """pi_nom: the planner's plan (open loop, see ``nominal``) when one was received; otherwise
     lane keeping: hold the nearest lane centre and track v_ref (torque from a speed P-loop)."""
