@@ -63,8 +63,10 @@ def test_exit_code_and_summary(launched):
 def test_summary_timings_are_the_nodes_own(launched, bag_messages):
     """The summary's filter-step and node-latency figures are those the node reported per command
     (recomputed from the bag's /diagnostics), and each command's node latency contains its filter step."""
-    diags = [{kv.key: kv.value for kv in st.values} for topic, _, _, msg in bag_messages if topic == "/diagnostics"
-             for st in msg.status]
+    from plcbf_ros.runtime import given      # every message carries every key; 'n/a' where it has no value
+
+    diags = [given({kv.key: kv.value for kv in st.values}) for topic, _, _, msg in bag_messages
+             if topic == "/diagnostics" for st in msg.status]
     solve = np.array([float(d["solve_time_ms"]) for d in diags if "solve_time_ms" in d])
     latency = np.array([float(d["node_latency_ms"]) for d in diags if d.get("node_latency_ms", "n/a") != "n/a"])
     both = [(float(d["solve_time_ms"]), float(d["node_latency_ms"])) for d in diags
@@ -113,7 +115,7 @@ def test_bag_cmd_values_finite_and_bounded(bag_messages):
 
 def test_bag_diagnostics_have_selected_policy(bag_messages):
     selected = [kv.value for topic, _, _, msg in bag_messages if topic == "/diagnostics"
-                for st in msg.status for kv in st.values if kv.key == "selected_policy"]
+                for st in msg.status for kv in st.values if kv.key == "selected_policy" and kv.value != "n/a"]
     assert selected
     names = {msg.data for topic, _, _, msg in bag_messages if topic == "/safety_filter/selected_policy"}
     assert set(selected) <= {"nominal", "stop", "up", "down"}

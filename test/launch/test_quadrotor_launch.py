@@ -94,8 +94,10 @@ def test_commands_finite_and_in_the_box(bag_messages):
 
 
 def test_filter_used_the_path(bag_messages):
-    diags = [{kv.key: kv.value for kv in st.values} for topic, _, _, msg in bag_messages if topic == "/diagnostics"
-             for st in msg.status]
+    from plcbf_ros.runtime import given      # every message carries every key; 'n/a' where it has no value
+
+    diags = [given({kv.key: kv.value for kv in st.values}) for topic, _, _, msg in bag_messages
+             if topic == "/diagnostics" for st in msg.status]
     stepped = [d for d in diags if "path_points" in d]
     assert stepped
     # every command answered while the planner ran had its path (at least start and target)
@@ -112,7 +114,7 @@ def test_obstacles_beyond_max_obstacles_are_counted(launched, bag_messages):
     sizes = [msg.width * msg.height for topic, _, _, msg in bag_messages if topic == "/obstacles"]
     assert min(sizes) >= 16                                  # the pillars are always in the cloud
     dropped = [int(kv.value) for topic, _, _, msg in bag_messages if topic == "/diagnostics"
-               for st in msg.status for kv in st.values if kv.key == "obstacles_dropped"]
+               for st in msg.status for kv in st.values if kv.key == "obstacles_dropped" and kv.value != "n/a"]
     assert dropped and max(dropped) <= max(0, max(sizes) - max_obstacles)
     assert launched["summary"]["obstacles_dropped_max"] == max(dropped)
 
