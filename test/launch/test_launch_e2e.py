@@ -63,8 +63,10 @@ def test_exit_code_and_summary(launched):
 def test_summary_timings_are_the_nodes_own(launched, bag_messages):
     """The summary's filter-step and node-latency figures are those the node reported per command
     (recomputed from the bag's /diagnostics), and each command's node latency contains its filter step."""
-    diags = [{kv.key: kv.value for kv in st.values} for topic, _, _, msg in bag_messages if topic == "/diagnostics"
-             for st in msg.status]
+    from plcbf_ros.runtime import given      # every message carries every key; 'n/a' where it has no value
+
+    diags = [given({kv.key: kv.value for kv in st.values}) for topic, _, _, msg in bag_messages
+             if topic == "/diagnostics" for st in msg.status]
     solve = np.array([float(d["solve_time_ms"]) for d in diags if "solve_time_ms" in d])
     latency = np.array([float(d["node_latency_ms"]) for d in diags if d.get("node_latency_ms", "n/a") != "n/a"])
     both = [(float(d["solve_time_ms"]), float(d["node_latency_ms"])) for d in diags
@@ -113,7 +115,7 @@ def test_bag_cmd_values_finite_and_bounded(bag_messages):
 
 def test_bag_diagnostics_have_selected_policy(bag_messages):
     selected = [kv.value for topic, _, _, msg in bag_messages if topic == "/diagnostics"
-                for st in msg.status for kv in st.values if kv.key == "selected_policy"]
+                for st in msg.status for kv in st.values if kv.key == "selected_policy" and kv.value != "n/a"]
     assert selected
     names = {msg.data for topic, _, _, msg in bag_messages if topic == "/safety_filter/selected_policy"}
     assert set(selected) <= {"nominal", "stop", "up", "down"}
@@ -152,7 +154,7 @@ def test_bag_replays_with_the_parameters_it_records(launched, capsys):
 def test_diagnostics_say_whether_the_command_was_changed(bag_messages):
     diags = [{kv.key: kv.value for kv in st.values} for topic, _, _, msg in bag_messages if topic == "/diagnostics"
              for st in msg.status]
-    answered = [d for d in diags if "nominal" in d and "cmd" in d]
+    answered = [d for d in diags if d.get("nominal", "n/a") != "n/a" and d.get("cmd", "n/a") != "n/a"]
     assert answered
     for d in answered:
         changed = max(abs(float(a) - float(b)) for a, b in zip(d["cmd"].split(","), d["nominal"].split(",")))
@@ -165,3 +167,17 @@ def test_filter_log_has_no_error_from_the_shutdown(launched):
     log = (launched["out"] / "safety_filter.log").read_text()
     assert "ready:" in log
     assert "[ERROR]" not in log, log[-2000:]
+
+
+def test_the_launcher_prints_its_ros_domain_and_how_to_join_it(launched):
+    """Its children talk on a private domain: a user beside it must be told which, and how to join."""
+    out = launched["proc"].stdout
+    domain = launched["summary"]["ros_domain_id"]
+    assert 1 <= domain <= 200                                         # launch/cli.py isolated_env
+    assert f"ROS_DOMAIN_ID={domain} ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST ros2 topic echo /cmd" in out, out
+    assert f"ROS_DOMAIN_ID={domain} ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST plcbf-record -o" in out, out
+    assert out.index("ROS domain:") < out.index("| cmd")          # printed at the start, before the episode
+
+
+def test_the_launcher_never_forks_after_importing_jax(launched):
+    assert "os.fork() was called" not in launched["proc"].stderr, launched["report"]
