@@ -67,7 +67,8 @@ class Report:
 
     compared: recorded ok answers whose nominal the replay could compute; matched: of those, the ones with
     |du| <= tolerance (per input) and the same selected policy; unmatched_nominal: recorded answers to a
-    nominal the replay had no inputs for; missing_outputs: recorded nominals (after the node's first
+    nominal the replay had no inputs for; inputs_not_recorded: recorded answers the node made from a state
+    or obstacle message (named by its header stamp) that the bag does not hold; missing_outputs: recorded nominals (after the node's first
     answer) that the node never answered, less those it reported passing over (``nominal_dropped_now``,
     its overload policy; counted in dropped_by_node); policy_mismatches: compared answers with another selected policy;
     differences: the compared commands that differ (|du| > tolerance, another policy, or a replayed fallback);
@@ -81,6 +82,7 @@ class Report:
     compared: int = 0
     matched: int = 0
     unmatched_nominal: int = 0
+    inputs_not_recorded: int = 0    # ok answers made from a state or cloud (named by stamp) the bag lacks
     missing_outputs: int = 0
     dropped_by_node: int = 0        # nominals the node reported passing over (nominal_dropped_now)
     policy_mismatches: int = 0
@@ -107,7 +109,8 @@ class Report:
         head = (f"{'PASS' if self.passed else 'FAIL'}: {self.compared} commands compared, {self.matched} identical "
                 f"(|du| <= {self.tolerance:g}), max |du| {self.max_abs_error:.3g}, {self.policy_mismatches} "
                 f"selected-policy mismatches, {self.missing_outputs} missing outputs, {self.unmatched_nominal} "
-                f"without a replayable nominal, {self.realigned} realigned; parameters {self.parameters}")
+                f"without a replayable nominal, {self.inputs_not_recorded} made from inputs the bag lacks, "
+                f"{self.realigned} realigned; parameters {self.parameters}")
         lines = [head] + ["  " + d.line() for d in self.differences[:limit]]
         if len(self.differences) > limit:
             lines.append(f"  ... and {len(self.differences) - limit} more")
@@ -241,7 +244,11 @@ def compare(bag_path, params_path=None, tol: float = 1e-9, overrides=None, max_p
             continue
         before = [inp for inp in arrivals if inp[0] <= t]     # a busy recorder can log the answer first
         _, latest, plan, path = before[-1] if before else arrivals[0]
-        # The node names the state and obstacle messages it used by their header stamps: take those.
+        # The node names the state and obstacle messages it used by their header stamps: take those. One the
+        # bag never got (the recorder stopped first, at the end of a run) leaves nothing to replay it with.
+        if any(stamp is not None and stamp not in by_stamp[topic] for topic, stamp in zip(("/state", "/obstacles"), used)):
+            report.inputs_not_recorded += 1
+            continue
         latest = list(latest)
         for j, (topic, stamp) in enumerate(zip(("/state", "/obstacles"), used)):
             latest[j] = by_stamp[topic].get(stamp, latest[j])

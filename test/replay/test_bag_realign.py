@@ -25,8 +25,9 @@ X_OLD, X_NEW = np.array([-5.0, 0.2, 1.5, 0.0]), np.array([-4.0, 0.1, 1.2, 0.0]) 
 U_NOM = np.array([0.5, 0.0])
 
 
-def _bag(tmp_path, filt, used_state, order):
-    """``order``: the messages as the recorder logged them; the answer is computed from ``used_state``."""
+def _bag(tmp_path, filt, used_state, order, state_stamp=None):
+    """``order``: the messages as the recorder logged them; the answer is computed from ``used_state``;
+    ``state_stamp``: the header stamp the answer names for its state (None: none named)."""
     cfg = tmp_path / "cfg"
     cfg.mkdir(exist_ok=True)
     shutil.copy(CONFIG / "double_integrator.yaml", cfg / "params.yaml")
@@ -34,6 +35,8 @@ def _bag(tmp_path, filt, used_state, order):
     u, info = filt.step(used_state, make_snapshot(OBSTACLE, 1.0, filt.spec.max_obstacles), U_NOM)
     values = {"status_code": int(info.status), "nominal": U_NOM, "cmd": np.asarray(u),
               "selected_policy": filt.policy_names[int(info.selected)]}
+    if state_stamp is not None:
+        values["state_stamp"] = state_stamp
     msgs = {"old": ("/state", conv.joint_state_from_state(X_OLD, NAMES, None)),
             "new": ("/state", conv.joint_state_from_state(X_NEW, NAMES, None)),
             "nominal": ("/nominal_cmd", conv.command_to_msg(U_NOM)),
@@ -147,3 +150,12 @@ def test_the_state_the_node_names_by_its_stamp_is_the_one_replayed(tmp_path, di_
     report = rp.compare(path)
     assert report.compared == 1
     assert report.passed == named and report.matched == int(named), report.summary()
+
+
+def test_an_answer_made_from_a_state_the_bag_lacks_is_not_compared(tmp_path, di_shipped):
+    """The node names a state stamp no /state message in the bag has (the recorder stopped before it got
+    it): the answer is counted as made from inputs the bag lacks, not compared and not a difference."""
+    bag, _ = _bag(tmp_path, di_shipped, X_NEW, ["old", "nominal", "answer"], state_stamp=7.5)
+    report = rp.compare(bag)
+    assert report.compared == 0 and report.inputs_not_recorded == 1 and not report.differences
+    assert "1 made from inputs the bag lacks" in report.summary()
