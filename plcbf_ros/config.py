@@ -209,7 +209,8 @@ def build_filter(cfg: dict, base_dir=None, extra_keys=()):
                              unseen_obstacle_speed=v["unseen_obstacle_speed"],
                              unseen_obstacle_radius=v["unseen_obstacle_radius"],
                              unseen_obstacle_window=np.inf if v["unseen_obstacle_window"] == 0 else v["unseen_obstacle_window"],
-                             uncertified_hysteresis=v["uncertified_hysteresis"])
+                             uncertified_hysteresis=v["uncertified_hysteresis"],
+                             uncertified_h_hysteresis=v["uncertified_h_hysteresis"])
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
     spec = FilterSpec(model=model, library=library, horizon_steps=int(round(horizon / dt)), dt=dt,

@@ -161,11 +161,14 @@ _FILTER = [
     _p("unseen_obstacle_window", float, 0.0, "rollout time the sensing frontier covers (0: the whole horizon)",
        low=0.0, unit="s"),
     _p("uncertified_selection", str, "largest_h", "with no certified policy: `largest_h` (the paper) or "
-       "`latest_violation` (latest first violation, ties by H_T; "
+       "`latest_violation` (latest first violation, ties by H_T) or `held_largest_h` (the largest H_T, "
+       "the previous choice held within `uncertified_h_hysteresis`; "
        "[methods.md](methods.md#when-nothing-is-certified-uncertified_selection)); used by pl_cbf / pcbf",
        choices=UNCERTIFIED_SELECTIONS),
     _p("uncertified_hysteresis", float, 0.0, "`latest_violation` keeps the previous choice unless another "
        "violates at least this much later", low=0.0, unit="s"),
+    _p("uncertified_h_hysteresis", float, 0.0, "`held_largest_h` keeps the previous choice unless another "
+       "policy's H_T is larger by at least this much", low=0.0, unit="m"),
     _p("fallback_command", list, None, "m values in input order: the fixed fallback of `fallback_mode: "
        "command` (none: zeros)", items=float),
     Param("backup_policy", str, "", "method", "the library policy a single-fallback method uses (required "

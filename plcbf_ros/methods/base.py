@@ -45,8 +45,10 @@ TANGENT_LAYOUTS = ("auto", "rows", "vmap", "reverse")
 ROLLOUT_OUTPUTS = ("states", "positions")
 # Which policy PL-CBF applies when none is certified (every H_T <= 0): 'largest_h' (the paper's rule),
 # 'latest_violation' (the one whose rollout first violates a constraint latest, ties by H_T, with
-# hysteresis; methods/pl_cbf.py, select_uncertified).
-UNCERTIFIED_SELECTIONS = ("largest_h", "latest_violation")
+# hysteresis; methods/pl_cbf.py, select_uncertified), 'held_largest_h' (the largest H_T, the previous
+# choice kept unless another's H_T is larger by uncertified_h_hysteresis; select_held).
+UNCERTIFIED_SELECTIONS = ("largest_h", "latest_violation", "held_largest_h")
+STATEFUL_SELECTIONS = ("latest_violation", "held_largest_h")     # carry the previous choice (PLCBFState)
 
 
 class FilterParams(NamedTuple):
@@ -63,6 +65,8 @@ class FilterParams(NamedTuple):
     # () s: with nothing certified (uncertified_selection 'latest_violation') the previous choice is kept
     # unless another policy's first violation comes at least this much later
     uncertified_hysteresis: jnp.ndarray = 0.0
+    # () m: 'held_largest_h' keeps the previous choice unless another policy's H_T is larger by this much
+    uncertified_h_hysteresis: jnp.ndarray = 0.0
 
 
 class FilterInfo(NamedTuple):
@@ -348,7 +352,7 @@ def make_params(model: ControlAffineModel, library: Library, robot_radius: float
                 state_lower=None, state_upper=None, fallback_u=None, barrier_margin: float = 0.0,
                 obstacle_box=None, sensing_range: float = 0.0, unseen_obstacle_speed: float = 0.0,
                 unseen_obstacle_radius: float = 0.0, unseen_obstacle_window: float = np.inf,
-                uncertified_hysteresis: float = 0.0) -> FilterParams:
+                uncertified_hysteresis: float = 0.0, uncertified_h_hysteresis: float = 0.0) -> FilterParams:
     """Assemble FilterParams from a model, a validated library and constraint settings (sensing_range > 0:
     the sensing frontier, constraints.frontier_value)."""
     fb = np.zeros(model.m) if fallback_u is None else np.asarray(fallback_u, float)
@@ -358,8 +362,10 @@ def make_params(model: ControlAffineModel, library: Library, robot_radius: float
                                 sensing_range, unseen_obstacle_speed, unseen_obstacle_radius, unseen_obstacle_window)
     if not (np.isfinite(uncertified_hysteresis) and uncertified_hysteresis >= 0):
         raise ValueError(f"uncertified_hysteresis: must be a finite number >= 0 s, got {uncertified_hysteresis!r}")
+    if not (np.isfinite(uncertified_h_hysteresis) and uncertified_h_hysteresis >= 0):
+        raise ValueError(f"uncertified_h_hysteresis: must be a finite number >= 0 m, got {uncertified_h_hysteresis!r}")
     if not barrier_margin >= 0:
         raise ValueError("barrier_margin: must be >= 0")
     return FilterParams(jnp.asarray(library.alphas), library.params, cp, jnp.asarray(model.u_min, dtype=float),
                         jnp.asarray(model.u_max, dtype=float), jnp.asarray(fb), jnp.asarray(float(barrier_margin)),
-                        jnp.asarray(float(uncertified_hysteresis)))
+                        jnp.asarray(float(uncertified_hysteresis)), jnp.asarray(float(uncertified_h_hysteresis)))

@@ -19,7 +19,9 @@ Defined behaviour off the nominal path (``FilterInfo.status``):
   * no policy with H_i > 0 (NO_SAFE_POLICY): the policy with the largest H_i is used for the QP
     (uncertified_selection 'largest_h'), or the one whose rollout violates a constraint latest, ties by
     H_i, the previous step's choice kept unless another violates at least uncertified_hysteresis later
-    ('latest_violation', select_uncertified; the previous choice is the step state PLCBFState);
+    ('latest_violation', select_uncertified; the previous choice is the step state PLCBFState), or the
+    largest H_i with the previous choice held unless another's H_i is larger by uncertified_h_hysteresis
+    ('held_largest_h', select_held);
   * QP infeasible: the selected policy's own control pi_i*(x) is applied (QP_INFEASIBLE);
   * non-finite nominal: the selected policy's control replaces u_nom (NONFINITE_NOMINAL);
   * non-finite state or snapshot: the configured ``fallback_u`` is applied (NONFINITE_*).
@@ -40,7 +42,8 @@ from ..core.rollout import (batched_values, library_values_and_gradients, librar
 from ..core.snapshot import Snapshot
 from ..core.status import Status
 from ..core.volume import admissible_fraction
-from .base import FilterInfo, FilterParams, FilterSpec, HostFilter, _all_finite, _context, _pack
+from .base import (STATEFUL_SELECTIONS, FilterInfo, FilterParams, FilterSpec, HostFilter, _all_finite, _context,
+                   _pack)
 from .contract import BatchedStep
 
 class PLCBFState(NamedTuple):
@@ -76,6 +79,15 @@ def select_uncertified(tv, H, previous, hysteresis_steps):
     best = jnp.argmax(jnp.where(latest, H, -jnp.inf))
     p = jnp.clip(previous, 0, tv.shape[0] - 1)
     keep = (previous >= 0) & ((tv[best] - tv[p]) < hysteresis_steps)
+    return jnp.where(keep, p, best)
+
+
+def select_held(H, previous, hysteresis):
+    """The policy applied when none is certified ('held_largest_h'): the largest H_i, but the previous
+    choice p (>= 0) is kept while max_j H_j - H_p < hysteresis (metres of H_T). With 0 it is 'largest_h'."""
+    best = jnp.argmax(H)
+    p = jnp.clip(previous, 0, H.shape[0] - 1)
+    keep = (previous >= 0) & ((H[best] - H[p]) < hysteresis)
     return jnp.where(keep, p, best)
 
 
@@ -146,6 +158,8 @@ def analyze(spec: FilterSpec, params: FilterParams, x, snapshot: Snapshot, u_nom
                           lambda: first_violation(spec, params, x, snapshot, xs))
         prev = jnp.asarray(-1 if previous is None else previous)
         sel_unc = select_uncertified(tv, H, prev, params.uncertified_hysteresis / spec.dt - 1e-9)
+    elif spec.uncertified_selection == "held_largest_h":
+        sel_unc = select_held(H, jnp.asarray(-1 if previous is None else previous), params.uncertified_h_hysteresis)
     else:
         sel_unc = jnp.argmax(H)
     if spec.rollout_output == "positions":
@@ -269,7 +283,7 @@ class SafetyFilter(HostFilter):
             check_sampled_alphas(spec.library.names, np.asarray(params.alphas), spec.dt)
         self._init_host(spec, params)
         self._pure = jax.jit(lambda p, x, s, u, pl, n, w, nw: _pack(pure_step(spec, p, x, s, u, pl, n, w, nw)))
-        self._stateful = spec.uncertified_selection == "latest_violation"
+        self._stateful = spec.uncertified_selection in STATEFUL_SELECTIONS
         self._fn_state = lambda st, p, *a: pure_step_with_state(spec, p, st, *a)
         self._pure_state = jax.jit(lambda st, *a: _pack(self._fn_state(st, *a)))
         self.state = initial_state()
@@ -280,7 +294,8 @@ class SafetyFilter(HostFilter):
             self._osqp = qp_mod.PersistentOSQP(spec.model.m)
 
     def reset(self) -> None:
-        """Forget the previous choice (uncertified_selection 'latest_violation'; the only state PL-CBF keeps)."""
+        """Forget the previous choice (uncertified_selection 'latest_violation' / 'held_largest_h'; the only
+        state PL-CBF keeps)."""
         self.state = initial_state()
 
     def step_with_state(self, state: PLCBFState, x, snapshot: Snapshot, u_nom, plan=None, path=None):
@@ -297,7 +312,7 @@ class SafetyFilter(HostFilter):
         if self.spec.qp_backend != "closed_form":
             raise ValueError("qp_backend: the batched step needs 'closed_form'")
         spec, params = self.spec, self.params
-        if spec.uncertified_selection != "latest_violation":
+        if spec.uncertified_selection not in STATEFUL_SELECTIONS:
             return BatchedStep(lambda state, inp: (pure_step(spec, params, *inp), state))
 
         def pure(previous, inp):        # the previous uncertified choice carried per robot (-1: none)

@@ -121,3 +121,32 @@ def test_batched_step_carries_the_choice_like_the_host_filter():
             assert np.allclose(np.asarray(U)[b], u_b, atol=1e-10)
             assert int(np.asarray(state)[b]) == int(host[b].state.previous) == int(info_b.selected)
         X = X + 0.05 * np.concatenate([X[:, 2:], np.asarray(U)], axis=1)
+
+
+# ------------------------------------------------------------------------------ held_largest_h
+@pytest.mark.parametrize("hysteresis,expected", [(1.0, "left"), (0.3, "right")])
+def test_held_largest_h_keeps_the_previous_choice_within_the_hysteresis(hysteresis, expected):
+    """Previous choice 'left'; 'right' has the larger H_T by gap = H_right - H_left (NumPy, from the
+    equations): kept with a hysteresis above the gap, overridden below it."""
+    gap = np_h_along(+1).min() - np_h_along(-1).min()
+    assert 0.3 < gap < 1.0                                # the two cases lie on either side of it
+    f = build_filter(cfg(uncertified_selection="held_largest_h", uncertified_h_hysteresis=hysteresis))
+    left = f.policy_names.index("left")
+    _, info, st = f.step_with_state(PLCBFState(np.int32(left)), [0.0, 0.0, 0.0, 0.0],
+                                    make_snapshot(OBSTACLES, 1.0, 4), [0.0, 0.0])
+    assert not info.safe.any()
+    assert f.policy_names[int(info.selected)] == expected and int(st.previous) == int(info.selected)
+
+
+def test_held_largest_h_without_a_previous_choice_is_largest_h():
+    f = build_filter(cfg(uncertified_selection="held_largest_h", uncertified_h_hysteresis=10.0))
+    _, info = f.step([0.0, 0.0, 0.0, 0.0], make_snapshot(OBSTACLES, 1.0, 4), [0.0, 0.0])
+    assert f.policy_names[int(info.selected)] == "right"      # the larger H_T (no previous choice after reset)
+    assert int(f.state.previous) == int(info.selected)
+
+
+def test_negative_h_hysteresis_is_refused():
+    from plcbf_ros.parameters import ConfigError
+
+    with pytest.raises(ConfigError, match="uncertified_h_hysteresis"):
+        build_filter(cfg(uncertified_selection="held_largest_h", uncertified_h_hysteresis=-0.1))
