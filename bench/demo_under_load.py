@@ -76,6 +76,7 @@ def row(i: int, r: dict) -> str:
     stalls = s.get("stalls") or []
     longest_stall = max((st["length_s"] for st in stalls), default=0.0)
     clearance = s.get("min_clearance_m")
+    gap = "n/a" if s.get("longest_cmd_gap_ms") is None else f"{s['longest_cmd_gap_ms']:.1f}"
 
     def val(key):
         v = s.get(key)
@@ -83,7 +84,7 @@ def row(i: int, r: dict) -> str:
 
     return (f"| {i} | {'**yes**' if s.get('collided') else 'no'} | "
             f"{'n/a' if clearance is None else f'{clearance:.2f}'} | {val('deadline_misses')} | "
-            f"{val('periods_without_cmd')} | {val('longest_cmd_gap_ms')} | {len(stalls)} ({longest_stall:.2f} s) | "
+            f"{val('periods_without_cmd')} | {gap} | {len(stalls)} ({longest_stall:.2f} s) | "
             f"{not_ok(s)} | {val('cmd_timeouts')} |")
 
 
