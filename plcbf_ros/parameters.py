@@ -235,6 +235,9 @@ _NODE = [
     _n("stale_state_rule", str, "predict", "what the safest-policy fallback evaluates: `predict` the last good state "
        "advanced through the commands sent since (the model's safe action once that spans more than the horizon), "
        "`last_state` the state as received", choices=STALE_STATE_RULES),
+    _n("robot_cmd_timeout", float, 0.0, "the robot's own command timeout: the `predict` rule holds each published "
+       "command at most this long, then the model's safe action, as such a robot does (0: the robot holds the last "
+       "command; `plcbf-launch` passes its simulator's)", low=0.0, unit="s"),
     _n("executor", str, "lean", "`lean`: our single-thread spin loop (`plcbf_ros/nodes/lean_spin.py`); "
        "`single`: rclpy's SingleThreadedExecutor", choices=EXECUTORS),
     _n("realtime_priority", int, 0, "0 = normal scheduling; 1..99 = SCHED_FIFO for the node's threads, as "

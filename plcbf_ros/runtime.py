@@ -326,7 +326,8 @@ class FilterRuntime:
     def __init__(self, safety_filter, timeouts: dict, fallback_mode: str = "safest_policy",
                  fallback_command=None, default_friction: float = 1.0, mode: str = "filter",
                  predict_state: bool = False, plausibility: Optional[Plausibility] = None,
-                 clock_jump_threshold: float = 0.0, stale_state_rule: str = "predict"):
+                 clock_jump_threshold: float = 0.0, stale_state_rule: str = "predict",
+                 robot_cmd_timeout: float = 0.0):
         if stale_state_rule not in STALE_STATE_RULES:
             raise ValueError(f"stale_state_rule: unknown '{stale_state_rule}' (known: {list(STALE_STATE_RULES)})")
         if mode not in MODES:
@@ -368,6 +369,9 @@ class FilterRuntime:
         self.obstacles_stamp: Optional[float] = None    # and of the last good obstacle set
         self.predictor = None
         self.stale_state_rule = stale_state_rule
+        if not (np.isfinite(robot_cmd_timeout) and robot_cmd_timeout >= 0):
+            raise ValueError(f"robot_cmd_timeout: must be a finite number >= 0 s, got {robot_cmd_timeout!r}")
+        self.robot_cmd_timeout = float(robot_cmd_timeout)    # the robot's: commands held at most this long
         spec = safety_filter.spec
         self.horizon_s = float(getattr(spec, "horizon_steps", 0) * getattr(spec, "dt", 0.0)) or np.inf
         # (node time, command) of every command decided since shortly before the last good state
@@ -607,11 +611,13 @@ class FilterRuntime:
         st = self.inputs["state"]
         if self.stale_state_rule == "last_state" or t is None or st.stamp is None or self.predictor is None:
             return st.value, "policy_last_state"
-        from .core.predict import predict_through
+        from .core.predict import predict_through, safe_action
 
         mu = self.inputs["friction"].value
+        model = self.filter.spec.model
         xp = predict_through(self.predictor, st.value, st.stamp, list(self.sent), t,
-                             self.default_friction if mu is None else mu, getattr(self.filter.spec, "dt", 0.05))
+                             self.default_friction if mu is None else mu, getattr(self.filter.spec, "dt", 0.05),
+                             hold_limit=self.robot_cmd_timeout, safe=lambda xk: safe_action(model, xk))
         if not np.all(np.isfinite(xp)):
             return st.value, "policy_last_state"
         return xp, ("safe_action" if t - st.stamp > self.horizon_s else "policy_predicted")

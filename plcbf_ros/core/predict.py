@@ -44,13 +44,16 @@ def make_predictor(model: ControlAffineModel, substeps: int = SUBSTEPS):
     return predict
 
 
-def predict_through(predictor, x, t_state: float, commands, t: float, mu: float, max_step: float):
+def predict_through(predictor, x, t_state: float, commands, t: float, mu: float, max_step: float,
+                    hold_limit: float = 0.0, safe=None):
     """The state at node time ``t`` from the state ``x`` measured at ``t_state`` and the commands published
     since: ``commands`` [(t_k, u_k)] in time order, each held from t_k until the next (the one published
     last before ``t_state`` is in force at ``t_state``; before the first command the robot is taken to hold
     the first). The piecewise-constant input is integrated segment by segment with ``predictor``
     (make_predictor), in pieces of at most ``max_step`` seconds (RK4 keeps its accuracy over a long stall).
-    Returns x unchanged when t <= t_state or there is no command."""
+    ``hold_limit`` > 0 with ``safe`` (x -> u): the robot's command timeout; a command is held at most that
+    long after it was published, then ``safe(x)`` (re-evaluated every piece) until the next one, as a robot
+    with that timeout does. Returns x unchanged when t <= t_state or there is no command."""
     import numpy as np
 
     x = np.asarray(x, float)
@@ -59,12 +62,18 @@ def predict_through(predictor, x, t_state: float, commands, t: float, mu: float,
     times = [float(c[0]) for c in commands]
     k = max(0, int(np.searchsorted(times, t_state, side="right")) - 1)
     s = float(t_state)
+    limited = hold_limit > 0 and safe is not None
     while s < t:
         end = min(t, times[k + 1]) if k + 1 < len(times) else t
         u = np.asarray(commands[k][1], float)
+        held_until = times[k] + hold_limit if limited else np.inf
         while s < end:
-            h = min(max_step, end - s)
-            x = np.asarray(predictor(x, u, h, mu), float)
+            if s < held_until:
+                h = min(max_step, end - s, held_until - s)
+                x = np.asarray(predictor(x, u, h, mu), float)
+            else:
+                h = min(max_step, end - s)
+                x = np.asarray(predictor(x, np.asarray(safe(x), float), h, mu), float)
             s += h
         k += 1
     return x

@@ -48,10 +48,11 @@ def isolated_env(domain_id=None) -> dict:
     return env
 
 
-def filter_args(params: Path, control_period=None) -> list:
+def filter_args(params: Path, control_period=None, robot_cmd_timeout=None) -> list:
     """The safety_filter's --ros-args: the params file, and its folder as config_dir (rclpy does not tell a
     node its params file, so file names in it are resolved from there first), unless the file sets one;
-    ``control_period`` (the nominal's wall period) unless the file sets one."""
+    ``control_period`` (the nominal's wall period) and ``robot_cmd_timeout`` (the simulator's, the robot's
+    command timeout the stale-state prediction models) unless the file sets them."""
     from ..config import load_yaml, node_parameters
 
     args = ["--params-file", str(params)]
@@ -63,7 +64,21 @@ def filter_args(params: Path, control_period=None) -> list:
         args += ["-p", f"config_dir:={params.resolve().parent}"]
     if control_period is not None and "control_period" not in block:
         args += ["-p", f"control_period:={float(control_period)!r}"]
+    if robot_cmd_timeout is not None and "robot_cmd_timeout" not in block:
+        args += ["-p", f"robot_cmd_timeout:={float(robot_cmd_timeout)!r}"]
     return args
+
+
+def simulator_cmd_timeout(scenario: str, sim_params=None) -> float:
+    """The command timeout [s] the simulator applies (0: it holds the last command), as nodes/simulator.py
+    resolves its cmd_timeout / timeout_action parameters."""
+    from ..nodes.simulator import CMD_TIMEOUTS, DEFAULT_CMD_TIMEOUT, DEFAULTS
+
+    p = dict(DEFAULTS, **(sim_params or {}))
+    if p["timeout_action"] == "hold":
+        return 0.0
+    timeout = float(p["cmd_timeout"])
+    return CMD_TIMEOUTS.get(scenario, DEFAULT_CMD_TIMEOUT) if timeout < 0 else timeout
 
 
 def _input_box(params: Path):
@@ -161,7 +176,8 @@ class _Session:
         then the planner."""
         if not quiet:
             print("  starting safety_filter: imports, then the JIT compile of its filter step (a few to 20 s)")
-        self.start("safety_filter", filter_args(self.params, self.world.dt / float(rate_factor)))
+        self.start("safety_filter", filter_args(self.params, self.world.dt / float(rate_factor),
+                                                simulator_cmd_timeout(self.scenario, sim_params)))
         self.wait_for("/diagnostics", "safety_filter", "published no /diagnostics", 90.0, 0.1)
         # The simulator first: it publishes its initial state but only advances once commands flow, so
         # the recorder, once it has its state, records the episode from t = 0 (starting the planner

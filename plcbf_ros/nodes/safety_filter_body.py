@@ -95,7 +95,8 @@ class SafetyFilterBody:
                                     predict_state=self.cfg["predict_state_to_now"],
                                     plausibility=Plausibility(**{k: self.cfg[k] for k in PLAUSIBILITY_KEYS}),
                                     clock_jump_threshold=self._forward_jump_threshold(),
-                                    stale_state_rule=self.cfg["stale_state_rule"])
+                                    stale_state_rule=self.cfg["stale_state_rule"],
+                                    robot_cmd_timeout=float(self.cfg["robot_cmd_timeout"]))
             monitor = DeadlineMonitor(self.cfg["control_period"], self.cfg["stall_periods"],
                                       keepalive=float(self.cfg["status_period"]))
         except (ConfigError, ValueError) as exc:

@@ -335,3 +335,20 @@ def test_join_lines_name_the_domain_in_commands_that_can_be_pasted():
     assert [ln.strip() for ln in lines[1:]] == [
         "ROS_DOMAIN_ID=42 ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST ros2 topic echo /cmd",
         "ROS_DOMAIN_ID=42 ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST plcbf-record -o my_run.mcap --all"]
+
+
+def test_the_filter_is_told_the_simulators_command_timeout(tmp_path):
+    """The stale-state prediction models the robot's timeout: the launcher passes the simulator's (the
+    scenario's default, an explicit cmd_timeout, 0 when the simulator holds), unless the file sets one."""
+    from plcbf_ros.launch.cli import simulator_cmd_timeout
+    from plcbf_ros.nodes.simulator import CMD_TIMEOUTS, DEFAULT_CMD_TIMEOUT
+
+    assert simulator_cmd_timeout("quadrotor") == CMD_TIMEOUTS["quadrotor"] == 0.15
+    assert simulator_cmd_timeout("highway") == DEFAULT_CMD_TIMEOUT == 0.5
+    assert simulator_cmd_timeout("quadrotor", {"cmd_timeout": 0.3}) == 0.3
+    assert simulator_cmd_timeout("quadrotor", {"timeout_action": "hold"}) == 0.0
+    params = tmp_path / "p.yaml"
+    params.write_text("/**/safety_filter:\n  ros__parameters:\n    config_dir: /x\n")
+    assert filter_args(params, None, 0.15) == ["--params-file", str(params), "-p", "robot_cmd_timeout:=0.15"]
+    params.write_text("/**/safety_filter:\n  ros__parameters:\n    config_dir: /x\n    robot_cmd_timeout: 0.0\n")
+    assert filter_args(params, None, 0.15) == ["--params-file", str(params)]

@@ -10,17 +10,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import rclpy
-from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.parameter import Parameter
-from sensor_msgs.msg import JointState, PointCloud2
 from std_msgs.msg import Float64MultiArray
 
 from plcbf_ros.core.status import Status
-from plcbf_ros.nodes.common import overrides_from_file
-from plcbf_ros.nodes.safety_filter import SafetyFilterNode
 from plcbf_ros.ros import conversions as conv
-from ros_helpers import spun_nodes
+from ros_helpers import filter_node_io
 
 DI_CONFIG = Path(__file__).resolve().parents[2] / "config" / "double_integrator.yaml"
 NAMES = ["px", "py", "vx", "vy"]
@@ -45,23 +40,8 @@ def _keys(st):
 @pytest.fixture(scope="module")
 def node_io(ros_isolation):
     changes = {"state_timeout": 60.0, "nominal_timeout": 0.3, "status_period": 0.1, "control_period": 5.0}
-
-    def make():
-        params = [p for p in overrides_from_file(DI_CONFIG, "safety_filter") if p.name not in changes]
-        yield SafetyFilterNode(parameter_overrides=params + [Parameter(k, value=v) for k, v in changes.items()],
-                               namespace="diagkeys")
-        yield rclpy.create_node("diagkeys_test_helper", namespace="diagkeys")
-
-    with spun_nodes(make, WAIT_S) as ((node, helper), spin_until):
-        io = {"node": node, "spin_until": spin_until, "cmds": [], "diags": [],
-              "state": helper.create_publisher(JointState, "state", 10),
-              "obstacles": helper.create_publisher(PointCloud2, "obstacles", 10),
-              "nominal": helper.create_publisher(Float64MultiArray, "nominal_cmd", 10)}
-        helper.create_subscription(Float64MultiArray, "cmd", lambda m: io["cmds"].append(np.array(m.data)), 50)
-        helper.create_subscription(DiagnosticArray, "/diagnostics", lambda m: io["diags"].extend(
-            s for s in m.status if s.hardware_id == FQN), 200)
-        spin_until(lambda: all(io[k].get_subscription_count() for k in ("state", "obstacles", "nominal"))
-                   and node.pub_cmd.get_subscription_count() and node.pub_diag.get_subscription_count(), "discovery")
+    with filter_node_io(DI_CONFIG, "diagkeys", changes, WAIT_S) as io:
+        spin_until = io["spin_until"]
         # idle: no input, no nominal yet; then the state and obstacles, still no nominal
         spin_until(lambda: len(io["diags"]) >= 2, "status ticks of the idle node")
         io["idle_no_inputs"] = io["diags"][-1]

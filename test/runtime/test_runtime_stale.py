@@ -97,6 +97,44 @@ def _stale_closed_loop(filt, rule, seconds=4.0, period=0.05):
     return x
 
 
+def test_predict_through_models_the_robots_command_timeout(filt):
+    """hold_limit 0.2 s with the double integrator's brake law: the command [0.5, 0] published at 10.0 is
+    held to 10.2, then the robot brakes, a = -a_max sign(v) while |v| > 0.1 (saturated here: v stays above
+    0.3 m/s), exact under held inputs: x(t) from the piecewise solution with -a_max from 10.2 on."""
+    pred = make_predictor(filt.spec.model)
+    a_max = float(filt.spec.model.u_max[0])
+    x0 = np.array([-5.0, 0.2, 1.5, 0.4])
+    cmds = [(10.0, [0.5, 0.0])]
+    brake = [(10.2, [-a_max * np.sign(1.6), -a_max * np.sign(0.4)])]
+    for t in (10.1, 10.2, 10.5, 10.6):
+        got = predict_through(pred, x0, 10.0, cmds, t, 1.0, 0.05, hold_limit=0.2,
+                              safe=lambda x: safe_action(filt.spec.model, x))
+        ref = _di_exact(x0, 10.0, cmds + brake, t)
+        assert abs(ref[3]) > 0.1 and np.allclose(got, ref, atol=1e-9), (t, got, ref)
+    # without the limit the command is held throughout (the robot without a timeout)
+    held = predict_through(pred, x0, 10.0, cmds, 10.6, 1.0, 0.05)
+    assert np.allclose(held, _di_exact(x0, 10.0, cmds, 10.6), atol=1e-9)
+
+
+def test_the_stale_state_fallback_predicts_with_the_robots_timeout(filt):
+    """The runtime hands robot_cmd_timeout to the prediction: 0.6 s after the state, with one command sent at
+    10.02 and a robot timeout of 0.2 s, the predicted state is the one braked from 10.22 on."""
+    a_max = float(filt.spec.model.u_max[0])
+    rt = _runtime(filt, robot_cmd_timeout=0.2)
+    u0 = rt.on_nominal(np.array([0.5, 0.0]), 10.02).u
+    xp, rule = rt._fallback_state(10.6)
+    v1 = X_NEAR[2:4] + np.asarray(u0) * 0.2
+    assert abs(v1[0]) > 0.3 and rule == "policy_predicted"
+    brake = [(10.22, [-a_max * np.sign(v1[0]), -a_max * np.clip(v1[1] / 0.1, -1, 1)])]
+    if abs(v1[1]) < 0.1:         # the lateral axis is in the brake law's linear band: not a held input
+        xp, ref = xp[[0, 2]], _di_exact(X_NEAR, 10.0, [(10.02, u0)] + brake, 10.6)[[0, 2]]
+    else:
+        ref = _di_exact(X_NEAR, 10.0, [(10.02, u0)] + brake, 10.6)
+    assert np.allclose(xp, ref, atol=1e-9), (xp, ref)
+    with pytest.raises(ValueError, match="robot_cmd_timeout"):
+        FilterRuntime(filt, dict(TIMEOUTS), robot_cmd_timeout=-1.0)
+
+
 def test_stale_state_policy_runs_closed_loop_not_held_open_loop(filt):
     """With 'predict' the stop policy takes the robot off its 1.5 m/s towards the obstacle without reversing
     it (the policies, evaluated on the predicted state, end near rest); with 'last_state' the stop policy's
