@@ -24,7 +24,10 @@ import pytest
 REPO = Path(__file__).resolve().parents[2]
 DURATION = 30.0          # simulated s: far longer than any case lets the episode run
 KILL_AFTER_CMDS = 15
-IN_FLIGHT = 5            # messages of the killed node's topic that may still arrive after the kill was sent
+# messages of the killed node's topic that may still arrive after the kill was sent: those published before
+# it and not yet taken by the launcher (its receive backlog: 6 at the planner's 40 Hz, 150 ms, seen under
+# load); a node that went on publishing adds one per 25 ms until the launcher stops the run
+IN_FLIGHT = 10
 NODES = ("safety_filter", "nominal_planner", "simulator")
 OWN_TOPIC = {"safety_filter": "/cmd", "nominal_planner": "/nominal_cmd", "simulator": "/state"}
 
