@@ -17,6 +17,8 @@ import sys
 import threading
 from pathlib import Path
 
+from ..nodes.common import LAUNCHER_PID_ENV
+
 NODE_MODULES = {"simulator": "plcbf_ros.nodes.simulator", "nominal_planner": "plcbf_ros.nodes.nominal_planner",
                 "safety_filter": "plcbf_ros.nodes.safety_filter"}
 
@@ -38,7 +40,8 @@ def start_node(name, args, env, out: Path):
 
 # Run first in the child: its parent-death signal (Linux prctl PR_SET_PDEATHSIG: SIGTERM when the launcher
 # dies, even by SIGKILL; the children run in their own sessions, so nothing else would stop them; kept
-# across exec), then exec Python with the child's own arguments. Setting it here rather than in a
+# across exec), then exec Python with the child's own arguments and the launcher's pid in the environment
+# (a node that has not stopped some seconds after the launcher died exits: nodes/common.exit_when_orphaned). Setting it here rather than in a
 # preexec_fn keeps the launcher from fork()ing: with a preexec_fn, subprocess must fork and run Python in
 # the child, in a process where JAX's threads run (JAX warns "os.fork() was called ... will likely lead to
 # a deadlock"); without one it starts the child by vfork + exec, with no Python code between them.
@@ -49,8 +52,9 @@ except (OSError, AttributeError):
     pass
 if os.getppid() != int(sys.argv[1]):
     sys.exit(143)
+os.environ["%s"] = sys.argv[1]
 os.execv(sys.executable, [sys.executable, *sys.argv[2:]])
-"""
+""" % LAUNCHER_PID_ENV
 
 
 def spawn(python_args: list, env, log) -> subprocess.Popen:

@@ -142,6 +142,25 @@ def _launch_cli(out: Path, domain_id: int):
         raise
 
 
+def _describe_live(pids, out: Path) -> str:
+    """For a failure: each live node's command line, kernel state and wait channel, and the run's logs."""
+    rows = []
+    for pid in pids:
+        if not _running_node(pid):
+            continue
+        proc = Path(f"/proc/{pid}")
+        try:
+            status = {k: v.strip() for k, _, v in (ln.partition(":") for ln in (proc / "status").read_text().splitlines())}
+            cmd = (proc / "cmdline").read_bytes().replace(b"\0", b" ")[-120:]
+            rows.append(f"{pid}: {cmd!r} state={status.get('State')} "
+                        f"threads={status.get('Threads')} SigPnd={status.get('ShdPnd')} SigCgt={status.get('SigCgt')} "
+                        f"wchan={(proc / 'wchan').read_text()}")
+        except OSError as exc:
+            rows.append(f"{pid}: {exc}")
+    logs = "\n".join(f"--- {p.name}\n{p.read_text()[-1200:]}" for p in sorted(out.glob("*.log")))
+    return "\n".join(rows) + "\n" + logs
+
+
 def _children(pid: int) -> list:
     """pids of the live plcbf node processes whose parent is ``pid``."""
     kids = []
@@ -192,10 +211,11 @@ def test_sigkill_of_the_launcher_takes_its_children_and_leaves_a_recoverable_bag
         assert len(kids) == 3, (kids, "".join(seen))
         proc.kill()
         proc.wait(timeout=30)
-        deadline = time.monotonic() + 30.0          # bounds a hang: they get SIGTERM and stop cleanly
+        deadline = time.monotonic() + 30.0          # they get SIGTERM and stop, or end themselves 5 s later
         while [k for k in kids if _running_node(k)] and time.monotonic() < deadline:
             time.sleep(0.1)
-        assert not [k for k in kids if _running_node(k)], "children outlived the killed launcher"
+        assert not [k for k in kids if _running_node(k)], ("children outlived the killed launcher",
+                                                            _describe_live(kids, out))
     finally:
         for k in kids:
             if _running_node(k):
@@ -258,3 +278,54 @@ def test_the_first_signal_interrupts_and_a_signal_during_the_clean_up_is_only_no
         _deliver(signal.SIGTERM)
     assert seen == ["SIGTERM"]
     assert (signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)) == before
+
+
+def _live(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except (FileNotFoundError, ProcessLookupError, IndexError):
+        return False
+
+
+# A child of the stand-in launcher below that ignores its parent-death SIGTERM (a node stuck in a
+# callback or its shutdown) and only has init_or_report's watchdog to end it.
+_DEAF_CHILD = """import signal, sys, time
+signal.signal(signal.SIGTERM, signal.SIG_IGN)
+from plcbf_ros.nodes.common import exit_when_orphaned
+exit_when_orphaned(grace_s=1.0)
+print("ready", flush=True)
+time.sleep(120)
+"""
+_LAUNCHER = """import sys, time
+from plcbf_ros.launch.children import spawn
+p = spawn(["-c", sys.argv[1]], None, open(sys.argv[2], "w"))
+print(p.pid, flush=True)
+time.sleep(120)
+"""
+
+
+def test_a_child_that_ignores_sigterm_still_exits_after_the_launcher_is_killed(tmp_path):
+    log = tmp_path / "child.log"
+    launcher = subprocess.Popen([sys.executable, "-c", _LAUNCHER, _DEAF_CHILD, str(log)], stdout=subprocess.PIPE,
+                                text=True, cwd=REPO)
+    child = None
+    try:
+        child = int(launcher.stdout.readline())
+        deadline = time.monotonic() + 60.0
+        while "ready" not in log.read_text() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert "ready" in log.read_text(), log.read_text()
+        launcher.kill()
+        launcher.wait(timeout=30)
+        time.sleep(0.5)
+        assert _live(child), "the child should outlive the SIGTERM it ignores for the grace period"
+        deadline = time.monotonic() + 30.0
+        while _live(child) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not _live(child), log.read_text()
+        assert "the launcher (pid" in log.read_text() and "exiting" in log.read_text()
+    finally:
+        if launcher.poll() is None:
+            launcher.kill()
+        if child is not None and _live(child):
+            os.kill(child, signal.SIGKILL)
