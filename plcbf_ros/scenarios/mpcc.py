@@ -36,6 +36,7 @@ model does not see the rear tire's lateral grip vanishing under full traction to
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 
 import jax
@@ -57,8 +58,19 @@ def _linearizer(params: VehicleParams, dt: float, sx: np.ndarray, su: np.ndarray
 
     Xbar, Ubar are physical; the outputs are for the scaled variables z = x / sx, w = u / su:
     z_{k+1} = (sx^-1 A sx) z_k + (sx^-1 B su) w_k + c / sx.
+    One jitted function per distinct (params, dt, scalings, pattern), shared by every planner that has
+    them: an evaluation makes a planner per trial, and compiling it again each time cost ~3 s a trial.
     """
+    key = (params, float(dt), tuple(np.asarray(sx, float)), tuple(np.asarray(su, float)),
+           tuple(tuple(np.asarray(i).tolist()) for i in a_idx), tuple(tuple(np.asarray(i).tolist()) for i in b_idx))
+    return _shared_linearizer(*key)
+
+
+@functools.lru_cache(maxsize=16)
+def _shared_linearizer(params: VehicleParams, dt: float, sx: tuple, su: tuple, a_idx: tuple, b_idx: tuple):
     model = vehicle(params)
+    sx, su = np.asarray(sx), np.asarray(su)
+    a_idx, b_idx = tuple(np.asarray(i, int) for i in a_idx), tuple(np.asarray(i, int) for i in b_idx)
 
     def step(x, u, mu):                       # RK4 of the augmented model, input held over dt
         env = Env(mu=mu)
