@@ -24,7 +24,7 @@ NODE_MODULES = {"simulator": "plcbf_ros.nodes.simulator", "nominal_planner": "pl
 
 # The filter first, while its inputs still flow: stopping the planner (or the simulator) first made the
 # filter log a stale nominal (ERROR) in its last moments, a false alarm at the end of every demo.
-STOP_ORDER = ("safety_filter", "nominal_planner", "simulator")
+STOP_ORDER = ("safety_filter", "nominal_planner", "planner", "simulator")
 
 
 def log_path(out: Path, name: str) -> Path:
@@ -38,13 +38,26 @@ def start_node(name, args, env, out: Path):
     return spawn(["-m", NODE_MODULES[name], "--ros-args", *args], env, log), log
 
 
+def start_command(name, argv, env, out: Path):
+    """A user's program (``argv``, e.g. their planner) as a child like the nodes: own session, output to
+    out/<name>.log, SIGTERM when the launcher dies. Returns (Popen, open log file); a program that cannot
+    be started raises NodeFailure."""
+    log = open(log_path(out, name), "w")
+    try:
+        return spawn_command(list(argv), env, log), log
+    except OSError as exc:
+        log.close()
+        raise NodeFailure(name, f"{name} could not start {argv[0]!r}: {exc}", None, log_path(out, name)) from exc
+
+
 # Run first in the child: its parent-death signal (Linux prctl PR_SET_PDEATHSIG: SIGTERM when the launcher
 # dies, even by SIGKILL; the children run in their own sessions, so nothing else would stop them; kept
-# across exec), then exec Python with the child's own arguments and the launcher's pid in the environment
-# (a node that has not stopped some seconds after the launcher died exits: nodes/common.exit_when_orphaned). Setting it here rather than in a
-# preexec_fn keeps the launcher from fork()ing: with a preexec_fn, subprocess must fork and run Python in
-# the child, in a process where JAX's threads run (JAX warns "os.fork() was called ... will likely lead to
-# a deadlock"); without one it starts the child by vfork + exec, with no Python code between them.
+# across exec), then exec the child's program (Python and a node module, or a user's planner) with the
+# launcher's pid in the environment (a node that has not stopped some seconds after the launcher died
+# exits: nodes/common.exit_when_orphaned). Setting it here rather than in a preexec_fn keeps the launcher
+# from fork()ing: with a preexec_fn, subprocess must fork and run Python in the child, in a process where
+# JAX's threads run (JAX warns "os.fork() was called ... will likely lead to a deadlock"); without one it
+# starts the child by vfork + exec, with no Python code between them.
 _CHILD_PRELUDE = """import ctypes, os, signal, sys
 try:
     ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)
@@ -53,7 +66,7 @@ except (OSError, AttributeError):
 if os.getppid() != int(sys.argv[1]):
     sys.exit(143)
 os.environ["%s"] = sys.argv[1]
-os.execv(sys.executable, [sys.executable, *sys.argv[2:]])
+os.execvp(sys.argv[2], sys.argv[2:])
 """ % LAUNCHER_PID_ENV
 
 
@@ -61,7 +74,17 @@ def spawn(python_args: list, env, log) -> subprocess.Popen:
     """``python <python_args>`` in its own session, stdout and stderr to ``log``, that gets SIGTERM when this
     process dies (_CHILD_PRELUDE; it exits at once with 143 if this process died before it could ask).
     Started without fork() from Python (no preexec_fn): safe in a process that has imported JAX."""
-    cmd = [sys.executable, "-c", _CHILD_PRELUDE, str(os.getpid()), *python_args]
+    return spawn_command([sys.executable, *python_args], env, log)
+
+
+def spawn_command(argv: list, env, log) -> subprocess.Popen:
+    """``argv`` (its program looked up on PATH) started as ``spawn`` starts Python. A program that does
+    not exist raises FileNotFoundError here, not as an exit code of the prelude."""
+    import shutil
+
+    if shutil.which(argv[0], path=(env or os.environ).get("PATH")) is None:
+        raise FileNotFoundError(f"no such program: {argv[0]}")
+    cmd = [sys.executable, "-c", _CHILD_PRELUDE, str(os.getpid()), *argv]
     return subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
 
 

@@ -15,12 +15,19 @@ signal number when interrupted (130 SIGINT, 143 SIGTERM); 2 is argparse's usage 
 is flushed to disk every FLUSH_PERIOD_S, so even a SIGKILL of the launcher leaves a run.mcap that
 ``read_bag(..., recover=True)`` reads up to that flush, and the children get SIGTERM when the launcher
 dies (PR_SET_PDEATHSIG, Linux).
+
+The planner: ours (``nominal_planner``, the scenario's), a user's program (``--planner CMD``: started
+like the nodes, in the run's ROS domain, once the simulator publishes its state; its output goes to
+DIR/planner.log and its exit mid-episode is a failure like ours), or none (``--no-planner``: the user
+starts theirs in the printed domain; the simulator waits for the first command).
 """
 from __future__ import annotations
 
 import argparse
 import json
 import os
+import shlex
+import shutil
 import signal
 import sys
 import time
@@ -29,8 +36,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .children import (Interrupted, NodeFailure, check_nodes, not_ready, signals_interrupt, start_node,
-                              stop_nodes)
+from .children import (Interrupted, NodeFailure, check_nodes, not_ready, signals_interrupt, start_command,
+                       start_node, stop_nodes)
 from .report import (Progress, command_accounting, deadline_summary, join_lines, progress_line, status_counts,
                      summary_lines)
 from .metadata import RUN_METADATA, run_metadata
@@ -107,7 +114,7 @@ class _Session:
     TOPICS = ("/state", "/obstacles", "/friction", "/nominal_cmd", "/nominal_plan", "/nominal_path", "/cmd",
               "/diagnostics", "/safety_filter/selected_policy", "/simulator/clearance")
 
-    def __init__(self, scenario, world, out: Path, params: Path, env: dict, seed: int):
+    def __init__(self, scenario, world, out: Path, params: Path, env: dict, seed: int, planner="ours"):
         from diagnostic_msgs.msg import DiagnosticArray
         from nav_msgs.msg import Path as PathMsg
         from sensor_msgs.msg import JointState, PointCloud2
@@ -116,6 +123,7 @@ class _Session:
         from ..ros.recorder import Recorder
 
         self.scenario, self.world, self.out, self.params, self.env = scenario, world, out, params, env
+        self.planner = planner
         self.sim_path = out / "sim_summary.json"
         self.traj, self.diags, self.selected = [], [], []
         self.procs = {}
@@ -187,8 +195,15 @@ class _Session:
                                  "-p", f"summary_path:={self.sim_path}"]
                    + [a for k, v in (sim_params or {}).items() for a in ("-p", f"{k}:={v}")])
         self.wait_for("/state", "simulator", "published no state", 60.0, 0.05)
-        self.start("nominal_planner", ["-p", f"scenario:={self.scenario}", "-p", f"layout_seed:={int(seed)}",
-                                       "-p", "wait_for_subscribers:=2"])
+        if self.planner == "ours":
+            self.start("nominal_planner", ["-p", f"scenario:={self.scenario}", "-p", f"layout_seed:={int(seed)}",
+                                           "-p", "wait_for_subscribers:=2"])
+        elif self.planner == "none":
+            if not quiet:
+                print(f"  no planner started: publish nominal_cmd (std_msgs/Float64MultiArray) in ROS domain "
+                      f"{self.env['ROS_DOMAIN_ID']}; the simulator waits for the first command", flush=True)
+        else:
+            self.procs["planner"] = start_command("planner", self.planner, self.env, self.out)
 
     def episode(self, wall_limit: float, progress, quiet: bool, on_tick) -> None:
         """Until the simulator has written its summary (it exits a little later); any other exit of a
@@ -227,14 +242,19 @@ class _Session:
 
 def run(scenario: str, out: Path, duration: float, params_file=None, *, rate_factor: float = 1.0,
         max_steps=None, domain_id=None, quiet=False, seed: int = -1, on_tick=None,
-        sim_params=None) -> dict:
+        sim_params=None, planner="ours") -> dict:
     """Run one episode over ROS; returns the summary dict (also written to out/summary.json).
 
     ``on_tick(procs, received, sim_time_s)``, if given, is called on every turn of the episode loop (all
     three children started) with the children ({name: (Popen, log)}), the recorder's message counts per
     topic and the simulated time of the newest state (None before the first): a hook for tests and
     supervisors. ``sim_params``: extra simulator parameters {name: value} (e.g. cmd_timeout, timeout_action).
+    ``planner``: "ours" (nominal_planner), "none", or a user's program as an argv list.
     """
+    if not (planner in ("ours", "none") or (isinstance(planner, (list, tuple)) and planner)):
+        raise ValueError(f"planner: 'ours', 'none' or a non-empty argv list, got {planner!r}")
+    if planner not in ("ours", "none") and shutil.which(planner[0]) is None:
+        raise ValueError(f"planner: no such program: {planner[0]}")
     from ..config import resolve_path
     from ..scenarios import get_scenario
 
@@ -262,7 +282,7 @@ def run(scenario: str, out: Path, duration: float, params_file=None, *, rate_fac
         session = None
         try:
             try:
-                session = _Session(scenario, world, out, params, env, seed)
+                session = _Session(scenario, world, out, params, env, seed, planner)
                 session.bring_up(steps_cap, seed, rate_factor, quiet, sim_params or {})
                 session.episode(60.0 + 2.0 * duration / rate_factor, progress, quiet, on_tick)
             finally:
@@ -320,6 +340,7 @@ def _summary(session: _Session, codes: dict, interrupted_by, failure, wall_s: fl
     return {
         "scenario": session.scenario,
         "ros_domain_id": int(session.env["ROS_DOMAIN_ID"]),
+        "planner": planner_name(session.planner),
         # without the simulator's summary (it died) whether it collided is unknown: None
         "collided": bool(sim["collided"]) if "collided" in sim else None,
         "min_clearance_m": sim.get("min_clearance_m"),
@@ -377,6 +398,13 @@ def _plot(session: _Session, summary: dict) -> None:
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
 
 
+def planner_name(planner) -> str:
+    """summary.json's ``planner``: 'nominal_planner', 'none' or the user's command line."""
+    if planner == "ours":
+        return "nominal_planner"
+    return planner if planner == "none" else shlex.join(planner)
+
+
 def exit_status(summary: dict) -> int:
     """plcbf-launch's exit status for a run's summary (the module docstring lists them)."""
     if summary.get("interrupted"):
@@ -401,11 +429,27 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=-1,
                     help="random obstacle layout (highway, quadrotor); -1: the default layout")
     ap.add_argument("--domain-id", type=int, default=None, help="ROS_DOMAIN_ID (default: derived from the pid)")
+    who = ap.add_mutually_exclusive_group()
+    who.add_argument("--planner", metavar="CMD", default=None,
+                     help="run this program as the planner instead of ours (split like a shell command line, "
+                          "e.g. --planner 'python3 my_planner.py'); it runs in the run's ROS domain, output in "
+                          "DIR/planner.log")
+    who.add_argument("--no-planner", action="store_true",
+                     help="start no planner: run yours in the printed ROS domain (--domain-id fixes it)")
     args = ap.parse_args(argv)
+    planner = "none" if args.no_planner else shlex.split(args.planner) if args.planner else "ours"
+    if planner == []:
+        ap.error("--planner: an empty command")
+    if planner not in ("ours", "none") and shutil.which(planner[0]) is None:
+        ap.error(f"--planner: no such program: {planner[0]}")
     out = args.out or Path("out") / f"{args.scenario}-{time.strftime('%Y%m%d-%H%M%S')}"
-    print(f"plcbf-launch {args.scenario}: simulator + nominal_planner + safety_filter, outputs in {out}")
-    s = run(args.scenario, out, args.duration, args.params, rate_factor=args.rate_factor, domain_id=args.domain_id,
-            seed=args.seed)
+    print(f"plcbf-launch {args.scenario}: simulator + {planner_name(planner)} + safety_filter, outputs in {out}")
+    try:
+        s = run(args.scenario, out, args.duration, args.params, rate_factor=args.rate_factor,
+                domain_id=args.domain_id, seed=args.seed, planner=planner)
+    except RuntimeError as exc:
+        print(f"plcbf-launch: {exc}", file=sys.stderr)
+        return EXIT_FAILED
     for line in summary_lines(s):
         print(line)
     print(f"  outputs: {out}/summary.json, {out}/run.mcap, {out}/run.png (node logs: {out}/*.log)")
