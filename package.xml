@@ -19,6 +19,11 @@
   <exec_depend>rcl_interfaces</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
+  <exec_depend>python3-scipy</exec_depend>
+  <exec_depend>python3-matplotlib</exec_depend>
+  <!-- pip only (no rosdep key, or none at the pinned version): jax/jaxlib 0.4.31, qpsolvers, osqp, daqp,
+       quadprog, mcap, mcap-ros2-support, hj-reachability, tqdm, ray; see requirements.txt and the README's
+       colcon section -->
 
   <test_depend>python3-pytest</test_depend>
 
