@@ -17,7 +17,7 @@ import sys
 import threading
 from pathlib import Path
 
-from ..nodes.common import LAUNCHER_PID_ENV
+from ..nodes.orphan import LAUNCHER_PID_ENV
 
 NODE_MODULES = {"simulator": "plcbf_ros.nodes.simulator", "nominal_planner": "plcbf_ros.nodes.nominal_planner",
                 "safety_filter": "plcbf_ros.nodes.safety_filter"}
@@ -54,7 +54,7 @@ def start_command(name, argv, env, out: Path):
 # dies, even by SIGKILL; the children run in their own sessions, so nothing else would stop them; kept
 # across exec), then exec the child's program (Python and a node module, or a user's planner) with the
 # launcher's pid in the environment (a node that has not stopped some seconds after the launcher died
-# exits: nodes/common.exit_when_orphaned). Setting it here rather than in a preexec_fn keeps the launcher
+# exits: nodes/orphan.exit_when_orphaned). Setting it here rather than in a preexec_fn keeps the launcher
 # from fork()ing: with a preexec_fn, subprocess must fork and run Python in the child, in a process where
 # JAX's threads run (JAX warns "os.fork() was called ... will likely lead to a deadlock"); without one it
 # starts the child by vfork + exec, with no Python code between them.

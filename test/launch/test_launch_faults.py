@@ -291,7 +291,7 @@ def _live(pid: int) -> bool:
 # callback or its shutdown) and only has init_or_report's watchdog to end it.
 _DEAF_CHILD = """import signal, sys, time
 signal.signal(signal.SIGTERM, signal.SIG_IGN)
-from plcbf_ros.nodes.common import exit_when_orphaned
+from plcbf_ros.nodes.orphan import exit_when_orphaned
 exit_when_orphaned(grace_s=1.0)
 print("ready", flush=True)
 time.sleep(120)
