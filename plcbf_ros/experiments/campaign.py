@@ -141,9 +141,35 @@ def _fmt_s(s: float) -> str:
     return f"{s // 3600}h{s % 3600 // 60:02d}m" if s >= 3600 else f"{s // 60}m{s % 60:02d}s"
 
 
+# Rough costs of an evaluation on the development machine (2-core AMD EPYC, 2026-12; Table I/II runs and
+# plcbf-eval --trials 1): each worker traces and compiles each row's filter once, then pays per simulated step.
+COST = {"highway": {"compile_s": 6.0, "step_ms": 8.0}, "quadrotor": {"compile_s": 6.0, "step_ms": 5.0}}
+CRASHED_WORDS = "crashed: episodes that raised an error and gave no result (a collision is a result, not a crash)"
+
+
+def estimate_s(rows: int, episodes: int, steps: int, workers: int, compile_s: float, step_ms: float) -> float:
+    """Wall seconds of ``episodes`` of up to ``steps`` steps over ``rows`` filters on ``workers`` workers:
+    each worker compiles each row it runs (every row, once there are more episodes than workers)."""
+    w = max(1, min(int(workers), int(episodes)))
+    return rows * compile_s + episodes * steps * step_ms * 1e-3 / w
+
+
+def plan_lines(scenario: str, rows: list, episodes: int, steps: int, workers: int, which: str) -> list:
+    """The row plan plcbf-eval prints before it starts: the rows (``which``: where they come from), a
+    rough estimate, the counters' words."""
+    names = " ".join(f"{m}:{fb}" for m, fb in rows)
+    c = COST[scenario]
+    est = estimate_s(len(rows), episodes, steps, workers, c["compile_s"], c["step_ms"])
+    return [f"  rows ({len(rows)}, {which}): {names}",
+            f"  rough estimate {_fmt_s(est)}: each worker compiles each row's filter (~{c['compile_s']:g} s), then "
+            f"~{c['step_ms']:g} ms a simulated step (2-core AMD EPYC, 2026-12); the ETA below is measured",
+            f"  progress: [done/total], {CRASHED_WORDS}"]
+
+
 class Progress:
-    """``[done/total] failed F ETA ... | <describe(last item)>``: one line, rewritten in place on a
-    terminal and newline-terminated otherwise (logs, CI). ``total`` None: unknown (no ETA)."""
+    """``[done/total] crashed C ETA ... | <describe(last item)>``: one line, rewritten in place on a
+    terminal and newline-terminated otherwise (logs, CI). ``total`` None: unknown (no ETA). Crashed:
+    jobs that raised on every attempt (no result), not episodes that failed safely or not."""
 
     def __init__(self, total=None, describe=None, out=None):
         self.total, self.describe, self.out = total, describe, out or sys.stdout
@@ -177,7 +203,7 @@ class Progress:
             head = f"[{self.done:4d}/{self.total}]"
             left = self.total - self.done
             eta = _fmt_s(elapsed / ran * left) if ran and left else ("0m00s" if not left else "-")
-        line = f"  {head} failed {self.failed} ETA {eta} ({elapsed:6.1f} s) | {what}"
+        line = f"  {head} crashed {self.failed} ETA {eta} ({elapsed:6.1f} s) | {what}"
         if self.tty:
             pad = max(0, self._width - len(line))
             self._width = len(line)

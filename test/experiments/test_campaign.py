@@ -82,7 +82,7 @@ def test_clean_run_streams_every_trial_and_prints_progress_lines(clean_run):
     progress = [ln for ln in text.splitlines() if ln.startswith("  [")]
     # stdout is not a terminal: one newline-terminated line per trial, done / failed / ETA
     assert [ln.split("]")[0].strip() for ln in progress] == ["[   1/3", "[   2/3", "[   3/3"], text
-    assert all(" failed 0 ETA " in ln for ln in progress) and "\r" not in text
+    assert all(" crashed 0 ETA " in ln for ln in progress) and "\r" not in text
     assert progress[-1].split(" ETA ")[1].startswith("0m00s")
     rows = json.loads((out / "results.json").read_text())
     assert rows[0]["trials"] == 3 and rows[0]["errors"] == 0
@@ -198,4 +198,4 @@ def test_ray_cluster_same_trials_as_the_pool_and_a_dead_worker_costs_its_trial(r
     assert (row["trials"], row["errors"], row["failures"]) == (2, 1, 0)
     assert "1 trial(s) failed to run" in (out / "results.md").read_text()
     progress = [ln for ln in text.splitlines() if ln.startswith("  [")]
-    assert len(progress) == 3 and progress[-1].startswith("  [   3/3] failed 1 ETA 0m00s"), text
+    assert len(progress) == 3 and progress[-1].startswith("  [   3/3] crashed 1 ETA 0m00s"), text

@@ -1,8 +1,10 @@
 """plcbf-eval quadrotor on one short trial: the files and rows of Table II, counted from the trials."""
 import json
+import re
 import time
 
 import numpy as np
+import pytest
 
 from plcbf_ros.experiments.cli import main
 from plcbf_ros.experiments.quadrotor.evaluate import PAPER, methods_for, summarize, TrialResult
@@ -19,6 +21,14 @@ def test_eval_one_short_trial(tmp_path, capsys):
     # the plan first (7 rows x 1 trial), the output files last
     assert printed.startswith("plcbf-eval quadrotor: 7 rows, 7 episodes of up to 12 steps"), printed[:200]
     assert f"wrote {out / 'results.md'}" in printed.splitlines()[-1]
+    # the row plan: every row by name, a rough estimate, what the progress counters mean
+    plan = printed.splitlines()[1:4]
+    assert plan[0] == ("  rows (7, --policies, --stop-variant, --baselines, --params): MPS:retrace gatekeeper:retrace "
+                       "Backup CBF:retrace PCBF:retrace MI-MPC:P=4 PL-CBF:P=4 PL-CBF+stop:P=4"), plan
+    assert plan[1].startswith("  rough estimate 0m42s: each worker compiles") and "crashed: episodes" in plan[2]
+    progress = [ln for ln in printed.splitlines() if ln.startswith("  [")]
+    assert len(progress) == 7 and all(re.search(r"-> (ok|collision), no certified policy in \d+ of \d+ steps$", ln)
+                                      for ln in progress), progress
     rows = json.loads((out / "results.json").read_text())
     trials = json.loads((out / "trials.json").read_text())
     assert [(r["method"], r["fallback"]) for r in rows] == [("MPS", "retrace"), ("gatekeeper", "retrace"),
@@ -94,3 +104,11 @@ def test_params_file_row_is_the_files_filter(tmp_path):
     b, = [t for t in json.loads((tmp_path / "p" / "trials.json").read_text())]
     for k in ("steps", "min_clearance", "final_xy", "infeasible_steps", "fallback_steps", "progress_m"):
         assert a[k] == b[k], k
+
+
+def test_the_estimate_is_compiles_plus_steps_over_the_workers():
+    from plcbf_ros.experiments.campaign import estimate_s
+
+    # 13 rows compiled by each of 2 workers at 6 s, 650 episodes x 280 steps x 8 ms shared by the 2
+    assert estimate_s(13, 650, 280, 2, 6.0, 8.0) == pytest.approx(13 * 6.0 + 650 * 280 * 0.008 / 2)
+    assert estimate_s(13, 1, 280, 4, 6.0, 8.0) == pytest.approx(13 * 6.0 + 280 * 0.008)   # 1 episode: 1 worker

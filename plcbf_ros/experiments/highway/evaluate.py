@@ -28,7 +28,7 @@ import numpy as np
 
 from .. import CampaignError
 from .trial import TrialResult, init_worker, run_trial
-from ..campaign import (JobFailure, Progress, TrialStream, engine_from_args, failures_markdown, run_jobs,
+from ..campaign import (JobFailure, Progress, TrialStream, engine_from_args, failures_markdown, plan_lines, run_jobs,
                    split_failures)
 
 FALLBACKS = ("stop", "left", "right")
@@ -163,7 +163,8 @@ def main_highway(args) -> int:
 
     def describe(r):
         tag = "ok" if r.failure is None else r.failure
-        return f"{r.method}:{r.fallback} trial {r.trial:3d} v_ref {r.v_ref:5.2f} -> {tag}"
+        return (f"{r.method}:{r.fallback} trial {r.trial:3d} v_ref {r.v_ref:5.2f} -> {tag}, no certified policy in "
+                f"{r.infeasible_steps} of {r.steps} steps")
 
     if getattr(args, "vref_offline", False):
         from ...scenarios.highway import sample_layout
@@ -185,6 +186,9 @@ def main_highway(args) -> int:
     where = engine.describe() if engine is not None else f"{args.workers or 1} worker(s)"
     print(f"plcbf-eval highway: {len(methods)} rows x {args.trials} trials = {len(jobs)} episodes, "
           f"{where}, results in {out}/", flush=True)
+    for line in plan_lines("highway", methods, len(jobs), args.steps, args.workers or 1,
+                           "all of Table I; --methods picks some" if args.methods is None else "--methods"):
+        print(line, flush=True)
     progress = Progress(len(jobs), describe)
     stream = TrialStream(out / "trials.jsonl", TrialResult, resume=getattr(args, "resume", False))
     try:

@@ -33,7 +33,7 @@ import numpy as np
 
 from .. import UsageError
 from .trial import BASELINES, TrialResult, fallback_label, init_worker, params_row, row_method_key, run_trial
-from ..campaign import (JobFailure, Progress, TrialStream, engine_from_args, failures_markdown, run_jobs,
+from ..campaign import (JobFailure, Progress, TrialStream, engine_from_args, failures_markdown, plan_lines, run_jobs,
                    split_failures)
 
 # Paper Table II (collision or infeasible / 100; ms per step on an Apple M4)
@@ -196,10 +196,14 @@ def main_quadrotor(args) -> int:
     where = engine.describe() if engine is not None else f"{args.workers or 1} worker(s)"
     print(f"plcbf-eval quadrotor: {len(methods)} rows, {len(jobs)} episodes of up to {args.steps} steps, "
           f"{where}, results in {out}/", flush=True)
+    which = "--methods" if args.methods is not None else "--policies, --stop-variant, --baselines, --params"
+    for line in plan_lines("quadrotor", methods, len(jobs), args.steps, args.workers or 1, which):
+        print(line, flush=True)
 
     def describe(r):
         tag = "ok" if r.failure is None else r.failure
-        return f"{r.method}:{r.fallback} trial {r.trial:3d} -> {tag} lost {r.infeasible_steps:3d}"
+        return (f"{r.method}:{r.fallback} trial {r.trial:3d} -> {tag}, no certified policy in {r.infeasible_steps} "
+                f"of {r.steps} steps")
 
     if getattr(args, "batched", False):
         results, failed = _batched(methods, jobs, config_dir), []
