@@ -19,10 +19,12 @@ def main(argv=None) -> int:
                "code 0 when it ran (whatever the match; 1 with --check or --ros when it did not pass), 2 on an "
                "error (unreadable bag, missing topics or topics of other message types, bad parameters, a bag "
                "that does not fit them, no node ready over ROS).")
-    ap.add_argument("bag", help="an MCAP file written by plcbf-launch (out/<scenario>-<time>/run.mcap)")
+    ap.add_argument("bag", help="an MCAP file written by plcbf-launch (out/<scenario>-<time>/run.mcap) or "
+                                "plcbf-record")
     ap.add_argument("--params", default=None, metavar="FILE",
-                    help="the safety_filter parameters file to replay with (default: the parameters plcbf-launch "
-                         "recorded in the bag; a bare name is also looked up in config/)")
+                    help="the safety_filter parameters file to replay with, over those recorded in the bag (default: "
+                         "the recorded ones, written by plcbf-launch or by plcbf-record from the running node; a "
+                         "bare name is also looked up in config/)")
     ap.add_argument("--tol", type=float, default=1e-9,
                     help="largest |u_node - u_replayed| (per input) that counts as identical (default 1e-9)")
     ap.add_argument("--report", default=None, metavar="FILE", help="also write the comparison as JSON to FILE")

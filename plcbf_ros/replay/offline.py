@@ -8,9 +8,10 @@ inputs, so a replay reproduces the node unless the bag's message order differs f
 saw (recorder and node receive independently; see compare). Prints a summary, the commands that
 differ (a readable diff: which, by how much, which policies) and one JSON line; Report is the API.
 
-The filter's parameters: those ``plcbf-launch`` recorded in the bag (MCAP metadata record
-``plcbf_ros.run``: scenario, params file, and the node's parameters with the library inlined), or
-``--params FILE``. A bag that does not fit the parameters is a one-line error (exit code 2).
+The filter's parameters: those recorded in the bag (MCAP metadata record ``plcbf_ros.run``, the
+node's parameters with the library inlined: written by ``plcbf-launch`` from its params file, with the
+scenario, or by ``plcbf-record`` from the running node's parameter services), or ``--params FILE``,
+which wins over them. A bag that does not fit the parameters is a one-line error (exit code 2).
 """
 from __future__ import annotations
 
@@ -126,15 +127,14 @@ def _filter_for(bag_path, params_path, overrides=None):
     extra = f", with {json.dumps(overrides, sort_keys=True)}" if overrides else ""
     if params_path is None:
         if meta is None or "filter_parameters" not in meta:
-            raise ReplayError(f"{bag_path} records no filter parameters (not written by plcbf-launch, or by an "
-                              "older one): give them with --params FILE")
+            raise ReplayError(f"{bag_path} records no filter parameters (not written by plcbf-launch or "
+                              "plcbf-record, by an older one, or with --no-params): give them with --params FILE")
         try:
             params = json.loads(meta["filter_parameters"])
         except ValueError as exc:
             raise ReplayError(f"{bag_path}: the recorded filter parameters are not JSON ({exc})") from None
         params.update(overrides or {})
-        return (build_filter(params, extra_keys=NODE_ONLY_KEYS),
-                f"recorded in the bag (scenario {meta.get('scenario')}, {meta.get('params_file')}){extra}")
+        return build_filter(params, extra_keys=NODE_ONLY_KEYS), recorded_source(meta) + extra
     path = resolve_path(str(params_path), key="--params")
     model = node_parameters(load_yaml(path, key=str(path)), "safety_filter", str(path)).get("model")
     if meta is not None and meta.get("model") and model != meta["model"]:
@@ -142,6 +142,13 @@ def _filter_for(bag_path, params_path, overrides=None):
                           f"'{meta['model']}' (scenario {meta.get('scenario')}, {meta.get('params_file')}); "
                           "leave --params out to use the recorded parameters")
     return load_filter(path, overrides=overrides), str(path) + extra
+
+
+def recorded_source(meta: dict) -> str:
+    """Where the parameters recorded in a bag (its RUN_METADATA record) came from, in words."""
+    if meta.get("source") == "plcbf-record":
+        return f"recorded in the bag (read from node {meta.get('node')} by plcbf-record)"
+    return f"recorded in the bag (scenario {meta.get('scenario')}, {meta.get('params_file')})"
 
 
 def check_topics(bag_path) -> None:

@@ -42,7 +42,7 @@ from typing import Optional
 import numpy as np
 
 from ..runtime import given
-from .offline import RUN_METADATA, TOPIC_TYPES, Difference, Report, ReplayError, check_topics
+from .offline import RUN_METADATA, TOPIC_TYPES, Difference, Report, ReplayError, check_topics, recorded_source
 from .session import (Answer, Session, parse_answer, play, ros_context, ros_value,  # noqa: F401
                       spawn as spawn_node, stop as stop_node, wait_ready, write_params_file)
 
@@ -199,14 +199,15 @@ def node_parameters_for(bag, params_path=None, overrides=None) -> tuple:
     extra = f", with {json.dumps(overrides, sort_keys=True)}" if overrides else ""
     if params_path is None:
         if meta is None or "filter_parameters" not in meta:
-            raise ReplayError(f"{bag} records no filter parameters (not written by plcbf-launch, or by an older "
-                              "one): give them with --params FILE, or start the node yourself and leave out --spawn")
+            raise ReplayError(f"{bag} records no filter parameters (not written by plcbf-launch or plcbf-record, by "
+                              "an older one, or with --no-params): give them with --params FILE, or start the node "
+                              "yourself and leave out --spawn")
         try:
             block = json.loads(meta["filter_parameters"])
         except ValueError as exc:
             raise ReplayError(f"{bag}: the recorded filter parameters are not JSON ({exc})") from None
         base = None
-        source = f"recorded in the bag (scenario {meta.get('scenario')}, {meta.get('params_file')}){extra}"
+        source = recorded_source(meta) + extra
     else:
         path = resolve_path(str(params_path), key="--params")
         block = dict(node_parameters(load_yaml(path, key=str(path)), "safety_filter", str(path)))

@@ -9,6 +9,13 @@ recorder loses at most the messages of the last interval, and ``read_bag(path, r
 reads the rest. SIGINT and SIGTERM stop the recording and close the file (summary, footer); the
 recorder then prints per topic the messages received and written, exit code 0 when they are equal,
 1 when not, 2 for bad arguments or an unwritable output.
+
+Parameters: once the safety filter node (``--node``, default ``safety_filter`` in the recorder's
+namespace) is in the graph, its parameters are read through its parameter services (ListParameters,
+GetParameters; asynchronous: the recording loop never waits for them) and stored as the MCAP metadata
+record ``plcbf_ros.run``, the record ``plcbf-launch`` writes, so ``plcbf-replay BAG`` needs no
+``--params`` (plcbf_ros.ros.node_params). A node that never answers leaves a bag without the record and a
+one-line warning; ``--no-params`` does not ask.
 """
 from __future__ import annotations
 
@@ -61,6 +68,11 @@ def parse_args(argv: List[str]) -> argparse.Namespace:
                     help="finish a chunk sooner when it holds this many bytes (default 1 MiB)")
     ap.add_argument("--poll", type=_positive, default=0.5, metavar="S",
                     help="look for publishers of topics not yet subscribed every S seconds (default 0.5)")
+    ap.add_argument("--node", default="safety_filter", metavar="NAME",
+                    help="the safety filter node whose parameters are stored in the bag (MCAP metadata "
+                         "'plcbf_ros.run', read by plcbf-replay; default safety_filter, relative names in the "
+                         "recorder's namespace)")
+    ap.add_argument("--no-params", action="store_true", help="do not read or store the node's parameters")
     args = ap.parse_args(argv)
     if args.chunk_size <= 0:
         ap.error(f"argument --chunk-size: must be > 0, got {args.chunk_size}")
@@ -138,10 +150,45 @@ class _Stop:
             signal.signal(s, handler)
 
 
+class NodeParameters:
+    """Stores the safety filter node's parameters in the bag once its parameter services answered."""
+
+    def __init__(self, recorder, name: str):
+        from .node_params import ParameterFetch, node_fqn
+
+        self.recorder = recorder
+        self.fqn = node_fqn(recorder, name)
+        self.fetch = ParameterFetch(recorder, self.fqn, on_done=self._store)
+        self.stored: Optional[dict] = None
+
+    def _store(self, values: dict) -> None:
+        from .node_params import RUN_METADATA, filter_parameters, inline_library, record_of
+
+        block = filter_parameters(values)
+        missing = inline_library(block, block.get("config_dir") or None)
+        self.recorder.bag.add_metadata(RUN_METADATA, record_of(self.fqn, block))
+        self.recorder.bag.flush()
+        self.stored = block
+        library = ("library inlined" if "library" in block else
+                   f"library_file stored by name: {missing}" if missing else "no library")
+        _say(f"stored {len(values)} parameters of {self.fqn} (model {block.get('model')}, {library}) "
+             "in the bag's metadata 'plcbf_ros.run'")
+
+    def warning(self) -> Optional[str]:
+        """Why nothing was stored, or None."""
+        if self.stored is not None:
+            return None
+        if self.fetch.seen_at is None:
+            return f"node {self.fqn} never seen: no parameters stored (plcbf-replay needs --params)"
+        return (f"node {self.fqn} did not answer its parameter services ({self.fetch.requests} requests): "
+                "no parameters stored (plcbf-replay needs --params)")
+
+
 def record(recorder, watch: TopicWatch, stop: _Stop, duration: Optional[float], flush_s: float,
-           poll_s: float) -> float:
+           poll_s: float, params: Optional[NodeParameters] = None) -> float:
     """Spin the recorder (rclpy's SingleThreadedExecutor) until a signal or ``duration``, flushing the bag
-    every ``flush_s`` and polling the graph every ``poll_s``; returns the seconds recorded."""
+    every ``flush_s`` and polling the graph every ``poll_s`` (and ``params``: the node's parameters, read
+    without waiting for them); returns the seconds recorded."""
     from rclpy.executors import SingleThreadedExecutor
 
     executor = SingleThreadedExecutor(context=recorder.context)
@@ -151,6 +198,8 @@ def record(recorder, watch: TopicWatch, stop: _Stop, duration: Optional[float], 
     try:
         while stop.signal is None and (duration is None or time.monotonic() - start < duration):
             now = time.monotonic()
+            if params is not None and not params.fetch.done and (now >= next_poll or params.fetch.busy):
+                params.fetch.poll()
             if now >= next_poll:
                 watch.poll()
                 next_poll = now + poll_s
@@ -211,7 +260,11 @@ def main(argv: Optional[List[str]] = None) -> int:
             return 2
         _say(f"recording to {args.output}: {', '.join(watch.pending)} (flush every {args.flush:g} s; "
              "SIGINT/SIGTERM to stop)")
-        seconds = record(recorder, watch, stop, args.duration, args.flush, args.poll)
+        params = None if args.no_params else NodeParameters(recorder, args.node)
+        seconds = record(recorder, watch, stop, args.duration, args.flush, args.poll, params)
+        warning = params.warning() if params is not None else None
+        if warning:
+            _say(f"warning: {warning}")
         recorder.close()
         return 0 if report(args.output, recorder, watch, seconds) else 1
     finally:

@@ -104,5 +104,5 @@ def test_help_explains_every_argument(capsys):
     assert exc.value.code == 0
     text = " ".join(capsys.readouterr().out.split())
     assert "an MCAP file written by plcbf-launch" in text
-    assert "default: the parameters plcbf-launch recorded in the bag" in text
+    assert "over those recorded in the bag (default: the recorded ones, written by plcbf-launch or by plcbf-record" in text
     assert "(default 1e-9)" in text and "Exit code 0" in text
