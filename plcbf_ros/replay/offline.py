@@ -147,7 +147,12 @@ def _filter_for(bag_path, params_path, overrides=None):
 def recorded_source(meta: dict) -> str:
     """Where the parameters recorded in a bag (its RUN_METADATA record) came from, in words."""
     if meta.get("source") == "plcbf-record":
-        return f"recorded in the bag (read from node {meta.get('node')} by plcbf-record)"
+        try:
+            changed = sorted({c["name"] for c in json.loads(meta.get("changed_during_recording", "[]"))})
+        except (ValueError, TypeError, KeyError):
+            changed = ["(unreadable list)"]
+        later = f"; changed during the recording: {', '.join(changed)}" if changed else ""
+        return f"recorded in the bag (read from node {meta.get('node')} by plcbf-record{later})"
     return f"recorded in the bag (scenario {meta.get('scenario')}, {meta.get('params_file')})"
 
 

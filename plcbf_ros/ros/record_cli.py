@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import json
 import os
 import signal
 import sys
@@ -160,13 +161,38 @@ class NodeParameters:
         self.fqn = node_fqn(recorder, name)
         self.fetch = ParameterFetch(recorder, self.fqn, on_done=self._store)
         self.stored: Optional[dict] = None
+        self.record: Optional[dict] = None
+        self.changed: List[dict] = []      # live changes after the values were stored
+        from rcl_interfaces.msg import ParameterEvent
+        from rclpy.qos import qos_profile_parameter_events
+
+        recorder.create_subscription(ParameterEvent, "/parameter_events", self._on_event, qos_profile_parameter_events)
+
+    def _on_event(self, event) -> None:
+        """A parameter of the node changed after it was stored: warn, and name it in the record."""
+        from rclpy.parameter import parameter_value_to_python
+
+        from .node_params import RUN_METADATA
+
+        if self.record is None or event.node != self.fqn:
+            return
+        for p in [*event.new_parameters, *event.changed_parameters, *event.deleted_parameters]:
+            value = parameter_value_to_python(p.value)
+            self.changed.append({"name": p.name, "value": value,
+                                 "stamp_s": event.stamp.sec + 1e-9 * event.stamp.nanosec})
+            _say(f"warning: parameter {p.name} of {self.fqn} changed during the recording (to {value!r}): the bag "
+                 "keeps the values read at the start, commands after the change replay as differences")
+        self.recorder.bag.add_metadata(RUN_METADATA, {**self.record,
+                                                      "changed_during_recording": json.dumps(self.changed)})
+        self.recorder.bag.flush()
 
     def _store(self, values: dict) -> None:
         from .node_params import RUN_METADATA, filter_parameters, inline_library, record_of
 
         block = filter_parameters(values)
         missing = inline_library(block, block.get("config_dir") or None)
-        self.recorder.bag.add_metadata(RUN_METADATA, record_of(self.fqn, block))
+        self.record = record_of(self.fqn, block)
+        self.recorder.bag.add_metadata(RUN_METADATA, self.record)
         self.recorder.bag.flush()
         self.stored = block
         library = ("library inlined" if "library" in block else

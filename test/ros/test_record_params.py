@@ -112,6 +112,11 @@ def test_recorded_parameters_are_the_nodes_and_replay_uses_them(filter_node, tmp
             io["nominal"].publish(conv.command_to_msg(U_NOM))
             spin_until(lambda: io["answers"] > answered, "the node's answer")
         spin_until(alive(lambda: _answers_on_disk(bag) >= len(STATES)), "the answers in the file")
+        # a live change after the last answer: the recorder names it, the stored values stay the node's first
+        reported = parameters_as_dict(node)
+        assert node.set_parameters([Parameter("alpha", value=0.9)])[0].successful
+        spin_until(alive(lambda: "changed_during_recording" in _metadata(bag).get(RUN_METADATA, {})),
+                   "the change in the file")
         proc.send_signal(signal.SIGINT)
         out, err = proc.communicate(timeout=HANG_S)
     finally:
@@ -119,11 +124,16 @@ def test_recorded_parameters_are_the_nodes_and_replay_uses_them(filter_node, tmp
             proc.kill()
             proc.wait()
     assert proc.returncode == 0, err
-    assert "stored" in err and "parameters of /safety_filter" in err and "warning" not in err, err
+    assert "stored" in err and "parameters of /safety_filter" in err, err
+    assert [line for line in err.splitlines() if "warning" in line] == [
+        "plcbf-record: warning: parameter alpha of /safety_filter changed during the recording (to 0.9): the bag "
+        "keeps the values read at the start, commands after the change replay as differences"], err
 
     meta = read_metadata(bag)[RUN_METADATA]
     assert meta["source"] == "plcbf-record" and meta["node"] == "/safety_filter", meta
-    expected = parameters_as_dict(node)              # the node's own view, not its services
+    assert [c["name"] for c in json.loads(meta["changed_during_recording"])] == ["alpha"]
+    assert json.loads(meta["changed_during_recording"])[0]["value"] == 0.9
+    expected = reported                              # the node's own view, not its services
     expected["library"] = yaml.safe_load(DI_LIBRARY.read_text())["policies"]
     del expected["library_file"]
     stored = json.loads(meta["filter_parameters"])
@@ -133,7 +143,8 @@ def test_recorded_parameters_are_the_nodes_and_replay_uses_them(filter_node, tmp
     # replay from the bag alone reproduces every command the node sent
     report = compare(bag, None, 1e-9)
     assert report.passed and report.compared == len(STATES), report.summary()
-    assert report.parameters == "recorded in the bag (read from node /safety_filter by plcbf-record)"
+    assert report.parameters == ("recorded in the bag (read from node /safety_filter by plcbf-record; changed "
+                                 "during the recording: alpha)")
     assert replay_cli.main([str(bag), "--check"]) == 0
     assert "parameters recorded in the bag (read from node /safety_filter" in capsys.readouterr().out
 
