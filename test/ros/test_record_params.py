@@ -6,6 +6,7 @@ parameters through its parameter services. References: the node's own declared p
 process, not over the services) with the shipped library file loaded as YAML; the commands the node sent,
 which the offline replay must reproduce from the bag alone. A copy of the bag with alpha put back to 1.0, and
 an explicit --params with the shipped file, must not reproduce them: the stored value is the one that matters.
+A live change of alpha after the last answer is a warning and is named in the record, the stored values unchanged.
 No assertion depends on speed: waits have deadlines that only bound a hang.
 """
 import json
