@@ -345,6 +345,7 @@ def _summary(session: _Session, codes: dict, interrupted_by, failure, wall_s: fl
         "collided": bool(sim["collided"]) if "collided" in sim else None,
         "min_clearance_m": sim.get("min_clearance_m"),
         "goal_reached": sim.get("goal_reached") if hasattr(session.world, "goal") else None,    # None: no goal
+        "goal_tolerance_m": getattr(session.world, "goal_tolerance", None),   # reached: closer than this
         "steps": int(sim["steps"]) if "steps" in sim else max(0, len(traj) - 1),       # else: the states recorded
         "commands": len(commands),
         "interventions": int(sum(d.get("intervening") == "True" for d in commands)),

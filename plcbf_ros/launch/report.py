@@ -157,6 +157,8 @@ def summary_lines(s: dict) -> list:
     first = f"  collided={collided}"
     if s.get("goal_reached") is not None:
         first += f" goal_reached={s['goal_reached']}"
+        if s.get("goal_tolerance_m") is not None:
+            first += f" (within {s['goal_tolerance_m']:g} m)"
     clearance = s.get("min_clearance_m")
     first += (f" steps={s['steps']} min_clearance={'n/a' if clearance is None else f'{clearance:.3f}'} m"
               f" intervening={s['interventions']}/{s.get('commands', '?')} commands")

@@ -1,13 +1,17 @@
 """PNG plot of a plcbf-launch run (run.png), time in simulated seconds on every time axis.
 
 Panels: the trajectory with the obstacles; ``selected_policy`` per command with ``intervening`` (the words
-of /diagnostics; the commands the filter changed in red, over shaded bands); each input's intervention
-(u - u_nom) divided by its input box half-width; H_T of the selected policy beside the true clearance;
-the speed. Where the filter changed commands, a bottom row zooms the selected_policy, intervention and
+of /diagnostics; the commands the filter changed in red, over shaded bands; more than 16 policies are
+grouped by family, ``heading_12`` under ``heading``); each input's intervention (u - u_nom) divided by
+its input box half-width; H_T of the selected policy beside the true clearance, their zeros at one
+height, the clearance axis clipped at CLEARANCE_AXIS_M with its minimum marked, fallback commands
+(status other than ok) marked per reason; the speed. Where the filter changed commands, a bottom row zooms the selected_policy, intervention and
 certificate panels on that window (first to last change, with a margin; shaded in the panels above)
 and the title says how many commands it changed; otherwise the title says it never intervened.
 """
 from __future__ import annotations
+
+import re
 
 import matplotlib
 
@@ -16,6 +20,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 STALE_NOMINAL = "13"    # published by the status timer, not in answer to a nominal command
+CLEARANCE_AXIS_M = 5.0  # the clearance axis stops here (a 0.3 m clearance is invisible on a 0-70 m axis)
+MAX_POLICY_LABELS = 16  # more policies than this: one y row per family
 
 
 def _floats(text) -> np.ndarray:
@@ -38,7 +44,50 @@ def command_series(diags: list, input_box=None, dt: float = 0.05) -> dict:
     H = np.array([float(d.get(f"H.{s}", "nan")) for d, s in zip(cmds, selected)])
     t = np.array([float(d.get("_t", k * dt)) for k, d in enumerate(cmds)])
     return {"t": t, "selected": selected, "intervening": np.array([d.get("intervening") == "True" for d in cmds], bool),
-            "H": H, "scaled": scaled, "half_width": half}
+            "H": H, "scaled": scaled, "half_width": half, "status": [str(d.get("status_code", "0")) for d in cmds]}
+
+
+def policy_family(name: str) -> str:
+    """``heading_12`` -> ``heading``, ``fast_3`` -> ``fast``; a name without a trailing number is its own."""
+    return re.sub(r"[_-]?\d+$", "", name) or name
+
+
+def policy_rows(selected: list) -> tuple:
+    """(y per command, tick positions, tick labels): one row per policy name, or, with more than
+    MAX_POLICY_LABELS names, one row per family (``policy_family``) with its members spread across
+    [-0.35, 0.35] around it in name order and labelled ``family (members)``."""
+    names = sorted(set(selected))
+    if len(names) <= MAX_POLICY_LABELS:
+        return np.array([names.index(s) for s in selected], float), list(range(len(names))), names
+    families = sorted({policy_family(n) for n in names})
+    members = {f: sorted((n for n in names if policy_family(n) == f), key=_natural) for f in families}
+    offset = {n: (0.0 if len(ms) == 1 else -0.35 + 0.7 * i / (len(ms) - 1))
+              for ms in members.values() for i, n in enumerate(ms)}
+    y = np.array([families.index(policy_family(s)) + offset[s] for s in selected], float)
+    return y, list(range(len(families))), [f"{f} ({len(members[f])})" for f in families]
+
+
+def _natural(name: str):
+    m = re.search(r"(\d+)$", name)
+    return (name[: m.start()] if m else name, int(m.group(1)) if m else -1)
+
+
+def align_zeros(left, right) -> None:
+    """y-limits of two twin axes widened (never narrowed) so that y = 0 sits at the same height on both,
+    each range containing 0."""
+    lims = []
+    for ax in (left, right):
+        lo, hi = ax.get_ylim()
+        lo, hi = min(lo, 0.0), max(hi, 0.0)
+        span = hi - lo if hi > lo else 1.0
+        lims.append([lo if lo < 0 else -0.05 * span, hi if hi > 0 else 0.05 * span])
+    f = max(-lo / (hi - lo) for lo, hi in lims)          # zero's height as a fraction of the axis
+    for ax, (lo, hi) in zip((left, right), lims):
+        if -lo / (hi - lo) < f:
+            lo = -f * hi / (1.0 - f)
+        else:
+            hi = -lo * (1.0 - f) / f
+        ax.set_ylim(lo, hi)
 
 
 def _speed(world, traj):
@@ -111,8 +160,12 @@ def plot_run(path, world, traj: np.ndarray, diags: list, selected: list = None, 
               "zoom: selected_policy, changed commands in red", fit_y=False)
         _zoom([_intervention_panel(fig.add_subplot(grid[3, 2:4]), series, input_box, legend=False)], window,
               "zoom: intervention per input")
-        _zoom(_certificate_panel(fig.add_subplot(grid[3, 4:]), series, clearance, dt, legend=False), window,
-              "zoom: certificate and true clearance")
+        cert_zoom = _certificate_panel(fig.add_subplot(grid[3, 4:]), series, clearance, dt, legend=False)
+        _zoom(cert_zoom, window, "zoom: certificate and true clearance")
+        if len(cert_zoom) == 2:
+            lo, hi = cert_zoom[1].get_ylim()
+            cert_zoom[1].set_ylim(lo, min(hi, CLEARANCE_AXIS_M))
+            align_zeros(*cert_zoom)
     fig.suptitle(_title(series, window) + ("" if not note else f"\n{note}"), fontsize=11,
                  color="k" if not note else "tab:red")
     fig.tight_layout()
@@ -147,16 +200,15 @@ def _selected_panel(ax, series: dict, dt: float, legend: bool = True, shade=None
     t_cmd, names = series["t"], sorted(set(series["selected"]))
     _shade(ax, shade)
     if names:
-        idx = np.array([names.index(s) for s in series["selected"]])
+        idx, ticks, labels = policy_rows(series["selected"])
         on = series["intervening"]
         for k, (t0, t1) in enumerate(intervening_runs(t_cmd, on, dt)):
             ax.axvspan(t0, t1, color="tab:red", alpha=0.12, lw=0,
                        label="steps where the filter changed the command" if k == 0 else None)
         ax.plot(t_cmd[~on], idx[~on], ".", color="0.5", ms=3, label="intervening False (nominal passed unchanged)")
         ax.plot(t_cmd[on], idx[on], ".", color="tab:red", ms=4, label="intervening True (command changed)")
-        every = -(-len(names) // 16)         # at most 16 labels (the quadrotor has up to 65 policies)
-        ax.set_yticks(range(0, len(names), every), names[::every], fontsize=8 if every > 1 else None)
-        ax.set_ylim(-0.5, len(names) - 0.5)
+        ax.set_yticks(ticks, labels, fontsize=8 if len(names) > MAX_POLICY_LABELS else None)
+        ax.set_ylim(-0.5, len(ticks) - 0.5)
         if legend:
             ax.legend(loc="best", fontsize=8)
     ax.set_xlabel("time [s]")
@@ -184,22 +236,49 @@ def _certificate_panel(ax, series: dict, clearance, dt: float, legend: bool = Tr
     Returns the axes drawn on (the right one only with a clearance)."""
     _shade(ax, shade)
     ax.plot(series["t"], series["H"], "g-", lw=1, label="H_T of selected_policy (left axis)")
-    ax.axhline(0.0, color="g", lw=0.8, ls=":", label="H_T = 0 (left axis)")
+    ax.axhline(0.0, color="0.3", lw=0.8, ls=":", label="0: H_T = 0 and collision, on both axes")
+    _mark_fallbacks(ax, series)
     ax.set_xlabel("time [s]")
     ax.set_ylabel("H_T (worst case over the horizon)", color="g")
     ax.set_title("certificate and true clearance")
     axes, handles = [ax], ax.get_legend_handles_labels()
     if clearance is not None and len(clearance):
-        right = ax.twinx()        # clearance spans tens of metres, H_T about one: an axis each
-        right.plot(np.arange(len(clearance)) * dt, clearance, "b-", lw=1, label="true clearance (right axis)")
-        right.axhline(0.0, color="b", lw=0.8, ls=":", label="clearance = 0: collision (right axis)")
-        right.set_ylabel("true clearance [m] (simulator)", color="b")
+        right = ax.twinx()        # clearance spans tens of metres, H_T about one: an axis each, zeros aligned
+        c = np.asarray(clearance, float)
+        tc = np.arange(len(c)) * dt
+        right.plot(tc, c, "b-", lw=1, label="true clearance (right axis)")
+        if np.isfinite(c).any():
+            k = int(np.nanargmin(c))
+            right.plot([tc[k]], [c[k]], "bv", ms=6, label=f"min clearance {c[k]:.2f} m at t = {tc[k]:.2f} s")
+            top = float(np.nanmax(c))
+            if top > CLEARANCE_AXIS_M:
+                right.set_ylim(min(float(np.nanmin(c)), 0.0) - 0.1, CLEARANCE_AXIS_M)
+        clipped = f", clipped at {CLEARANCE_AXIS_M:g} m" if np.nanmax(c) > CLEARANCE_AXIS_M else ""
+        right.set_ylabel(f"true clearance [m] (simulator{clipped})", color="b")
+        align_zeros(ax, right)
         more = right.get_legend_handles_labels()
         handles = (handles[0] + more[0], handles[1] + more[1])
         axes.append(right)
     if legend:
         ax.legend(*handles, loc="best", fontsize=8)
     return axes
+
+
+def _mark_fallbacks(ax, series: dict) -> None:
+    """Each command whose status is not ok (a fallback, stale or bad input), at its H_T (at 0 where there
+    is none), one marker style per status, labelled ``status <code>: <reason> (<count>)``."""
+    from ..core.status import Status
+
+    status = np.array(series["status"])
+    for j, code in enumerate(sorted(set(status) - {"0"}, key=int)):
+        at = status == code
+        y = np.where(np.isfinite(series["H"][at]), series["H"][at], 0.0)
+        try:
+            reason = Status(int(code)).reason
+        except ValueError:
+            reason = "unknown"
+        ax.plot(series["t"][at], y, "xs+D"[j % 4], color="k", ms=5, ls="none",
+                label=f"status {code}: {reason} ({int(at.sum())})")
 
 
 def _speed_panel(ax, world, traj, dt: float, shade=None):

@@ -62,7 +62,10 @@ class DoubleIntegratorWorld:
         """What the robot does without a fresh command: decelerate to rest."""
         return -self.a_max * np.clip(np.asarray(x[2:4], float) / 0.1, -1.0, 1.0)
 
-    def goal_reached(self, x, tol: float = 0.5) -> bool:
+    goal_tolerance = 0.5         # m: the goal counts as reached closer than this
+
+    def goal_reached(self, x, tol: float | None = None) -> bool:
+        tol = self.goal_tolerance if tol is None else tol
         return bool(np.linalg.norm(np.asarray(x[0:2]) - self.goal) < tol)
 
 

@@ -186,6 +186,8 @@ class WarehouseWorld:
     def friction(self, x) -> float:
         return 1.0
 
+    goal_tolerance = GOAL_RADIUS     # m (horizontal)
+
     def goal_reached(self, x) -> bool:
         return bool(np.hypot(x[0] - self.goal[0], x[1] - self.goal[1]) < GOAL_RADIUS)
 

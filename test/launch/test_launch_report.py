@@ -25,6 +25,12 @@ def test_summary_prints_goal_only_where_the_scenario_has_one():
     assert "intervening=31/294 commands" in text and "e2e p99 n/a ms" in text
     assert "status: 0 ok x291, 13 stale nominal x3" in text
     assert "goal_reached=True" in "\n".join(summary_lines(dict(SUMMARY, goal_reached=True)))
+    # the tolerance the simulator counts a goal as reached within (the path may stop short by that much)
+    assert "goal_reached=True (within 0.5 m)" in "\n".join(
+        summary_lines(dict(SUMMARY, goal_reached=True, goal_tolerance_m=DoubleIntegratorWorld.goal_tolerance)))
+    world = DoubleIntegratorWorld()
+    assert world.goal_reached(np.r_[np.asarray(world.goal) + [0.49, 0.0], 0, 0]) and not world.goal_reached(
+        np.r_[np.asarray(world.goal) + [0.51, 0.0], 0, 0])
 
 
 def test_status_counts_name_every_code():
@@ -352,3 +358,81 @@ def test_the_filter_is_told_the_simulators_command_timeout(tmp_path):
     assert filter_args(params, None, 0.15) == ["--params-file", str(params), "-p", "robot_cmd_timeout:=0.15"]
     params.write_text("/**/safety_filter:\n  ros__parameters:\n    config_dir: /x\n    robot_cmd_timeout: 0.0\n")
     assert filter_args(params, None, 0.15) == ["--params-file", str(params)]
+
+
+def _zero_height(ax) -> float:
+    lo, hi = ax.get_ylim()
+    return -lo / (hi - lo)
+
+
+@given(st.tuples(st.floats(-50, 50), st.floats(-50, 50)), st.tuples(st.floats(-50, 50), st.floats(-50, 50)))
+@settings(max_examples=60, deadline=None)
+def test_align_zeros_puts_zero_at_one_height_and_keeps_the_data(a, b):
+    fig, left = plots.plt.subplots()
+    right = left.twinx()
+    left.set_ylim(min(a) - 1e-3, max(a) + 1e-3)
+    right.set_ylim(min(b) - 1e-3, max(b) + 1e-3)
+    before = [ax.get_ylim() for ax in (left, right)]
+    plots.align_zeros(left, right)
+    assert _zero_height(left) == pytest.approx(_zero_height(right), abs=1e-9)
+    for ax, (lo, hi) in zip((left, right), before):       # widened, never narrowed, and 0 inside
+        new_lo, new_hi = ax.get_ylim()
+        assert new_lo <= min(lo, 0.0) + 1e-9 and new_hi >= max(hi, 0.0) - 1e-9 and new_lo < 0.0 < new_hi
+    plots.plt.close(fig)
+
+
+def _certificate_axes(fig, zoom=False):
+    want = "zoom: certificate and true clearance" if zoom else "certificate and true clearance"
+    (left,) = [ax for ax in fig.axes if ax.get_title() == want]
+    (right,) = [ax for ax in fig.axes if ax is not left and ax.bbox.bounds == left.bbox.bounds]
+    return left, right
+
+
+def test_run_png_aligns_the_zeros_clips_a_far_clearance_and_marks_its_minimum(tmp_path, monkeypatch):
+    figs = []
+    monkeypatch.setattr(plots.plt, "close", figs.append)
+    n = 200
+    H = np.linspace(-0.5, 2.0, n)
+    clearance = np.concatenate([np.linspace(70.0, 0.27, 120), np.linspace(0.27, 40.0, n - 120)])
+    diags = [dict(_diag("0", "stop", "0.1,0.0" if 50 <= k < 60 else "0.0,0.0", "0.0,0.0", H=float(H[k]),
+                        intervening=str(50 <= k < 60)), _t=k * 0.05) for k in range(n)]
+    plots.plot_run(tmp_path / "run.png", DoubleIntegratorWorld(), np.zeros((n, 4)), diags, clearance=clearance,
+                   input_box=(["ax", "ay"], np.array([-0.5, -0.5]), np.array([0.5, 0.5])))
+    (fig,) = figs
+    for zoom in (False, True):
+        left, right = _certificate_axes(fig, zoom)
+        assert _zero_height(left) == pytest.approx(_zero_height(right), abs=1e-9)
+        assert right.get_ylim()[1] <= plots.CLEARANCE_AXIS_M + 1e-9
+    left, right = _certificate_axes(fig)
+    assert right.get_ylim()[1] == pytest.approx(plots.CLEARANCE_AXIS_M) and "clipped at 5 m" in right.get_ylabel()
+    (low,) = [ln for ln in right.lines if ln.get_label().startswith("min clearance")]
+    assert low.get_label() == "min clearance 0.27 m at t = 5.95 s" and list(low.get_ydata()) == [pytest.approx(0.27)]
+    assert "min clearance 0.27 m at t = 5.95 s" in _legend_texts(fig)
+
+
+def test_run_png_marks_each_fallback_by_its_reason(tmp_path, monkeypatch):
+    from plcbf_ros.core.status import Status
+
+    codes = {3: "1", 4: "1", 5: "1", 9: "2", 10: "2"}
+    diags = [dict(_diag(codes.get(k, "0"), "stop", "0.0,0.0", "0.0,0.0", H=-0.2 if k in codes else 1.0,
+                        intervening="False"), _t=k * 0.05) for k in range(20)]
+    fig = _figure(tmp_path, monkeypatch, diags)
+    left, _ = _certificate_axes(fig)
+    marks = {ln.get_label(): ln for ln in left.lines if ln.get_label().startswith("status ")}
+    no_safe, qp = "status 1: fallback: no safe policy (3)", "status 2: fallback: QP infeasible (2)"
+    assert Status(1).reason == "fallback: no safe policy" and Status(2).reason == "fallback: QP infeasible"
+    assert set(marks) == {no_safe, qp}
+    np.testing.assert_allclose(marks[no_safe].get_xdata(), [0.15, 0.2, 0.25])
+    np.testing.assert_allclose(marks[qp].get_ydata(), [-0.2, -0.2])
+    assert set(marks) <= _legend_texts(fig)
+
+
+def test_more_than_16_policies_are_grouped_by_family():
+    names = [f"heading_{k}" for k in range(64)] + ["nominal", "slow_3", "slow_12"]
+    y, ticks, labels = plots.policy_rows(["heading_0", "heading_63", "heading_9", "heading_10", "nominal", "slow_12",
+                                          "slow_3"] + names)
+    assert labels == ["heading (64)", "nominal (1)", "slow (2)"] and ticks == [0, 1, 2]
+    # members spread over [-0.35, 0.35] around their family's row in numeric order (9 before 10)
+    assert y[:7] == pytest.approx([-0.35, 0.35, -0.35 + 0.7 * 9 / 63, -0.35 + 0.7 * 10 / 63, 1.0, 2.35, 1.65])
+    y, ticks, labels = plots.policy_rows(["stop", "up", "stop"])     # few policies: a row each, by name
+    assert labels == ["stop", "up"] and list(y) == [0.0, 1.0, 0.0]
