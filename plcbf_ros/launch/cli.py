@@ -392,6 +392,7 @@ def _plot(session: _Session, summary: dict) -> None:
                 else f"run interrupted by {summary['interrupted_by']}" if summary["interrupted"] else None)
         plot_run(out / "run.png", world, states, session.diags, session.selected, steps=summary["steps"],
                  clearance=clearance, input_box=_input_box(session.params), note=note,
+                 min_clearance=summary.get("min_clearance_m"),
                  stalls=summary.get("stalls") or [], misses=summary.get("deadline_miss_times_s") or [])
         summary["plot"] = str(out / "run.png")
     except Exception as exc:  # noqa: BLE001

@@ -133,9 +133,11 @@ def _title(series: dict, window) -> str:
 
 
 def plot_run(path, world, traj: np.ndarray, diags: list, selected: list = None, *, steps=None, clearance=None,
-             input_box=None, note=None, stalls=(), misses=()) -> None:
+             input_box=None, note=None, stalls=(), misses=(), min_clearance=None) -> None:
     """``steps``: simulated steps of the run (the tracks of moving obstacles); default len(traj) - 1.
-    ``clearance``: the simulator's true clearance per published state; ``input_box``: (names, lower, upper);
+    ``clearance``: the simulator's true clearance per published state; ``min_clearance``: the simulator's own
+    minimum over every step (its summary), marked at the last step when it is below every recorded state's
+    (the states of the last steps before a collision may not reach the recorder); ``input_box``: (names, lower, upper);
     ``note``: a second title line (how a failed or interrupted run ended). ``stalls``: [{"t_s", "length_s"}]
     (report.deadline_summary), shaded in purple on the time panels; ``misses``: the times of late answers,
     ticks along the top of the selected_policy panel.
@@ -151,7 +153,9 @@ def plot_run(path, world, traj: np.ndarray, diags: list, selected: list = None, 
     _trajectory(fig.add_subplot(grid[0, :]), world, traj, steps)
     sel_ax = _selected_panel(fig.add_subplot(grid[1, :3]), series, dt)     # its red bands mark the changes
     timed = [sel_ax, _intervention_panel(fig.add_subplot(grid[1, 3:]), series, input_box, shade=window)]
-    cert = _certificate_panel(fig.add_subplot(grid[2, :3]), series, clearance, dt, shade=window)
+    low = None if min_clearance is None else (float(steps if steps is not None else len(traj) - 1) * dt,
+                                              float(min_clearance))
+    cert = _certificate_panel(fig.add_subplot(grid[2, :3]), series, clearance, dt, shade=window, low=low)
     timed += list(cert) if isinstance(cert, (list, tuple)) else [cert]
     timed.append(_speed_panel(fig.add_subplot(grid[2, 3:]), world, traj, dt, shade=window))
     mark_timing(timed, sel_ax, stalls, misses)
@@ -160,7 +164,7 @@ def plot_run(path, world, traj: np.ndarray, diags: list, selected: list = None, 
               "zoom: selected_policy, changed commands in red", fit_y=False)
         _zoom([_intervention_panel(fig.add_subplot(grid[3, 2:4]), series, input_box, legend=False)], window,
               "zoom: intervention per input")
-        cert_zoom = _certificate_panel(fig.add_subplot(grid[3, 4:]), series, clearance, dt, legend=False)
+        cert_zoom = _certificate_panel(fig.add_subplot(grid[3, 4:]), series, clearance, dt, legend=False, low=low)
         _zoom(cert_zoom, window, "zoom: certificate and true clearance")
         if len(cert_zoom) == 2:
             lo, hi = cert_zoom[1].get_ylim()
@@ -231,9 +235,10 @@ def _intervention_panel(ax, series: dict, input_box, legend: bool = True, shade=
     return ax
 
 
-def _certificate_panel(ax, series: dict, clearance, dt: float, legend: bool = True, shade=None) -> list:
-    """H_T of the selected policy (left axis) beside the simulator's true clearance (right axis).
-    Returns the axes drawn on (the right one only with a clearance)."""
+def _certificate_panel(ax, series: dict, clearance, dt: float, legend: bool = True, shade=None, low=None) -> list:
+    """H_T of the selected policy (left axis) beside the simulator's true clearance (right axis); ``low``:
+    (t, the simulator's minimum clearance) of the whole run. Returns the axes drawn on (the right one only
+    with a clearance)."""
     _shade(ax, shade)
     ax.plot(series["t"], series["H"], "g-", lw=1, label="H_T of selected_policy (left axis)")
     ax.axhline(0.0, color="0.3", lw=0.8, ls=":", label="0: H_T = 0 and collision, on both axes")
@@ -249,10 +254,15 @@ def _certificate_panel(ax, series: dict, clearance, dt: float, legend: bool = Tr
         right.plot(tc, c, "b-", lw=1, label="true clearance (right axis)")
         if np.isfinite(c).any():
             k = int(np.nanargmin(c))
-            right.plot([tc[k]], [c[k]], "bv", ms=6, label=f"min clearance {c[k]:.2f} m at t = {tc[k]:.2f} s")
+            if low is not None and np.isfinite(low[1]) and low[1] < c[k] - 1e-9:
+                right.plot([low[0]], [low[1]], "bv", ms=6, label=f"min clearance {low[1]:.2f} m at the end "
+                           f"(t = {low[0]:.2f} s; simulator: after the last recorded state)")
+            else:
+                right.plot([tc[k]], [c[k]], "bv", ms=6, label=f"min clearance {c[k]:.2f} m at t = {tc[k]:.2f} s")
             top = float(np.nanmax(c))
+            bottom = min(float(np.nanmin(c)), 0.0, low[1] if low is not None and np.isfinite(low[1]) else 0.0)
             if top > CLEARANCE_AXIS_M:
-                right.set_ylim(min(float(np.nanmin(c)), 0.0) - 0.1, CLEARANCE_AXIS_M)
+                right.set_ylim(bottom - 0.1, CLEARANCE_AXIS_M)
         clipped = f", clipped at {CLEARANCE_AXIS_M:g} m" if np.nanmax(c) > CLEARANCE_AXIS_M else ""
         right.set_ylabel(f"true clearance [m] (simulator{clipped})", color="b")
         align_zeros(ax, right)

@@ -436,3 +436,26 @@ def test_more_than_16_policies_are_grouped_by_family():
     assert y[:7] == pytest.approx([-0.35, 0.35, -0.35 + 0.7 * 9 / 63, -0.35 + 0.7 * 10 / 63, 1.0, 2.35, 1.65])
     y, ticks, labels = plots.policy_rows(["stop", "up", "stop"])     # few policies: a row each, by name
     assert labels == ["stop", "up"] and list(y) == [0.0, 1.0, 0.0]
+
+
+def test_run_png_marks_the_simulators_minimum_when_the_recorder_missed_the_last_states(tmp_path, monkeypatch):
+    """A collision two steps after the last state the recorder got: the summary's -0.19 m, not the recorded
+    states' 1.1 m, is the minimum marked (at the run's last step)."""
+    figs = []
+    monkeypatch.setattr(plots.plt, "close", figs.append)
+    diags = [dict(_diag("0", "stop", "0.0,0.0", "0.0,0.0", intervening="False"), _t=k * 0.05) for k in range(20)]
+    clearance = list(np.linspace(3.0, 1.1, 20))
+    plots.plot_run(tmp_path / "run.png", DoubleIntegratorWorld(), np.zeros((20, 4)), diags, clearance=clearance,
+                   steps=22, min_clearance=-0.19)
+    (fig,) = figs
+    _, right = _certificate_axes(fig)
+    (low,) = [ln for ln in right.lines if ln.get_label().startswith("min clearance")]
+    assert low.get_label().startswith("min clearance -0.19 m at the end (t = 1.10 s; simulator")
+    assert list(low.get_ydata()) == [pytest.approx(-0.19)] and right.get_ylim()[0] < -0.19
+    figs.clear()
+    plots.plot_run(tmp_path / "run.png", DoubleIntegratorWorld(), np.zeros((20, 4)), diags, clearance=clearance,
+                   steps=19, min_clearance=1.1)        # the recorded minimum is the run's: marked where it was
+    (fig,) = figs
+    _, right = _certificate_axes(fig)
+    (low,) = [ln for ln in right.lines if ln.get_label().startswith("min clearance")]
+    assert low.get_label() == "min clearance 1.10 m at t = 0.95 s"
