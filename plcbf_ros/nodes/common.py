@@ -218,11 +218,15 @@ UNREADABLE = "Unable to convert call argument"     # rclpy's take of a sample it
 def spin_skipping_unreadable(ex, node) -> None:
     """``ex.spin()``, except that a message rclpy cannot convert (a publisher killed while writing into
     the shared-memory transport; the sample is consumed by then) is logged and skipped instead of ending
-    the node (nodes/lean_spin.py does the same for the lean loop). Any other error still propagates."""
+    the node (nodes/lean_spin.py does the same for the lean loop). An error raised because the context was
+    shut down meanwhile (rclpy's RCLError "the given context is not valid": a SIGINT between the loop's
+    check and the wait set) ends the loop as the shutdown does. Any other error still propagates."""
     while ex.context.ok():
         try:
             ex.spin_once(timeout_sec=0.1)
         except RuntimeError as exc:
+            if not ex.context.ok():     # shut down (SIGINT) while spin_once built its wait set: a normal end
+                return
             if UNREADABLE not in str(exc):
                 raise
             node.get_logger().error(f"an unreadable message was skipped ({exc}): a publisher killed while "

@@ -188,8 +188,13 @@ class LeanSpinner:
             if pending and since is None:
                 since = time.monotonic()
             before = self.calls
-            if not self.spin_once(self.idle_delay_ns if pending else None):
-                break
+            try:
+                if not self.spin_once(self.idle_delay_ns if pending else None):
+                    break
+            except RuntimeError:
+                if self.context.ok():
+                    raise
+                break                   # shut down while waiting (rclpy: "the given context is not valid")
             if pending and (self.calls == before or time.monotonic() - since > self.max_defer_s):
                 self._idle()
                 since = None

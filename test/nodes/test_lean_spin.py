@@ -138,3 +138,21 @@ def test_clients_are_refused(ctx):
     with pytest.raises(RuntimeError, match="service clients"):
         LeanSpinner(node).spin_once(0)
     node.destroy_node()
+
+
+def test_a_shutdown_that_breaks_the_wait_ends_spin_and_other_errors_propagate(ctx, monkeypatch):
+    """A SIGINT between the loop's check and its wait: the context is shut down and rclpy raises RCLError
+    ("the given context is not valid"); spin() must return, as on any shutdown. With the context still
+    valid the same error is a bug and propagates."""
+    node = rclpy.create_node("lean_shutdown_race", context=ctx)
+    spinner = LeanSpinner(node)
+
+    def broken(timeout_ns=None):
+        raise RuntimeError("failed to initialize wait set: the given context is not valid")
+
+    monkeypatch.setattr(spinner, "spin_once", broken)
+    with pytest.raises(RuntimeError, match="context is not valid"):
+        spinner.spin()                        # the context is fine: a real error
+    rclpy.shutdown(context=ctx)
+    spinner.spin()                            # shut down: returns
+    node.destroy_node()

@@ -125,3 +125,22 @@ def test_executor_loop_skips_unreadable_messages_only():
     assert ex.calls == 5 and len(node.logger.lines) == 2 and "unreadable" in node.logger.lines[0]
     with pytest.raises(RuntimeError, match="a bug"):
         spin_skipping_unreadable(_FakeExecutor([RuntimeError("a bug")]), _Node())
+
+
+
+class _ShutDownDuringWait(_FakeExecutor):
+    """The context is shut down (SIGINT) while spin_once builds its wait set: rclpy raises RCLError."""
+
+    def ok(self):
+        return self.calls == 0
+
+    def spin_once(self, timeout_sec=None):
+        self.calls += 1
+        raise RuntimeError("failed to initialize wait set: the given context is not valid, either rcl_init() "
+                           "was not called or rcl_shutdown() was called.")
+
+
+def test_a_shutdown_during_the_wait_ends_the_loop_without_an_error():
+    ex, node = _ShutDownDuringWait([]), _Node()
+    spin_skipping_unreadable(ex, node)                 # returns: the node exits 0, not with a traceback
+    assert ex.calls == 1 and node.logger.lines == []
