@@ -156,6 +156,36 @@ def constraint_terms(x, t, snapshot: Snapshot, cp: ConstraintParams, position_in
     return jnp.concatenate([h_obs, h_hp, h_lo, h_hi])
 
 
+def h_on_samples(X, ts, snapshot: Snapshot, cp: ConstraintParams, position_indices):
+    """h(x, t) of constraints.h (without the frontier) for many samples at once: X (S, B, n) states at
+    the rollout times ts (S,) -> (S, B).
+
+    The same terms and arithmetic as ``constraint_terms`` (the value agrees with ``h`` to rounding), laid
+    out for speed: the obstacle centres are predicted once per time, and each obstacle, half-plane and
+    bound is one elementwise term over the (S, B) samples, min-reduced as it goes (XLA fuses the terms
+    into one loop; the (S, B, M) tensor of a vmapped ``h`` is never formed). Not differentiated."""
+    idx = tuple(position_indices)
+    d = len(idx)
+    centres = jax.vmap(lambda t: predicted_centres(snapshot.obstacles, t, d, cp.obstacle_box)[0])(ts)   # (S, M, d)
+    obstacles, mask = jnp.asarray(snapshot.obstacles), jnp.asarray(snapshot.obstacle_mask)
+    coords = [X[..., i] for i in idx]
+    value = jnp.full(X.shape[:-1], FAR, X.dtype)
+    for j in range(obstacles.shape[0]):
+        sq = sum((c - centres[:, j, a][:, None]) ** 2 for a, c in enumerate(coords))
+        safe = jnp.where(sq > 1e-18, sq, 1.0)
+        dist = jnp.where(sq > 1e-18, jnp.sqrt(safe), 0.0)
+        value = jnp.minimum(value, jnp.where(mask[j], dist - obstacles[j, 6] - cp.robot_radius, FAR))
+    for j in range(cp.halfplanes.shape[0]):
+        row = cp.halfplanes[j]
+        lin = sum(row[a] * c for a, c in enumerate(coords))
+        value = jnp.minimum(value, jnp.where(cp.halfplane_mask[j], lin - row[3] - cp.robot_radius, FAR))
+    if cp.state_lower is not None:
+        for i in range(X.shape[-1]):
+            value = jnp.minimum(value, jnp.where(jnp.isfinite(cp.state_lower[i]), X[..., i] - cp.state_lower[i], FAR))
+            value = jnp.minimum(value, jnp.where(jnp.isfinite(cp.state_upper[i]), cp.state_upper[i] - X[..., i], FAR))
+    return value
+
+
 def predicted_centres(obstacles, t, d: int, box=None):
     """(centres (M, d), dc/dt (M, d)) at time t: constant velocity, mirrored once at the box walls."""
     obstacles = jnp.asarray(obstacles)

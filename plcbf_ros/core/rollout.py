@@ -233,6 +233,9 @@ def library_values_and_step_derivatives(model, groups, group_params, x0, env, ct
     if tangent_layout == "reverse":
         return _step_derivatives_reverse(model, groups, group_params, x0, env, ctx, snapshot, cp, dt, steps,
                                          integrator, unroll, zoh, u_check)
+    if tangent_layout == "forward":
+        return _step_derivatives_forward(model, groups, group_params, x0, env, ctx, snapshot, cp, dt, steps,
+                                         integrator, unroll, zoh, u_check)
     if tangent_layout == "vmap":
         return _step_derivatives_vmapped(model, groups, group_params, x0, env, ctx, snapshot, cp, dt, steps,
                                          integrator, unroll, zoh, u_check)
@@ -313,6 +316,140 @@ def _step_derivatives_reverse(model, groups, group_params, x0, env, ctx, snapsho
     if check:
         return H[:, 0], Hn[:, 0], dHn, xs, u0, Hn[:, 1]
     return H[:, 0], Hn[:, 0], dHn, xs, u0
+
+
+def _step_derivatives_forward(model, groups, group_params, x0, env, ctx, snapshot, cp, dt, steps, integrator,
+                              unroll, zoh, u_check):
+    """library_values_and_step_derivatives with tangent_layout 'forward' (same outputs): the input
+    sensitivities are propagated forward with the rollout and h is evaluated after the scan.
+
+    With u_0 = pi(x_0) + v held over the first step and the policy from x_1 on, the sensitivity of the
+    rollout to v, Phi_k = dx_k / dv (n, m), obeys Phi_1 = dF/du (the held input's effect over one step)
+    and Phi_{k+1} = dF/dx Phi_k (the closed-loop step map x -> F(x, pi(x)) linearised along the rollout:
+    for the exact ZOH of a linear model, Ad + Bd dpi/dx), carried in the scan by a forward tangent of the
+    step with the m columns of Phi. The hard min H_next = min_{k=1..N+1} h(x_k, k dt) is then differentiated
+    at its minimising sample k* only: dH_next/dv = dh/dx(x_k*) Phi_k*, with the same one-term rule as
+    constraints.h (at an exact tie between samples the earliest is used). The scan body holds the
+    dynamics and the policies alone; every h(x_k, k dt) of the 2 start points (the policy's own first
+    input, the held u_check) is one vectorised evaluation of (N + 1) x P x 2 samples after it. Without
+    state bounds only the position rows of Phi are kept (h reads the positions only)."""
+    m = model.m
+    n = x0.shape[0]
+    check = u_check is not None
+    pos = jnp.asarray(model.position_indices)
+    keep_rows = pos if cp.state_lower is None else jnp.arange(n)
+    origin = jax.lax.stop_gradient(x0[pos])
+    cp_world = cp._replace(frontier=None)
+    u_chk = jnp.zeros(m, x0.dtype) if u_check is None else u_check
+    eye = jnp.eye(m, dtype=x0.dtype)
+
+    def u_fn(g):
+        if g.stateful:
+            def u_of(x, k, p, s):
+                u, s_next = g.fn(x, k, p, ctx, s)
+                return jnp.clip(u, ctx.u_min, ctx.u_max), s_next
+        else:
+            def u_of(x, k, p, s):
+                return jnp.clip(g.fn(x, k, p, ctx), ctx.u_min, ctx.u_max), s
+        return u_of
+
+    u_ofs = [u_fn(g) for g in groups]
+
+    def advance(u_of, p, x, k, s, v, fixed):
+        """x_{k+1} (the first step holds pi(x_0) + v, or v itself for the fixed u_check row)."""
+        def u_held(z, kk):
+            u = u_of(z, kk, p, s)[0]
+            return jnp.where(k == 0, jnp.where(fixed, v, u + v), u)
+        return integrate_step(model, u_held, x, k, env, dt, integrator, zoh)
+
+    def body(carry, k):
+        new, out = [], []
+        for u_of, p, (X, Xc, S, Phi) in zip(u_ofs, group_params, carry):
+            def one(pp, x, xc, s, ph, u_of=u_of):
+                s_next = u_of(x, k, pp, s)[1]
+                zero_v = jnp.zeros(m, x.dtype)
+
+                def F(z, v):
+                    return advance(u_of, pp, z, k, s, v, False)
+
+                def tangent(col_x, col_v):
+                    return jax.jvp(F, (x, zero_v), (col_x, col_v))
+                x_next, phi_next = jax.vmap(tangent, in_axes=(1, 1), out_axes=(None, 1))(
+                    ph, jnp.where(k == 0, eye, jnp.zeros_like(eye)))
+                xc_next = advance(u_of, pp, xc, k, s, u_chk, True) if check else xc
+                return x_next, xc_next, s_next, phi_next
+            Xn, Xcn, Sn, Phin = jax.vmap(one)(p, X, Xc, S, Phi)
+            new.append((Xn, Xcn, Sn, Phin))
+            out.append((Xn, Xcn[:, keep_rows] if check else None, Phin[:, keep_rows, :]))
+        return tuple(new), tuple(out)
+
+    init = []
+    for g, p in zip(groups, group_params):
+        G = p["_index"].shape[0]
+        S0 = jax.vmap(lambda pp: g.init_state(pp, ctx))(p) if g.stateful else None
+        Xg = jnp.broadcast_to(x0, (G, n))
+        init.append((Xg, Xg, S0, jnp.zeros((G, n, m), x0.dtype)))
+    _, traj = jax.lax.scan(body, tuple(init), jnp.arange(steps + 1), unroll=unroll)
+    Xs = jnp.concatenate([t[0] for t in traj], axis=1)                     # (N + 1, P, n): samples 1 .. N + 1
+    Phis = jnp.concatenate([t[2] for t in traj], axis=1)                   # (N + 1, P, r, m)
+    ks = jnp.arange(1, steps + 2)
+
+    def h_world(x, k):
+        return constraints.h(x, k * dt, snapshot, cp_world, model.position_indices)
+
+    def h_frontier(x, k):
+        return constraints.frontier_value(x[pos], k * dt, origin, cp)
+
+    def sample_values(x, k):
+        """(value for H: frontier window on k dt, value for H_next: window on (k - 1) dt) of sample k."""
+        hw = h_world(x, k)
+        if cp.frontier is None:
+            return hw, hw
+        hf = h_frontier(x, k)
+        return (jnp.minimum(hw, jnp.where(constraints.in_window(k * dt, cp), hf, constraints.FAR)),
+                jnp.minimum(hw, jnp.where(constraints.in_window((k - 1) * dt, cp), hf, constraints.FAR)))
+
+    def all_sample_values(X, rows_are_positions):
+        """sample_values of every sample of X (N + 1, P, n or d) at once (constraints.h_on_samples)."""
+        idx = tuple(range(len(model.position_indices))) if rows_are_positions else model.position_indices
+        hw = constraints.h_on_samples(X, ks * dt, snapshot, cp_world, idx)
+        if cp.frontier is None:
+            return hw, hw
+        hf = constraints.frontier_value(X[..., jnp.asarray(idx)], (ks * dt)[:, None], origin, cp)
+        win_h = constraints.in_window(ks * dt, cp)[:, None]
+        win_n = constraints.in_window((ks - 1) * dt, cp)[:, None]
+        return (jnp.minimum(hw, jnp.where(win_h, hf, constraints.FAR)),
+                jnp.minimum(hw, jnp.where(win_n, hf, constraints.FAR)))
+
+    def expand(xr):
+        """A kept-rows state back to (n,) (zeros elsewhere: h reads no other entry)."""
+        return xr if cp.state_lower is not None else jnp.zeros(n, xr.dtype).at[pos].set(xr)
+
+    hH, hN = all_sample_values(Xs, False)                                 # (N + 1, P) each
+    h0 = h_world(x0, 0)
+    if cp.frontier is not None:
+        h0 = jnp.minimum(h0, h_frontier(x0, 0))
+    H = jnp.minimum(h0, jnp.min(hH[:steps], axis=0))
+    Hn = jnp.min(hN, axis=0)
+    kstar = jnp.argmin(hN, axis=0)                                         # (P,)
+    P = kstar.shape[0]
+    x_star = Xs[kstar, jnp.arange(P)]
+    phi_star = Phis[kstar, jnp.arange(P)]                                  # (P, r, m)
+
+    def grad_at(x, k, ph):
+        def hn_of(z):
+            return sample_values(z, k)[1]
+        return jax.vmap(lambda col: jax.jvp(hn_of, (x,), (expand(col) if cp.state_lower is None else col,))[1],
+                        in_axes=1)(ph)
+    dHn = jax.vmap(grad_at)(x_star, ks[kstar], phi_star)                  # (P, m)
+    xs = jnp.concatenate([x0[None, None].repeat(P, axis=1), Xs[:steps]]).swapaxes(0, 1)   # (P, N + 1, n)
+    u0 = jnp.concatenate([jax.vmap(lambda pp, s, u_of=u_of: u_of(x0, 0, pp, s)[0])(p, S0)
+                          for u_of, p, (_, _, S0, _) in zip(u_ofs, group_params, init)])
+    if not check:
+        return H, Hn, dHn, xs, u0
+    Xc = jnp.concatenate([t[1] for t in traj], axis=1)                     # (N + 1, P, r)
+    Hc = jnp.min(all_sample_values(Xc, cp.state_lower is None)[1], axis=0)
+    return H, Hn, dHn, xs, u0, Hc
 
 
 def library_values_and_gradients(model, groups, group_params, x0, env, ctx, snapshot, cp, dt, steps, integrator,

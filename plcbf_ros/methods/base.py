@@ -39,7 +39,7 @@ CBF_CONDITIONS = ("continuous", "sampled")
 # How the sampled condition's m input tangents are carried: 'rows' (m copies of the start point),
 # 'vmap' (one primal rollout, tangents vmapped), 'reverse' (one primal rollout, one backward pass with an
 # offset per policy), 'auto' (reverse for libraries of more than 16 policies, else rows).
-TANGENT_LAYOUTS = ("auto", "rows", "vmap", "reverse")
+TANGENT_LAYOUTS = ("auto", "rows", "vmap", "reverse", "forward")
 # FilterInfo.rollouts: the predicted 'states' (P, N + 1, n) or only their 'positions' (P, N + 1, d), which
 # is what markers and plots use (65 quadrotor rollouts: 6x less to copy out of the step every time).
 ROLLOUT_OUTPUTS = ("states", "positions")

@@ -364,7 +364,7 @@ def np_values(xs, obstacles, robot_r=QROBOT_R, box=None):
 
 
 # ================================================================ 2. tangent layouts vs a NumPy held step
-LAYOUTS = ("rows", "vmap", "reverse")
+LAYOUTS = ("rows", "vmap", "reverse", "forward")
 W = np.array([(10, 10), (30, 10), (30, 30), (50, 30), (50, 50), (70, 50), (70, 70), (90, 70), (90, 90)], float)
 PILLARS = np.array([[cx, cy, 0, 0, 0, 0, 7.0] for cx in (20, 40) for cy in (20, 40)])
 MOVERS = np.array([[24.0, 6.0, 0, -3.5, 0.2, 0, 2.4], [15.0, 17.0, 0, 0.4, -3.2, 0, 2.4],
