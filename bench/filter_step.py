@@ -191,6 +191,8 @@ def main(argv=None) -> int:
                          "paper's library of the same size")
     ap.add_argument("--integrator", default=None, help="override the config's integrator (euler, rk2, rk4)")
     ap.add_argument("--cbf-condition", default=None, help="override the config's cbf_condition (continuous, sampled)")
+    ap.add_argument("--tangent-layout", default=None,
+                    help="override tangent_layout (auto, rows, vmap, reverse, forward)")
     args = ap.parse_args(argv)
     configure_cpu_runtime()      # as the nodes do (single-threaded XLA CPU kernels unless XLA_FLAGS is set)
     enable_x64()
@@ -201,6 +203,8 @@ def main(argv=None) -> int:
         overrides["cbf_condition"] = args.cbf_condition
     if args.max_obstacles is not None:
         overrides["max_obstacles"] = args.max_obstacles
+    if args.tangent_layout is not None:
+        overrides["tangent_layout"] = args.tangent_layout
     factory, inputs = scenario_inputs(args.scenario, overrides)
     if args.scenario == "quadrotor":
         return quadrotor_main(args, factory, inputs)

@@ -137,7 +137,8 @@ _FILTER = [
        "the selected policy and backtracked toward the policy's own input where it fails (closed-form QP only)",
        methods=PL_CBF_OWN),
     _p("tangent_layout", str, "auto", "how the sampled condition's input derivatives are computed, the same "
-       "values; `auto` = `reverse` above 16 policies", choices=TANGENT_LAYOUTS, methods=PL_CBF_OWN),
+       "values; `auto` = `forward` (sensitivities carried forward, h evaluated after the rollout scan)",
+       choices=TANGENT_LAYOUTS, methods=PL_CBF_OWN),
     _p("obstacle_box", list, None, "`[x_lo, x_hi, y_lo, y_hi]` [m]: walls the predicted obstacles bounce off, one "
        "mirror reflection each; an obstacle reported just outside a wall is mirrored too, at most ~2 v dt off; "
        "none: no walls", items=float),

@@ -125,11 +125,11 @@ class FilterSpec:
     uncertified_selection: str = "largest_h"
 
     def resolved_tangent_layout(self) -> str:
-        """'rows', 'vmap' or 'reverse' (rollout.library_values_and_step_derivatives); 'auto': reverse above
-        16 policies."""
+        """'rows', 'vmap', 'reverse' or 'forward' (rollout.library_values_and_step_derivatives); 'auto':
+        'forward' (the fastest measured for every model and library size, bench/filter_step.py)."""
         if self.tangent_layout != "auto":
             return self.tangent_layout
-        return "reverse" if len(self.library) > 16 else "rows"
+        return "forward"
 
     def check(self) -> None:
         if self.integrator not in INTEGRATORS:

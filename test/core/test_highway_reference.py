@@ -532,11 +532,13 @@ def test_standstill_keeps_the_stop_policy_certified(shipped):
     assert np.abs(info.rollouts[stop][:, 4]).max() < 0.1 and info.H[stop] > 0, (info.H, info.rollouts[stop][-1])
 
 
-@pytest.mark.xfail(strict=True, reason=STANDSTILL)
 def test_standstill_input_derivative_is_bounded(shipped):
     """Straight braking to rest on ice from 3 m/s (at rest after 2.5 s): the stop policy's dH_next/d delta_dot
     is of the order of its finite differences (|.| < 1e3, they are 0 and +-1.5e5 one-sided at this kink).
-    Today the tangent grows ~24x per step at rest: L_g H ~ 1e26, the CBF row and the volumes are meaningless."""
+    The rollout's tangent grows ~24x per step at rest, but every sample ties at H = 45 deg (the sideslip
+    bound, sideslip 0 throughout): the default 'forward' layout differentiates the earliest minimising
+    sample (a valid one-sided derivative); the 'rows' and 'reverse' layouts average the tangents of the
+    tied samples and give L_g H ~ 1e25 here."""
     filt, cfg, _ = shipped
     stop = filt.policy_names.index("stop")
     x = np.array([40.0, 0.0, 0.0, 0.0, 0.0, 3.0, 0.0, 0.0])

@@ -58,10 +58,15 @@ def test_hand_worked_frontier():
     assert info.H[0] == pytest.approx(1.2 - 0.5 - R_ROB, abs=1e-12)
 
 
-def test_sampled_condition_one_period_later():
+LAYOUTS = ["rows", "vmap", "reverse", "forward"]
+
+
+@pytest.mark.parametrize("layout", LAYOUTS)
+def test_sampled_condition_one_period_later(layout):
     """cbf_condition sampled: H_next is the frontier one held period later from the same origin:
-    9.2 - 3.5 (T + dt) = 1.85 at the last sample, so L_f H = (1.85 - 2.2) / dt = -3.5 exactly."""
-    f = build_filter(cfg(cbf_condition="sampled", gradient="lie"))
+    9.2 - 3.5 (T + dt) = 1.85 at the last sample, so L_f H = (1.85 - 2.2) / dt = -3.5 exactly (every
+    tangent layout)."""
+    f = build_filter(cfg(cbf_condition="sampled", gradient="lie", tangent_layout=layout))
     _, info = f.step([0.0, 0.0, 2.0, 0.0], make_snapshot(None, 1.0, 4), [0.0, 0.0])
     assert info.H[0] == pytest.approx(2.2, abs=1e-12)
     assert info.LfH[0] == pytest.approx(-3.5, abs=1e-9)
@@ -95,13 +100,16 @@ def test_values_and_gradient_against_numpy(window):
     assert checked_frontier >= 3           # the frontier was the active term in several draws
 
 
-def test_window_follows_the_rollout_not_the_clock():
+@pytest.mark.parametrize("layout", LAYOUTS)
+def test_window_follows_the_rollout_not_the_clock(layout):
     """sampled: the window covers the first tau of the rollout from x_1 too (samples 1 .. tau/dt + 1), so
-    H_next is the frontier at t = tau + dt: 9.2 - 3.5 * 1.1 = 5.35 -> L_f H = (5.35 - 5.7) / dt."""
-    f = build_filter(cfg(cbf_condition="sampled", gradient="lie", unseen_obstacle_window=1.0))
+    H_next is the frontier at t = tau + dt: 9.2 - 3.5 * 1.1 = 5.35 -> L_f H = (5.35 - 5.7) / dt, and
+    dH_next/du = -(dt^2 / 2 + dt tau) along x."""
+    f = build_filter(cfg(cbf_condition="sampled", gradient="lie", unseen_obstacle_window=1.0, tangent_layout=layout))
     _, info = f.step([0.0, 0.0, 2.0, 0.0], make_snapshot(None, 1.0, 4), [0.0, 0.0])
     assert info.H[0] == pytest.approx(5.7, abs=1e-12)
     assert info.LfH[0] == pytest.approx(-3.5, abs=1e-9)
+    assert np.allclose(info.LgH[0], [-(0.005 + 0.1) / DT, 0.0], atol=1e-9)
 
 
 @pytest.mark.parametrize("method,extra", [("mps", {"backup_policy": "coast"}),

@@ -581,7 +581,7 @@ def test_big_library_groups_and_order(big):
     headings = np.asarray(lib.params[1]["heading"]["heading"])
     np.testing.assert_allclose(headings, [LAWS20[i][1] for i in lib.groups[1].indices], rtol=0, atol=1e-15)
     spec = big.spec
-    assert spec.resolved_tangent_layout() == "reverse" and spec.tangent_layout == "auto"
+    assert spec.resolved_tangent_layout() == "forward" and spec.tangent_layout == "auto"
     assert spec.verify_step and spec.cbf_condition == "sampled" and float(big.params.barrier_margin) == QEPS
     # at most 16 policies: one dispatching group in library order
     small = build_library(LIB20[:3], spec.model)
@@ -589,12 +589,12 @@ def test_big_library_groups_and_order(big):
 
 
 def test_tangent_layout_config_key():
-    for layout in ("rows", "vmap", "reverse"):
+    for layout in ("rows", "vmap", "reverse", "forward"):
         filt = load_filter(QUAD_CFG, overrides={"library_file": "quadrotor_library.yaml", "library_count": 4, "tangent_layout": layout})
         assert filt.spec.tangent_layout == layout == filt.spec.resolved_tangent_layout()
-    # auto: reverse above 16 policies (16 headings + the nominal), rows up to 16
-    assert load_filter(QUAD_CFG, overrides={"library_file": "quadrotor_library.yaml", "library_count": 16}).spec.resolved_tangent_layout() == "reverse"
-    assert load_filter(QUAD_CFG, overrides={"library_file": "quadrotor_library.yaml", "library_count": 15}).spec.resolved_tangent_layout() == "rows"
+    # auto: forward at every library size
+    for count in (15, 16):
+        assert load_filter(QUAD_CFG, overrides={"library_file": "quadrotor_library.yaml", "library_count": count}).spec.resolved_tangent_layout() == "forward"
     with pytest.raises(ConfigError, match=r"^tangent_layout"):
         load_filter(QUAD_CFG, overrides={"tangent_layout": "columns"})
     with pytest.raises(ConfigError, match=r"^tangent_layout"):
