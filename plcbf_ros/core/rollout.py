@@ -6,10 +6,13 @@ inside ONE lax.scan over the horizon (one vmapped computation per policy group: 
 group for small libraries, one per type for large ones), so the per-iteration cost of the scan is
 paid once.
 
-Derivatives: for small libraries, forward mode with the tangent directions folded into an explicit
-batch of start states inside the scan body (B copies of x0, one tangent each) rather than a vmap over
-jvp(scan): measured 1.7x faster for the 8-state vehicle (XLA keeps one fused batched body). For large
-libraries with the sampled condition, one reverse pass (tangent_layout 'reverse').
+Derivatives: the continuous-time Lie derivatives use forward mode with the tangent directions folded
+into an explicit batch of start states inside the scan body (B copies of x0, one tangent each) rather
+than a vmap over jvp(scan): measured 1.7x faster for the 8-state vehicle (XLA keeps one fused batched
+body). The sampled condition's input derivatives (library_values_and_step_derivatives) default to
+tangent_layout 'forward': the scan carries only the dynamics, the policies and the m input
+sensitivities, and h is evaluated for all samples after it (constraints.h_on_samples), differentiated
+at the minimising sample only.
 """
 from __future__ import annotations
 
@@ -224,9 +227,11 @@ def library_values_and_step_derivatives(model, groups, group_params, x0, env, ct
     (one fused batch: fastest for small libraries, where the scan's per-step overhead dominates);
     'vmap' runs one primal rollout (plus the u_check one) and vmaps the m tangents over it, so the
     constraint terms are evaluated for 2 start points instead of m + 1; 'reverse' runs the same 2
-    start points and one backward pass with a first-step offset per policy (the fastest for large
-    libraries: 65 quadrotor policies, about 6 vs 10 ('vmap') vs 14 ms ('rows') per step on a busy 2-core
-    Xeon). Same values.
+    start points and one backward pass with a first-step offset per policy; 'forward' (the default
+    of FilterSpec's 'auto') carries the input sensitivities forward with the rollout and evaluates h
+    after the scan (_step_derivatives_forward): the fastest at every library size measured
+    (bench/filter_step.py; docs/benchmarks.md). Same values; at an exact tie between rollout samples
+    'forward' differentiates the earliest, the others average the tied samples' tangents.
     """
     m = model.m
     check = u_check is not None
