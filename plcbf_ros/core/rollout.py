@@ -323,6 +323,74 @@ def _step_derivatives_reverse(model, groups, group_params, x0, env, ctx, snapsho
     return H[:, 0], Hn[:, 0], dHn, xs, u0
 
 
+def samples_after_scan(model, X, ks, dt, snapshot, cp, origin, rows_are_positions: bool = False):
+    """(for H, for H_next) values of every rollout sample X (S, B, n) (or (S, B, d) positions) at the
+    sample indices ks (S,) in one vectorised evaluation (constraints.h_on_samples): the world terms at
+    time k dt, and with a sensing frontier min(., h_F) inside its window, measured from the rollout's own
+    start (k dt for H, (k - 1) dt for H_next: the rollout from x_1). origin: the frontier's centre (d,)."""
+    idx = tuple(range(len(model.position_indices))) if rows_are_positions else model.position_indices
+    hw = constraints.h_on_samples(X, ks * dt, snapshot, cp._replace(frontier=None), idx)
+    if cp.frontier is None:
+        return hw, hw
+    hf = constraints.frontier_value(X[..., jnp.asarray(idx)], (ks * dt)[:, None], origin, cp)
+    win_h = constraints.in_window(ks * dt, cp)[:, None]
+    win_n = constraints.in_window((ks - 1) * dt, cp)[:, None]
+    return (jnp.minimum(hw, jnp.where(win_h, hf, constraints.FAR)),
+            jnp.minimum(hw, jnp.where(win_n, hf, constraints.FAR)))
+
+
+def held_input_next_values(model, groups, group_params, x0, U, env, ctx, snapshot, cp, dt, steps, integrator,
+                           unroll=1, zoh=True):
+    """H_next (P, C) for each candidate first input U[c] (C, m) held over the first step and each policy
+    from x_1 on: min over samples 1 .. N + 1 of h (the H_next of batched_values with fixed rows), with the
+    scan carrying the dynamics and the policies only and h evaluated after it (samples_after_scan)."""
+    n = x0.shape[0]
+    C = U.shape[0]
+    pos = jnp.asarray(model.position_indices)
+    origin = jax.lax.stop_gradient(x0[pos])
+    keep_rows = pos if cp.state_lower is None else jnp.arange(n)
+
+    def u_fn(g):
+        if g.stateful:
+            def u_of(x, k, p, s):
+                u, s_next = g.fn(x, k, p, ctx, s)
+                return jnp.clip(u, ctx.u_min, ctx.u_max), s_next
+        else:
+            def u_of(x, k, p, s):
+                return jnp.clip(g.fn(x, k, p, ctx), ctx.u_min, ctx.u_max), s
+        return u_of
+
+    u_ofs = [u_fn(g) for g in groups]
+
+    def body(carry, k):
+        new, out = [], []
+        for u_of, p, (X, S) in zip(u_ofs, group_params, carry):
+            def one(pp, x, s, u_c, u_of=u_of):
+                """One start point: the memory advances from the state at the step start."""
+                s_next = u_of(x, k, pp, s)[1]
+                x_next = integrate_step(model, lambda z, kk: jnp.where(k == 0, u_c, u_of(z, kk, pp, s)[0]), x, k,
+                                        env, dt, integrator, zoh)
+                return x_next, s_next
+            Xn, Sn = jax.vmap(lambda pp, xb, sb: jax.vmap(lambda x, sc, u_c: one(pp, x, sc, u_c))(xb, sb, U))(p, X, S)
+            new.append((Xn, Sn))
+            out.append(Xn[..., keep_rows])
+        return tuple(new), tuple(out)
+
+    init = []
+    for g, p in zip(groups, group_params):
+        G = p["_index"].shape[0]
+        S0 = (jnp.broadcast_to(jax.vmap(lambda pp: g.init_state(pp, ctx))(p)[:, None], (G, C)) if g.stateful
+              else None)
+        init.append((jnp.broadcast_to(x0, (G, C, n)), S0))
+    _, traj = jax.lax.scan(body, tuple(init), jnp.arange(steps + 1), unroll=unroll)
+    Xs = jnp.concatenate(traj, axis=1)                                     # (N + 1, P, C, r)
+    S_, P_ = Xs.shape[0], Xs.shape[1]
+    flat = Xs.reshape(S_, P_ * C, Xs.shape[-1])
+    hN = samples_after_scan(model, flat, jnp.arange(1, steps + 2), dt, snapshot, cp, origin,
+                            cp.state_lower is None)[1]
+    return jnp.min(hN, axis=0).reshape(P_, C)
+
+
 def _step_derivatives_forward(model, groups, group_params, x0, env, ctx, snapshot, cp, dt, steps, integrator,
                               unroll, zoh, u_check):
     """library_values_and_step_derivatives with tangent_layout 'forward' (same outputs): the input
@@ -415,16 +483,7 @@ def _step_derivatives_forward(model, groups, group_params, x0, env, ctx, snapsho
                 jnp.minimum(hw, jnp.where(constraints.in_window((k - 1) * dt, cp), hf, constraints.FAR)))
 
     def all_sample_values(X, rows_are_positions):
-        """sample_values of every sample of X (N + 1, P, n or d) at once (constraints.h_on_samples)."""
-        idx = tuple(range(len(model.position_indices))) if rows_are_positions else model.position_indices
-        hw = constraints.h_on_samples(X, ks * dt, snapshot, cp_world, idx)
-        if cp.frontier is None:
-            return hw, hw
-        hf = constraints.frontier_value(X[..., jnp.asarray(idx)], (ks * dt)[:, None], origin, cp)
-        win_h = constraints.in_window(ks * dt, cp)[:, None]
-        win_n = constraints.in_window((ks - 1) * dt, cp)[:, None]
-        return (jnp.minimum(hw, jnp.where(win_h, hf, constraints.FAR)),
-                jnp.minimum(hw, jnp.where(win_n, hf, constraints.FAR)))
+        return samples_after_scan(model, X, ks, dt, snapshot, cp, origin, rows_are_positions)
 
     def expand(xr):
         """A kept-rows state back to (n,) (zeros elsewhere: h reads no other entry)."""

@@ -37,7 +37,7 @@ import numpy as np
 
 from ..core import constraints
 from ..core import qp as qp_mod
-from ..core.rollout import (batched_values, library_values_and_gradients, library_values_and_lie_derivatives,
+from ..core.rollout import (held_input_next_values, library_values_and_gradients, library_values_and_lie_derivatives,
                       library_values_and_step_derivatives)
 from ..core.snapshot import Snapshot
 from ..core.status import Status
@@ -232,7 +232,8 @@ def verify_step(spec: FilterSpec, params: FilterParams, an: Analysis, x, snapsho
     is applied (l = 1: the QP's input unchanged). If no candidate satisfies it, the one with the largest
     H_next is applied and the scale returned is -1 (this happens when 0 < H < eps, where the tightened
     condition asks H to grow, and when the horizon's extra sample lowers H whatever the first input).
-    Cost: one scan of len(BACKTRACK) start points with one policy per group.
+    Cost: one scan of len(BACKTRACK) start points with one policy per group, h after it
+    (rollout.held_input_next_values).
     """
     model, lib = spec.model, spec.library
     sel = an.selected
@@ -240,9 +241,6 @@ def verify_step(spec: FilterSpec, params: FilterParams, an: Analysis, x, snapsho
     lam = jnp.asarray(BACKTRACK, x.dtype)
     cands = jnp.clip(pi[None, :] + lam[:, None] * (u_qp - pi)[None, :], params.u_min, params.u_max)   # (C, m)
     xc, snap, env, ctx = _context(spec, params, x, snapshot, u_nom, plan, plan_len, path, path_len)
-    z0 = jnp.concatenate([xc, jnp.zeros(1, xc.dtype)])
-    Z = jnp.broadcast_to(z0, (len(BACKTRACK), z0.shape[0]))
-    fixed = jnp.ones(len(BACKTRACK), bool)
     # the selected policy's row of every group (one scan for all groups; only the group holding it counts)
     ones, holds = [], []
     for g, gp in zip(lib.groups, params.policy_params):
@@ -250,9 +248,9 @@ def verify_step(spec: FilterSpec, params: FilterParams, an: Analysis, x, snapsho
         j = jnp.argmax(here)
         ones.append(jax.tree_util.tree_map(lambda a, j=j: jax.lax.dynamic_slice_in_dim(a, j, 1), gp))
         holds.append(jnp.any(here))
-    (_, hn), _ = batched_values(model, lib.groups, tuple(ones), Z, env, ctx, snap, params.constraints, spec.dt,
-                                spec.horizon_steps, spec.integrator, VERIFY_UNROLL, spec.policy_hold == "zoh",
-                                V=cands, fixed_rows=fixed)                       # hn: (groups, C)
+    hn = held_input_next_values(model, lib.groups, tuple(ones), xc, cands, env, ctx, snap, params.constraints,
+                                spec.dt, spec.horizon_steps, spec.integrator, VERIFY_UNROLL,
+                                spec.policy_hold == "zoh")                       # hn: (groups, C)
     h_next = jnp.sum(jnp.where(jnp.asarray(holds)[:, None], hn, 0.0), axis=0)
     eps = params.barrier_margin
     need = (1.0 - params.alphas[sel] * spec.dt) * (an.H[sel] - eps) + eps
