@@ -202,6 +202,48 @@ def test_cmd_equals_core_filter(harness, di_shipped):
     assert float(v["intervention_norm"]) == pytest.approx(float(np.linalg.norm(u_ref - U_NOM)), abs=1e-12)
 
 
+def _qp_by_active_sets(u_nom, a, b, lo, hi):
+    """argmin ||u - u_nom||^2 over lo <= u <= hi, a . u >= b, by enumerating every active set (each input
+    free, at lo or at hi; the half-space active or not): the KKT point of each face is the projection of
+    u_nom onto its affine hull, and the feasible one nearest u_nom is the optimum (NumPy, no library QP)."""
+    m, best = len(u_nom), None
+    for bounds in np.ndindex(*(3,) * m):
+        at = np.array(bounds)                      # 0 free, 1 at lo, 2 at hi
+        u = np.where(at == 1, lo, np.where(at == 2, hi, u_nom)).astype(float)
+        fixed = at > 0
+        for halfspace_active in (False, True):
+            v = u.copy()
+            if halfspace_active:
+                a_free = np.where(fixed, 0.0, a)
+                if not np.any(a_free):
+                    continue
+                v = v + (b - a @ v) / (a_free @ a_free) * a_free
+            if np.all(v >= lo - 1e-12) and np.all(v <= hi + 1e-12) and a @ v >= b - 1e-12:
+                if best is None or np.sum((v - u_nom) ** 2) < np.sum((best - u_nom) ** 2) - 1e-15:
+                    best = v
+    return best
+
+
+def test_cmd_is_the_hand_solved_qp_of_the_reported_constraint(harness):
+    """The published cmd solves the CBF-QP of eq. 13 for the constraint the step reports: a = LgH and
+    b = -alpha (H - barrier_margin) - LfH of the selected policy, solved here by enumerating active sets."""
+    harness.good_inputs()
+    cmd, diag = harness.nominal(U_NOM)
+    d = harness.runtime.last_decision
+    filt = harness.filter_node.filter
+    sel = int(d.info.selected)
+    p = filt.params
+    a = np.asarray(d.info.LgH, float)[sel]
+    b = -float(np.asarray(p.alphas)[sel]) * (float(np.asarray(d.info.H)[sel]) - float(p.barrier_margin)) \
+        - float(np.asarray(d.info.LfH)[sel])
+    lo, hi = np.asarray(p.u_min, float), np.asarray(p.u_max, float)
+    assert _values(diag)["status_code"] == "0" and float(d.info.verify_scale) == 1.0
+    assert a @ np.clip(U_NOM, lo, hi) < b - 1e-3          # the nominal violates the constraint: the QP acts
+    u_hand = _qp_by_active_sets(U_NOM, a, b, lo, hi)
+    assert a @ u_hand == pytest.approx(b, abs=1e-9)       # ... and the answer sits on it
+    np.testing.assert_allclose(cmd, u_hand, rtol=0, atol=1e-9)
+
+
 def test_selected_policy_topic(harness, di_shipped):
     harness.good_inputs()
     n = len(harness.selected)

@@ -2,14 +2,19 @@
 
 One managed node (namespace ``lc``) and one helper node in their own rclpy Context, spun by one
 SingleThreadedExecutor; the transitions go through ``~/change_state`` / ``~/get_state`` (what a
-lifecycle manager calls). The tests run in order on that node: unconfigured -> configure (inactive:
-inputs taken, no cmd) -> activate (cmd = the core step on the same inputs) -> deactivate (no cmd) ->
-cleanup -> configure with a new alpha -> ... ; a bad parameter fails configure and leaves it
-unconfigured. The node's QoS: ``state_qos: best_effort`` (the helper's state publisher is best
-effort), ``obstacles_durability: transient_local`` (the obstacles are published once, before the
+lifecycle manager calls). The node is shared by the tests of this module (configure compiles the step),
+but every test first brings it to the state it starts from (``Managed.to``) and puts back any parameter
+it changes, so each one also runs alone; the shutdown test finalizes it and the next test gets a new one.
+A "no cmd" phase (unconfigured, inactive) is followed by a later nominal with another value once the node
+is active: exactly one cmd arrives, the answer to that nominal, so a dead node cannot pass. States:
+unconfigured -> configure (inactive: inputs taken, no cmd) -> activate (cmd = the core step on the same
+inputs) -> deactivate (no cmd) -> cleanup -> configure with a new alpha; a bad parameter fails configure
+and leaves it unconfigured. The node's QoS: ``state_qos: best_effort`` (the helper's state publisher is
+best effort), ``obstacles_durability: transient_local`` (the obstacles are published once, before the
 filter node exists), default ``nominal_qos`` reliable (does not match a best-effort publisher).
 """
 import array
+import functools
 import os
 import signal
 import subprocess
@@ -43,12 +48,18 @@ DI_CONFIG = REPO / "config" / "double_integrator.yaml"
 OBSTACLE = np.array([[0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]])
 X_NEAR = np.array([-5.0, 0.2, 1.5, 0.0])
 U_NOM = np.array([0.5, 0.0])
+U_LATER = np.array([0.3, -0.2])     # the marker nominal sent after a "no cmd" phase (its answer differs)
 WAIT_S = 10.0
 COMPILE_S = 180.0          # configure JIT-compiles the step (2 slow shared cores)
 QUIET_S = 0.6              # "no cmd" = none within this long after a nominal was taken
 FQN = "/lc/safety_filter"
 NODE_PARAMS = {"state_qos": "best_effort", "obstacles_durability": "transient_local", "nominal_timeout": 0.0,
                "state_timeout": 5.0, "status_period": 0.1, "lifecycle": True}
+SHIPPED_ALPHA = 1.0
+# From a state to a later one in STATES (up) or an earlier one (down): the transition to take.
+STATES = ("unconfigured", "inactive", "active")
+STEP = {("unconfigured", 1): Transition.TRANSITION_CONFIGURE, ("inactive", 1): Transition.TRANSITION_ACTIVATE,
+        ("active", -1): Transition.TRANSITION_DEACTIVATE, ("inactive", -1): Transition.TRANSITION_CLEANUP}
 
 
 def _overrides(path=DI_CONFIG, **changes):
@@ -83,6 +94,15 @@ class Managed:
         self.ex.add_node(self.node)
         self.spin_until(lambda: self.change.service_is_ready() and self.get.service_is_ready(), what="services")
 
+    def close(self):
+        self.ex.shutdown(timeout_sec=1.0)
+        for n in (self.node, self.helper):
+            n.destroy_node()
+
+    @property
+    def finalized(self) -> bool:
+        return self.node._state_machine.current_state[1] == "finalized"
+
     def spin_until(self, cond, timeout=WAIT_S, what="condition"):
         deadline = time.monotonic() + timeout
         while not cond():
@@ -106,6 +126,12 @@ class Managed:
     def state(self) -> str:
         return self.call(self.get, GetState.Request()).current_state.label
 
+    def to(self, label: str) -> None:
+        """Bring the node to ``label`` (one of STATES) from wherever the last test left it."""
+        while (now := self.state()) != label:
+            up = 1 if STATES.index(label) > STATES.index(now) else -1
+            assert self.transition(STEP[(now, up)], COMPILE_S), f"{now} -> {label}"
+
     def feed_state(self, x=X_NEAR):
         rt = self.node.runtime
         s0 = rt.inputs["state"].stamp
@@ -124,35 +150,68 @@ class Managed:
         assert len(self.cmds) == n, "a cmd was published by a node that is not active"
         return None
 
+    def only_the_later_answer(self):
+        """After a "no cmd" phase: once active (inputs fed), the marker nominal U_LATER gets exactly one cmd,
+        its own answer (the nominal sent in the silent phase was dropped, neither answered late nor queued)."""
+        n = len(self.cmds)
+        self.to("active")
+        self.spin_until(lambda: self.pub_nominal.get_subscription_count() >= 1, what="nominal discovery")
+        self.spin_until(lambda: self.node.runtime.inputs["obstacles"].stamp is not None, what="static obstacles")
+        self.feed_state()
+        cmd = self.nominal(expect_cmd=True, u=U_LATER)
+        self.spin_for(QUIET_S)
+        assert len(self.cmds) == n + 1, self.cmds[n:]
+        assert np.linalg.norm(_reference(U_LATER) - _reference(U_NOM)) > 1e-3    # the two answers differ
+        np.testing.assert_allclose(cmd, _reference(U_LATER), rtol=0, atol=1e-12)
+
 
 @pytest.fixture(scope="module")
-def managed(ros_isolation):
+def lifecycle_context(ros_isolation):
     context = rclpy.Context()
     rclpy.init(context=context)
-    m = None
+    held = {}
     try:
-        m = Managed(context)
-        yield m
+        yield context, held
     finally:
-        if m is not None:
-            m.ex.shutdown(timeout_sec=1.0)
-            for n in (m.node, m.helper):
-                n.destroy_node()
+        if held.get("m") is not None:
+            held["m"].close()
         rclpy.try_shutdown(context=context)
 
 
-def _reference(u_nom=U_NOM, **overrides):
-    filt = load_filter(DI_CONFIG, overrides=overrides or None)
-    return filt.step(X_NEAR, make_snapshot(OBSTACLE, 1.0, filt.spec.max_obstacles), np.asarray(u_nom))[0]
+@pytest.fixture
+def managed(lifecycle_context):
+    """The module's managed node (a new one after the shutdown test finalized it)."""
+    context, held = lifecycle_context
+    if held.get("m") is not None and held["m"].finalized:
+        held.pop("m").close()
+    if held.get("m") is None:
+        held["m"] = Managed(context)
+    return held["m"]
+
+
+@functools.lru_cache(maxsize=None)
+def _reference_filter(alpha=None):
+    return load_filter(DI_CONFIG, overrides=None if alpha is None else {"alpha": alpha})
+
+
+def _reference(u_nom=U_NOM, alpha=None):
+    filt = _reference_filter(alpha)
+    filt.reset()
+    return np.asarray(filt.step(X_NEAR, make_snapshot(OBSTACLE, 1.0, filt.spec.max_obstacles),
+                                np.asarray(u_nom, float))[0])
 
 
 def test_unconfigured_node_has_no_filter_and_no_cmd(managed):
-    assert managed.state() == "unconfigured"
-    assert managed.node.filter is None and managed.pub_nominal.get_subscription_count() == 0
+    managed.to("unconfigured")
+    assert managed.node.filter is None
+    managed.spin_until(lambda: managed.pub_nominal.get_subscription_count() == 0, what="no nominal subscription")
     managed.nominal(expect_cmd=False)
+    managed.only_the_later_answer()
 
 
 def test_configure_compiles_and_stays_inactive(managed):
+    managed.to("unconfigured")
+    n_diag = len(managed.diags)
     assert managed.transition(Transition.TRANSITION_CONFIGURE, COMPILE_S)
     assert managed.state() == "inactive" and managed.node.filter is not None
     managed.spin_until(lambda: managed.pub_nominal.get_subscription_count() >= 1, what="nominal discovery")
@@ -162,19 +221,25 @@ def test_configure_compiles_and_stays_inactive(managed):
     np.testing.assert_allclose(rt.inputs["obstacles"].value, OBSTACLE, atol=1e-6)
     managed.feed_state()                    # state_qos best_effort: a best-effort publisher is received
     managed.nominal(expect_cmd=False)
-    managed.spin_until(lambda: any("inactive" in d.message for d in managed.diags), what="'inactive' diagnostics")
+    managed.spin_until(lambda: any("inactive" in d.message for d in managed.diags[n_diag:]),
+                       what="'inactive' diagnostics")
+    managed.only_the_later_answer()
 
 
 def test_default_reliable_subscription_does_not_match_a_best_effort_publisher(managed):
     # nominal_qos is reliable (the default): DDS pairs a reliable reader only with reliable writers.
+    managed.to("inactive")
+    managed.spin_until(lambda: managed.pub_nominal.get_subscription_count() >= 1, what="nominal discovery")
     managed.spin_for(0.3)
     assert managed.pub_nominal.get_subscription_count() == 1
     assert managed.pub_nominal_be.get_subscription_count() == 0
 
 
 def test_activate_publishes_the_core_step(managed):
+    managed.to("inactive")
     assert managed.transition(Transition.TRANSITION_ACTIVATE)
     assert managed.state() == "active"
+    managed.spin_until(lambda: managed.node.runtime.inputs["obstacles"].stamp is not None, what="static obstacles")
     managed.feed_state()
     cmd = managed.nominal(expect_cmd=True)
     ref = _reference()
@@ -183,58 +248,53 @@ def test_activate_publishes_the_core_step(managed):
 
 
 def test_deactivate_stops_cmd(managed):
+    managed.to("active")
     assert managed.transition(Transition.TRANSITION_DEACTIVATE)
     assert managed.state() == "inactive"
     n_diag = len(managed.diags)
-    n_cmd = len(managed.cmds)
     managed.nominal(expect_cmd=False)
-    # Positive check: once active again, a later nominal (another value) gets exactly one answer, its own:
-    # the nominal taken while inactive was dropped, neither answered late nor queued.
-    assert managed.transition(Transition.TRANSITION_ACTIVATE)
-    managed.feed_state()
-    u_later = np.array([0.3, -0.2])
-    cmd = managed.nominal(expect_cmd=True, u=u_later)
-    managed.spin_for(QUIET_S)
-    assert len(managed.cmds) == n_cmd + 1, managed.cmds[n_cmd:]
-    ref = _reference(u_later)
-    assert np.linalg.norm(ref - _reference()) > 1e-3              # the two nominals' answers differ
-    np.testing.assert_allclose(cmd, ref, rtol=0, atol=1e-12)
-    assert managed.transition(Transition.TRANSITION_DEACTIVATE)
-    assert managed.state() == "inactive"
     managed.spin_until(lambda: any("inactive" in d.message for d in managed.diags[n_diag:]), what="inactive")
     d = next(d for d in managed.diags[n_diag:] if "inactive" in d.message)
     assert (d.level[0] if isinstance(d.level, bytes) else int(d.level)) == 1       # WARN
     assert {kv.key: kv.value for kv in d.values}["active"] == "False"
+    managed.only_the_later_answer()                   # active again: only the later nominal is answered
 
 
 def test_cleanup_then_reconfigure_with_a_new_value(managed):
+    managed.to("inactive")
     assert managed.transition(Transition.TRANSITION_CLEANUP)
     assert managed.state() == "unconfigured" and managed.node.filter is None
     managed.spin_until(lambda: managed.pub_nominal.get_subscription_count() == 0, what="subscriptions gone")
-    # Unconfigured: any parameter may change (configure validates); here a structural-free one.
-    assert managed.node.set_parameters([Parameter("alpha", value=0.5)])[0].successful
-    assert managed.transition(Transition.TRANSITION_CONFIGURE, COMPILE_S)
-    assert managed.transition(Transition.TRANSITION_ACTIVATE)
-    managed.spin_until(lambda: managed.pub_nominal.get_subscription_count() >= 1, what="nominal discovery")
-    managed.spin_until(lambda: managed.node.runtime.inputs["obstacles"].stamp is not None, what="static obstacles")
-    managed.feed_state()
-    cmd = managed.nominal(expect_cmd=True)
-    np.testing.assert_allclose(cmd, _reference(alpha=0.5), rtol=0, atol=1e-12)
-    assert managed.transition(Transition.TRANSITION_DEACTIVATE)
-    assert managed.transition(Transition.TRANSITION_CLEANUP)
+    try:
+        # Unconfigured: any parameter may change (configure validates); here a structural-free one.
+        assert managed.node.set_parameters([Parameter("alpha", value=0.5)])[0].successful
+        assert managed.transition(Transition.TRANSITION_CONFIGURE, COMPILE_S)
+        assert managed.transition(Transition.TRANSITION_ACTIVATE)
+        managed.spin_until(lambda: managed.pub_nominal.get_subscription_count() >= 1, what="nominal discovery")
+        managed.spin_until(lambda: managed.node.runtime.inputs["obstacles"].stamp is not None,
+                           what="static obstacles")
+        managed.feed_state()
+        cmd = managed.nominal(expect_cmd=True)
+        assert np.linalg.norm(_reference(alpha=0.5) - _reference()) > 1e-3      # alpha changes the answer
+        np.testing.assert_allclose(cmd, _reference(alpha=0.5), rtol=0, atol=1e-12)
+    finally:
+        managed.to("unconfigured")
+        managed.node.set_parameters([Parameter("alpha", value=SHIPPED_ALPHA)])
 
 
 def test_bad_parameter_fails_configure_and_stays_unconfigured(managed):
-    assert managed.state() == "unconfigured"
-    # a value its own range refuses is refused when set, with the reason (parameters.py)
-    (res,) = managed.node.set_parameters([Parameter("alpha", value=-1.0)])
-    assert not res.successful and "alpha" in res.reason and "range" in res.reason
-    # one that only the whole configuration refuses (alpha dt > 1 with the sampled condition) fails configure
-    assert managed.node.set_parameters([Parameter("alpha", value=50.0)])[0].successful
-    assert not managed.transition(Transition.TRANSITION_CONFIGURE, COMPILE_S)
-    assert managed.state() == "unconfigured" and managed.node.filter is None
-    assert managed.node.last_error.startswith("alpha")
-    managed.node.set_parameters([Parameter("alpha", value=1.0)])
+    managed.to("unconfigured")
+    try:
+        # a value its own range refuses is refused when set, with the reason (parameters.py)
+        (res,) = managed.node.set_parameters([Parameter("alpha", value=-1.0)])
+        assert not res.successful and "alpha" in res.reason and "range" in res.reason
+        # one that only the whole configuration refuses (alpha dt > 1 with the sampled condition) fails configure
+        assert managed.node.set_parameters([Parameter("alpha", value=50.0)])[0].successful
+        assert not managed.transition(Transition.TRANSITION_CONFIGURE, COMPILE_S)
+        assert managed.state() == "unconfigured" and managed.node.filter is None
+        assert managed.node.last_error.startswith("alpha")
+    finally:
+        managed.node.set_parameters([Parameter("alpha", value=SHIPPED_ALPHA)])
 
 
 def test_bad_parameter_file_fails_configure_without_a_crash(ros_isolation, tmp_path, capfd):
@@ -258,6 +318,7 @@ def test_bad_parameter_file_fails_configure_without_a_crash(ros_isolation, tmp_p
 
 
 def test_shutdown_from_unconfigured(managed):
+    managed.to("unconfigured")
     assert managed.transition(Transition.TRANSITION_UNCONFIGURED_SHUTDOWN)
     assert managed.state() == "finalized"
 

@@ -1,4 +1,5 @@
-"""use_sim_time: the filter node publishes nothing before the first /clock and works after it."""
+"""use_sim_time: the filter node publishes nothing before the first /clock and, after it, answers a later
+nominal (exactly one cmd: that nominal's answer, the core step on the same inputs)."""
 import time
 from pathlib import Path
 
@@ -13,15 +14,18 @@ from rosgraph_msgs.msg import Clock  # noqa: E402
 from sensor_msgs.msg import JointState, PointCloud2  # noqa: E402
 from std_msgs.msg import Float64MultiArray  # noqa: E402
 
+from plcbf_ros.core.snapshot import make_snapshot  # noqa: E402
 from plcbf_ros.nodes.common import overrides_from_file  # noqa: E402
 from plcbf_ros.nodes.safety_filter import SafetyFilterNode  # noqa: E402
 from plcbf_ros.ros import conversions as conv  # noqa: E402
 
 DI_CONFIG = Path(__file__).resolve().parents[2] / "config" / "double_integrator.yaml"
 NS = "simtime_test"
+U_NOM = np.array([0.5, 0.0])
+U_MARKER = np.array([0.3, -0.2])
 
 
-def test_nothing_before_first_clock_then_normal(ros_isolation):
+def test_nothing_before_first_clock_then_normal(ros_isolation, di_shipped):
     rclpy.init()
     node = helper = ex = None
     try:
@@ -56,10 +60,12 @@ def test_nothing_before_first_clock_then_normal(ros_isolation):
 
         x = np.array([-5.0, 0.2, 1.5, 0.0])
 
+        obstacle = np.array([[0, 0, 0, 0, 0, 0, 1.0]])
+
         def send_inputs():
             pub_state.publish(conv.joint_state_from_state(x, ["px", "py", "vx", "vy"], None))
-            pub_obs.publish(conv.obstacles_to_cloud(np.array([[0, 0, 0, 0, 0, 0, 1.0]]), "map", None))
-            pub_nom.publish(conv.command_to_msg([0.5, 0.0]))
+            pub_obs.publish(conv.obstacles_to_cloud(obstacle, "map", None))
+            pub_nom.publish(conv.command_to_msg(U_NOM))
 
         for _ in range(10):                     # 1 s of wall time, no /clock yet
             send_inputs()
@@ -73,14 +79,28 @@ def test_nothing_before_first_clock_then_normal(ros_isolation):
         while node.get_clock().now().nanoseconds == 0:
             assert time.monotonic() < deadline, "the node never saw /clock"
             ex.spin_once(timeout_sec=0.02)
-        n_before = len(cmds)
-        send_inputs()
+        # Positive check: after /clock, a nominal with another value (the marker) gets exactly one cmd, its
+        # own answer (none of the ten nominals sent before /clock is answered late), and diagnostics.
+        assert cmds == []
+        rt = node.runtime
+        pub_state.publish(conv.joint_state_from_state(x, ["px", "py", "vx", "vy"], None))
+        pub_obs.publish(conv.obstacles_to_cloud(obstacle, "map", None))
         deadline = time.monotonic() + 10.0
-        while len(cmds) == n_before or not any(kv.key == "selected_policy" and kv.value != "n/a" for d in diags for kv in d.values):
+        while rt.inputs["state"].stamp is None or rt.inputs["obstacles"].stamp is None:
+            assert time.monotonic() < deadline, "the inputs sent after /clock were not taken"
+            ex.spin_once(timeout_sec=0.02)
+        pub_nom.publish(conv.command_to_msg(U_MARKER))
+        deadline = time.monotonic() + 10.0
+        while not cmds or not any(kv.key == "selected_policy" and kv.value != "n/a" for d in diags for kv in d.values):
             assert time.monotonic() < deadline, "no command after /clock"
             pub_clock.publish(clock)
             ex.spin_once(timeout_sec=0.02)
-        assert np.all(np.isfinite(cmds[-1]))
+        spin_for(0.6)
+        assert len(cmds) == 1, cmds
+        u_ref = di_shipped.step(x, make_snapshot(obstacle, 1.0, di_shipped.spec.max_obstacles), U_MARKER)[0]
+        u_first = di_shipped.step(x, make_snapshot(obstacle, 1.0, di_shipped.spec.max_obstacles), U_NOM)[0]
+        assert np.linalg.norm(u_ref - u_first) > 1e-3          # the marker's answer is not the earlier one's
+        np.testing.assert_allclose(cmds[0], u_ref, rtol=0, atol=1e-12)
         codes = [int(kv.value) for d in diags for kv in d.values if kv.key == "status_code"]
         assert 0 in codes
     finally:
