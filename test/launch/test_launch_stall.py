@@ -6,8 +6,9 @@ The run must end without a collision and without a loss of control (the quadroto
 well below pi/2, the car stays on the road), the summary must name the stall (its episode time and a length of
 about STALL_S) and count the deadline misses, and the robot's command timeout (the simulator's
 cmd_timeout, then its safe action) must have taken over during the freeze.
-Sizes: the highway at rate factor 1 for 8 simulated s; the quadrotor with an 8-heading library (its JIT
-warm-up stays short) for 6 simulated s. Episodes are bounded by counts; the deadlines only bound a hang.
+Sizes: the highway at rate factor 1 for 8 simulated s; the quadrotor with an 8-heading library (eight headings
++ the waypoint nominal, as test_quadrotor_launch.py: its JIT warm-up stays short, its compiled step is read back
+from the compilation cache) for 6 simulated s. Episodes are bounded by counts; the deadlines only bound a hang.
 """
 import json
 import os
@@ -28,9 +29,10 @@ def _params(case: str, tmp: Path, filter_params=None) -> str:
     text = (REPO / "config" / f"{case}.yaml").read_text()
     for k, v in (filter_params or {}).items():           # appended to the ros__parameters block
         text = text.rstrip("\n") + f"\n    {k}: {v}\n"
-    if case == "quadrotor":
-        assert "library_count: 0" in text
-        text = text.replace("library_count: 0", "library_count: 8")
+    if case == "quadrotor":      # the small library of test_quadrotor_launch.py: the compiled step is shared
+        assert "library_count: 0" in text and "library_file: quadrotor_recommended_library.yaml" in text
+        text = text.replace("library_count: 0", "library_count: 8").replace(
+            "library_file: quadrotor_recommended_library.yaml", "library_file: quadrotor_library.yaml")
     path = tmp / f"{case}.yaml"
     path.write_text(text)
     return str(path)
