@@ -80,7 +80,8 @@ def test_route_progress_by_hand():
 
 def test_params_file_row_is_the_files_filter(tmp_path):
     """--params FILE --policies '' --baselines '': only the file's row, named after the file; the file
-    written here is the P = 64 row's parameters, so the two rows agree trial for trial."""
+    written here is the P = 4 row's parameters (the row test_eval_one_short_trial compiles), so the two
+    rows agree trial for trial."""
     import yaml
 
     from plcbf_ros.config import resolve_path
@@ -88,7 +89,7 @@ def test_params_file_row_is_the_files_filter(tmp_path):
     src = resolve_path("quadrotor.yaml", key="config")
     data = yaml.safe_load(src.read_text())
     params = data["/**/safety_filter"]["ros__parameters"]
-    params.update(method="pl_cbf", library_count=64,
+    params.update(method="pl_cbf", library_count=4,
                   library_file=str(resolve_path("quadrotor_library.yaml", base_dir=src.parent)))
     f = tmp_path / "my_filter.yaml"
     f.write_text(yaml.safe_dump(data))
@@ -98,7 +99,7 @@ def test_params_file_row_is_the_files_filter(tmp_path):
     (row,) = json.loads((out / "results.json").read_text())
     assert row["method"] == "my_filter" and row["fallback"] == f"params={f.resolve()}"
     assert "| my_filter | params my_filter.yaml |" in (out / "results.md").read_text()
-    assert main(["quadrotor", "--policies", "64", "--baselines", "", "--trials", "1", "--steps", "8",
+    assert main(["quadrotor", "--policies", "4", "--baselines", "", "--trials", "1", "--steps", "8",
                  "--out", str(tmp_path / "p")]) == 0
     a, = [t for t in json.loads((out / "trials.json").read_text())]
     b, = [t for t in json.loads((tmp_path / "p" / "trials.json").read_text())]
