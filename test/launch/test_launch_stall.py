@@ -7,8 +7,8 @@ well below pi/2, the car stays on the road), the summary must name the stall (it
 about STALL_S) and count the deadline misses, and the robot's command timeout (the simulator's
 cmd_timeout, then its safe action) must have taken over during the freeze.
 Sizes: the highway at rate factor 1 for 8 simulated s; the quadrotor with an 8-heading library (eight headings
-+ the waypoint nominal, as test_quadrotor_launch.py: its JIT warm-up stays short, its compiled step is read back
-from the compilation cache) for 6 simulated s. Episodes are bounded by counts; the deadlines only bound a hang.
++ the waypoint nominal, the library of test_quadrotor_launch.py: its JIT warm-up stays short, and whichever of the
+two runs second reads the compiled step back from the compilation cache) for 6 simulated s. Episodes are bounded by counts; the deadlines only bound a hang.
 """
 import json
 import os
