@@ -63,6 +63,19 @@ def integrate_step(model: ControlAffineModel, u_of, x, k, env: Env, dt, integrat
     return model.project(x_next)
 
 
+def clipped_policy(g, ctx: PolicyContext):
+    """u_of(x, k, p, s) -> (pi(x) clipped to the input box, s_next) of a policy group; memoryless groups
+    pass their (empty) memory s through."""
+    if g.stateful:
+        def u_of(x, k, p, s):
+            u, s_next = g.fn(x, k, p, ctx, s)
+            return jnp.clip(u, ctx.u_min, ctx.u_max), s_next
+    else:
+        def u_of(x, k, p, s):
+            return jnp.clip(g.fn(x, k, p, ctx), ctx.u_min, ctx.u_max), s
+    return u_of
+
+
 def batched_values(model: ControlAffineModel, groups, group_params, Z, env: Env, ctx: PolicyContext,
                    snapshot: Snapshot, cp: constraints.ConstraintParams, dt, steps: int, integrator: str,
                    unroll: int = 1, zoh: bool = True, V=None, fixed_rows=None, per_policy_v: bool = False,
@@ -91,18 +104,7 @@ def batched_values(model: ControlAffineModel, groups, group_params, Z, env: Env,
     shifted = V is not None
     n_iter = steps + 1 if shifted else steps
 
-    def u_fn(g):
-        # u_of(x, k, p, s) -> (u clipped to the box, s_next); memoryless groups pass s through
-        if g.stateful:
-            def u_of(x, k, p, s):
-                u, s_next = g.fn(x, k, p, ctx, s)
-                return jnp.clip(u, ctx.u_min, ctx.u_max), s_next
-        else:
-            def u_of(x, k, p, s):
-                return jnp.clip(g.fn(x, k, p, ctx), ctx.u_min, ctx.u_max), s
-        return u_of
-
-    u_ofs = [u_fn(g) for g in groups]
+    u_ofs = [clipped_policy(g, ctx) for g in groups]
 
     # The sensing frontier (cp.frontier) is measured from each start point's position (where the
     # snapshot was taken; not differentiated) and covers rollout samples within its window tau: for H the
@@ -350,17 +352,7 @@ def held_input_next_values(model, groups, group_params, x0, U, env, ctx, snapsho
     origin = jax.lax.stop_gradient(x0[pos])
     keep_rows = pos if cp.state_lower is None else jnp.arange(n)
 
-    def u_fn(g):
-        if g.stateful:
-            def u_of(x, k, p, s):
-                u, s_next = g.fn(x, k, p, ctx, s)
-                return jnp.clip(u, ctx.u_min, ctx.u_max), s_next
-        else:
-            def u_of(x, k, p, s):
-                return jnp.clip(g.fn(x, k, p, ctx), ctx.u_min, ctx.u_max), s
-        return u_of
-
-    u_ofs = [u_fn(g) for g in groups]
+    u_ofs = [clipped_policy(g, ctx) for g in groups]
 
     def body(carry, k):
         new, out = [], []
@@ -416,17 +408,7 @@ def _step_derivatives_forward(model, groups, group_params, x0, env, ctx, snapsho
     u_chk = jnp.zeros(m, x0.dtype) if u_check is None else u_check
     eye = jnp.eye(m, dtype=x0.dtype)
 
-    def u_fn(g):
-        if g.stateful:
-            def u_of(x, k, p, s):
-                u, s_next = g.fn(x, k, p, ctx, s)
-                return jnp.clip(u, ctx.u_min, ctx.u_max), s_next
-        else:
-            def u_of(x, k, p, s):
-                return jnp.clip(g.fn(x, k, p, ctx), ctx.u_min, ctx.u_max), s
-        return u_of
-
-    u_ofs = [u_fn(g) for g in groups]
+    u_ofs = [clipped_policy(g, ctx) for g in groups]
 
     def advance(u_of, p, x, k, s, v, fixed):
         """x_{k+1} (the first step holds pi(x_0) + v, or v itself for the fixed u_check row)."""
