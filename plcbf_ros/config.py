@@ -210,7 +210,10 @@ def build_filter(cfg: dict, base_dir=None, extra_keys=()):
                              unseen_obstacle_radius=v["unseen_obstacle_radius"],
                              unseen_obstacle_window=np.inf if v["unseen_obstacle_window"] == 0 else v["unseen_obstacle_window"],
                              uncertified_hysteresis=v["uncertified_hysteresis"],
-                             uncertified_h_hysteresis=v["uncertified_h_hysteresis"])
+                             uncertified_h_hysteresis=v["uncertified_h_hysteresis"],
+                             position_error_bound=v["position_error_bound"],
+                             obstacle_position_error_bound=v["obstacle_position_error_bound"],
+                             obstacle_velocity_error_bound=v["obstacle_velocity_error_bound"])
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
     spec = FilterSpec(model=model, library=library, horizon_steps=int(round(horizon / dt)), dt=dt,

@@ -161,6 +161,14 @@ _FILTER = [
        "largest obstacle radius for one that measures centre distance", low=0.0, unit="m"),
     _p("unseen_obstacle_window", float, 0.0, "rollout time the sensing frontier covers (0: the whole horizon)",
        low=0.0, unit="s"),
+    _p("position_error_bound", float, 0.0, "robust margin: how far the robot's rollout positions may be from the "
+       "true ones (position estimate error, plus what the state estimate's error does over the horizon, e.g. "
+       "+ velocity error / kp_v for a velocity loop); lowers every obstacle and half-plane term "
+       "([methods.md](methods.md#imperfect-perception-the-robust-margin)); 0 = exact state", low=0.0, unit="m"),
+    _p("obstacle_position_error_bound", float, 0.0, "robust margin: the largest error of a reported obstacle "
+       "position; lowers every obstacle term", low=0.0, unit="m"),
+    _p("obstacle_velocity_error_bound", float, 0.0, "robust margin: the largest error of a reported obstacle "
+       "velocity; lowers every obstacle term by this times the prediction time", low=0.0, unit="m/s"),
     _p("uncertified_selection", str, "largest_h", "with no certified policy: `largest_h` (the paper) or "
        "`latest_violation` (latest first violation, ties by H_T) or `held_largest_h` (the largest H_T, "
        "the previous choice held within `uncertified_h_hysteresis`; "

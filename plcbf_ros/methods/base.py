@@ -352,14 +352,18 @@ def make_params(model: ControlAffineModel, library: Library, robot_radius: float
                 state_lower=None, state_upper=None, fallback_u=None, barrier_margin: float = 0.0,
                 obstacle_box=None, sensing_range: float = 0.0, unseen_obstacle_speed: float = 0.0,
                 unseen_obstacle_radius: float = 0.0, unseen_obstacle_window: float = np.inf,
-                uncertified_hysteresis: float = 0.0, uncertified_h_hysteresis: float = 0.0) -> FilterParams:
+                uncertified_hysteresis: float = 0.0, uncertified_h_hysteresis: float = 0.0,
+                position_error_bound: float = 0.0, obstacle_position_error_bound: float = 0.0,
+                obstacle_velocity_error_bound: float = 0.0) -> FilterParams:
     """Assemble FilterParams from a model, a validated library and constraint settings (sensing_range > 0:
-    the sensing frontier, constraints.frontier_value)."""
+    the sensing frontier, constraints.frontier_value; the error bounds: the robust margin,
+    constraints.error_margin)."""
     fb = np.zeros(model.m) if fallback_u is None else np.asarray(fallback_u, float)
     if fb.shape != (model.m,) or not np.all(np.isfinite(fb)):
         raise ValueError(f"fallback_command: must be {model.m} finite numbers")
     cp = make_constraint_params(model.n, robot_radius, halfplanes, state_lower, state_upper, obstacle_box,
-                                sensing_range, unseen_obstacle_speed, unseen_obstacle_radius, unseen_obstacle_window)
+                                sensing_range, unseen_obstacle_speed, unseen_obstacle_radius, unseen_obstacle_window,
+                                position_error_bound, obstacle_position_error_bound, obstacle_velocity_error_bound)
     if not (np.isfinite(uncertified_hysteresis) and uncertified_hysteresis >= 0):
         raise ValueError(f"uncertified_hysteresis: must be a finite number >= 0 s, got {uncertified_hysteresis!r}")
     if not (np.isfinite(uncertified_h_hysteresis) and uncertified_h_hysteresis >= 0):

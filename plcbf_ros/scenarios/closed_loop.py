@@ -29,6 +29,7 @@ class Episode:
     collided: bool
     policy_names: tuple
     failure: str | None = None          # world.failure() reason that ended the episode, if any
+    perceived: np.ndarray | None = None  # (T, n) the state estimates planner and filter were given (perception)
 
     def summary(self) -> dict:
         ms = self.filter_ms[1:] if len(self.filter_ms) > 1 else self.filter_ms   # first call compiles
@@ -47,7 +48,7 @@ class Episode:
 
 
 def run_episode(world, planner, safety_filter=None, steps: int = 400, stop_on_collision: bool = True,
-                on_step=None) -> Episode:
+                on_step=None, perception=None) -> Episode:
     """Simulate ``steps`` control steps of length world.dt (stops at the first failure when
     stop_on_collision).
 
@@ -57,7 +58,9 @@ def run_episode(world, planner, safety_filter=None, steps: int = 400, stop_on_co
       ``plan`` attribute (K, m) after the call, that plan is passed to the filter (nominal policy), and
       likewise a ``path`` attribute (W, d): its waypoints, the current target last.
     safety_filter: a SafetyFilter (or None for the unfiltered nominal).
-    on_step: optional callback (k, x, info) after each filter step (info = FilterInfo).
+    on_step: optional callback (k, x, info) after each filter step (info = FilterInfo; x the true state).
+    perception: optional scenarios.perception.Perception: planner and filter get its estimates of state,
+      obstacles and friction instead of the truth; the world, its failures and the recorded states stay true.
     """
     x = np.array(world.x0, dtype=float)
     xs, unom, us, sel, stat, Hs, interv, ms, clear = [x.copy()], [], [], [], [], [], [], [], [world.clearance(x, 0.0)]
@@ -65,22 +68,31 @@ def run_episode(world, planner, safety_filter=None, steps: int = 400, stop_on_co
     failure_of = getattr(world, "failure", None)
     first_failure = "collision" if collided else None
     names = safety_filter.policy_names if safety_filter is not None else ("none",)
+    perceived = []
     for k in range(steps):
         t = k * world.dt
-        u_nom = np.asarray(planner.command(x, t, world.friction(x)), float)
+        if perception is None:
+            x_hat, mu_hat = x, world.friction(x)
+            obs_hat = world.visible_obstacles(x, t) if safety_filter is not None else None
+        else:
+            x_hat, obs_hat, mu_hat = perception.observe(x, world.visible_obstacles(x, t), world.friction(x))
+            perceived.append(np.asarray(x_hat, float))
+        u_nom = np.asarray(planner.command(x_hat, t, mu_hat), float)
         plan = getattr(planner, "plan", None)
         path = getattr(planner, "path", None)
         if safety_filter is None:
             u, s, H, i_sel, dt_ms = u_nom, int(Status.OK), np.zeros(1), 0, 0.0
         else:
-            snap = make_snapshot(world.visible_obstacles(x, t), world.friction(x), safety_filter.spec.max_obstacles,
-                                 reference_position=x[list(safety_filter.spec.model.position_indices)])
+            snap = make_snapshot(obs_hat, mu_hat, safety_filter.spec.max_obstacles,
+                                 reference_position=np.asarray(x_hat)[list(safety_filter.spec.model.position_indices)])
             t0 = time.perf_counter()
-            u, info = safety_filter.step(x, snap, u_nom, plan, path)
+            u, info = safety_filter.step(x_hat, snap, u_nom, plan, path)
             dt_ms = (time.perf_counter() - t0) * 1e3
             s, H, i_sel = int(info.status), np.asarray(info.H), int(info.selected)
             if on_step is not None:
                 on_step(k, x, info)
+        if perception is not None:
+            perception.applied(u)
         x = world.step(x, u)
         c = world.clearance(x, t + world.dt)
         xs.append(x.copy()); unom.append(u_nom); us.append(np.asarray(u)); sel.append(i_sel); stat.append(s)
@@ -93,4 +105,5 @@ def run_episode(world, planner, safety_filter=None, steps: int = 400, stop_on_co
             if stop_on_collision:
                 break
     return Episode(np.array(xs), np.array(unom), np.array(us), np.array(sel), np.array(stat), np.array(Hs),
-                   np.array(interv), np.array(ms), np.array(clear), bool(collided), tuple(names), first_failure)
+                   np.array(interv), np.array(ms), np.array(clear), bool(collided), tuple(names), first_failure,
+                   np.array(perceived) if perception is not None else None)

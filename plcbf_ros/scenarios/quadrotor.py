@@ -169,6 +169,11 @@ class WarehouseWorld:
         dyn = self.dynamic_at(t)
         return np.hypot(dyn[:, 0] - x[0], dyn[:, 1] - x[1]) - dyn[:, 6] <= self.sensing_range
 
+    @property
+    def n_map_obstacles(self) -> int:
+        """Leading rows of visible_obstacles from the known map (the pillars): exact under a perception model."""
+        return len(self.static)
+
     def visible_obstacles(self, x, t: float = 0.0) -> np.ndarray:
         """What perception reports: the static pillars and the sensed dynamic obstacles."""
         dyn = self.dynamic_at(t)
