@@ -48,6 +48,13 @@ def main(argv=None) -> int:
     hw.add_argument("--vref-offline", action="store_true",
                     help="compute the paper's offline v_ref^max instead (worst-case clearance of each fallback "
                          "from the friction transition; writes vref_max_offline.json)")
+    hw.add_argument("--perception", default=None, metavar="FILE",
+                    help="run every trial under this perception model (e.g. config/highway_perception.yaml: noisy, "
+                         "late, biased estimates; the rows ending in +robust add its robust margin); writes "
+                         "perception.md/.json/.png")
+    hw.add_argument("--perception-scales", default="1", metavar="S,S,...",
+                    help="with --perception: the levels, each multiplying every error and bound of the file "
+                         "(default 1; e.g. 0,0.5,1,2 for a curve; 0 = exact perception)")
     hw.add_argument("--plot", action="store_true", help="also draw the Fig. 2-like plot (highway.png)")
     hw.add_argument("--plot-trial", type=int, default=0, help="layout drawn by --plot (default 0)")
     qd = sub.add_parser("quadrotor", help="Table II: warehouse quadrotor")
@@ -89,6 +96,13 @@ def main(argv=None) -> int:
                     help="run every row's trials as one vmapped closed loop in this process "
                          "(experiments/quadrotor/batched.py; not MI-MPC; no stream/--resume; ms = the batch step / "
                          "trials)")
+    qd.add_argument("--perception", default=None, metavar="FILE",
+                    help="run every trial under this perception model (e.g. config/quadrotor_perception.yaml: noisy, "
+                         "late, biased estimates; the rows ending in +robust add its robust margin); writes "
+                         "perception.md/.json/.png")
+    qd.add_argument("--perception-scales", default="1", metavar="S,S,...",
+                    help="with --perception: the levels, each multiplying every error and bound of the file "
+                         "(default 1; e.g. 0,0.5,1,2 for a curve; 0 = exact perception)")
     qd.add_argument("--plot", action="store_true", help="also draw the Fig. 3-like top view")
     qd.add_argument("--plot-trial", type=int, default=0, help="trial drawn by --plot (default 0)")
     au = sub.add_parser("audit", help="collision audit of the failed trials of a row: avoidable? library or filter?")

@@ -33,6 +33,8 @@ from ..campaign import (JobFailure, Progress, TrialStream, engine_from_args, fai
 
 FALLBACKS = ("stop", "left", "right")
 METHODS = tuple((m, fb) for m in ("MPS", "gatekeeper", "Backup CBF", "PCBF") for fb in FALLBACKS) + (("PL-CBF", "library"),)
+# rows under --perception: the single-fallback PCBF rows, PL-CBF, PL-CBF with the file's robust margin
+PERCEPTION_METHODS = tuple(("PCBF", fb) for fb in FALLBACKS) + (("PL-CBF", "library"), ("PL-CBF", "library+robust"))
 # Paper Table I: (fail / 50 at 10 m/s, v_ref^max [m/s] or None for N/A, ms per step on an Apple M4)
 PAPER = {"MPS:stop": (40, 2.50, 2.612), "MPS:left": (36, None, 2.612), "MPS:right": (43, None, 2.612),
          "gatekeeper:stop": (40, 2.75, 4.143), "gatekeeper:left": (36, None, 4.143),
@@ -158,7 +160,6 @@ def main_highway(args) -> int:
     out.mkdir(parents=True, exist_ok=True)
     from ..rows import select
 
-    methods = select(METHODS, args.methods)
     engine = engine_from_args(args)
 
     def describe(r):
@@ -166,6 +167,9 @@ def main_highway(args) -> int:
         return (f"{r.method}:{r.fallback} trial {r.trial:3d} v_ref {r.v_ref:5.2f} -> {tag}, no certified policy in "
                 f"{r.infeasible_steps} of {r.steps} steps")
 
+    if getattr(args, "perception", None):
+        return _perception(args, config_dir, out, engine, describe)
+    methods = select(METHODS, args.methods)
     if getattr(args, "vref_offline", False):
         from ...scenarios.highway import sample_layout
         from .vref_offline import offline_table
@@ -216,4 +220,39 @@ def main_highway(args) -> int:
 
         plot_trial(out / "highway.png", config_dir, args.seed, args.plot_trial, args.vref, args.planner)
         print(f"plot: {out / 'highway.png'}")
+    return 0
+
+
+def _perception(args, config_dir, out, engine, describe) -> int:
+    """The rows (default PERCEPTION_METHODS) under the perception file at each level: perception.md/.json/.png."""
+    from ...models.vehicle import STATE_NAMES
+    from ..perception_sweep import sweep_rows, write
+    from ..perception_spec import at_scale, load_spec, parse_scales
+    from ..rows import select
+
+    spec = load_spec(args.perception, STATE_NAMES)
+    scales = parse_scales(args.perception_scales)
+    methods = (select(list(dict.fromkeys(METHODS + PERCEPTION_METHODS)), args.methods) if args.methods
+               else list(PERCEPTION_METHODS))
+    levels = {}
+    for s in scales:
+        level_spec = at_scale(spec, s)
+        jobs = [(m, fb, t, args.seed, args.vref, args.steps, level_spec) for (m, fb) in methods
+                for t in range(args.trials)]
+        print(f"plcbf-eval highway --perception {spec['file']} level {s:g}: {len(methods)} rows x {args.trials} "
+              f"trials", flush=True)
+        progress = Progress(len(jobs), describe)
+        try:
+            results, failed = split_failures(_parallel(jobs, config_dir, args.planner, args.workers, progress, engine))
+        finally:
+            progress.close()
+        if failed:
+            raise CampaignError(f"--perception: {len(failed)} trial(s) failed to run at level {s:g}: {failed[0].error}")
+        levels[s] = (summarize(results, methods), results)
+    rows = sweep_rows(levels, "final_x")
+    title = (f"Highway with black ice under the perception model {spec['file']}, levels {args.perception_scales} "
+             f"({args.trials} layouts of seed {args.seed}, v_ref {args.vref} m/s, {args.steps} steps, planner "
+             f"{args.planner}); progress = mean final x")
+    print(write(out, rows, title, "m", spec))
+    print(f"wrote {out / 'perception.md'}, {out / 'perception.json'}, {out / 'perception.png'}")
     return 0

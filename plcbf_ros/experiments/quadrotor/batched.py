@@ -16,19 +16,26 @@ from pathlib import Path
 import numpy as np
 
 
-def run_row(method: str, fallback: str, trials, seed: int, steps: int, sensing: float, config_dir) -> list:
-    """TrialResults of trials ``trials`` (iterable of ints) of one Table II row, batched."""
+def run_row(method: str, fallback: str, trials, seed: int, steps: int, sensing: float, config_dir,
+            perception: dict | None = None) -> list:
+    """TrialResults of trials ``trials`` (iterable of ints) of one Table II row, batched. ``perception``: a
+    perception spec (experiments/perception_spec.py): planners and filters get each trial's estimates (its
+    own seeded Perception), the worlds stay true; a fallback ending in ``+robust`` adds the spec's margin."""
     from ...core.snapshot import make_snapshot
     from ...core.status import Status
     from ...scenarios.quadrotor import WarehouseWorld, WaypointPlanner
     from ...methods.batch import PerRobot, batched_step
+    from ..perception_spec import episode_perception, robust_overrides, split_robust
     from .trial import TrialResult, filter_for, route_progress
 
     trials = list(trials)
-    filt = filter_for(method, fallback, Path(config_dir))
+    own, robust = split_robust(fallback)
+    filt = filter_for(method, own, Path(config_dir), robust_overrides(perception, robust))
     spec = filt.spec
     B, cap, pos = len(trials), spec.max_obstacles, list(spec.model.position_indices)
     worlds = [WarehouseWorld.sampled(np.random.default_rng([seed, t]), sensing_range=sensing) for t in trials]
+    percs = [episode_perception(perception, w, seed, t, spec.model) for w, t in zip(worlds, trials)]
+    X_hat = np.zeros((B, spec.model.n))
     planners = [WaypointPlanner(waypoints=w.waypoints) for w in worlds]
     X = np.stack([np.array(w.x0, float) for w in worlds])
     init, step = batched_step(filt)
@@ -51,10 +58,12 @@ def run_row(method: str, fallback: str, trials, seed: int, steps: int, sensing: 
         t = k * worlds[0].dt
         for b in np.flatnonzero(~done):
             w, x = worlds[b], X[b]
-            U_nom[b] = planners[b].command(x, t, w.friction(x))
+            obs, mu = w.visible_obstacles(x, t), w.friction(x)
+            x_hat, obs_hat, mu_hat = (x, obs, mu) if percs[b] is None else percs[b].observe(x, obs, mu)
+            X_hat[b] = x_hat
+            U_nom[b] = planners[b].command(x_hat, t, mu_hat)
             paths[b], path_lens[b] = filt._path_arrays(planners[b].path)
-            obs = w.visible_obstacles(x, t)
-            snaps[b] = make_snapshot(obs, w.friction(x), cap, reference_position=x[pos])
+            snaps[b] = make_snapshot(obs_hat, mu_hat, cap, reference_position=np.asarray(x_hat)[pos])
             max_sensed[b] = max(max_sensed[b], int(np.sum(w.sensed_mask(x, t))))
             if len(obs) > cap:
                 d = np.sort(np.hypot(obs[:, 0] - x[0], obs[:, 1] - x[1]) - obs[:, 6])
@@ -62,7 +71,8 @@ def run_row(method: str, fallback: str, trials, seed: int, steps: int, sensing: 
                 nearest[b] = min(nearest[b], float(d[cap]))
         snap = type(snaps[0])(*(np.stack(leaf) for leaf in zip(*snaps)))
         t0 = time.perf_counter()
-        U, H, status, state = step(state, X, U_nom, PerRobot(snap, paths, path_lens))
+        U, H, status, state = step(state, X_hat if any(p is not None for p in percs) else X, U_nom,
+                                   PerRobot(snap, paths, path_lens))
         U, H, status = np.asarray(U), np.asarray(H), np.asarray(status)
         ms.append((time.perf_counter() - t0) * 1e3 / B)
         for b in np.flatnonzero(~done):
@@ -72,6 +82,8 @@ def run_row(method: str, fallback: str, trials, seed: int, steps: int, sensing: 
                 first_lost[b] = k
             qp_fb[b] += (not no_cert) and int(status[b]) == int(Status.QP_INFEASIBLE)
             fallback_steps[b] += int(status[b]) != int(Status.OK)
+            if percs[b] is not None:
+                percs[b].applied(U[b])
             X[b] = worlds[b].step(X[b], U[b])
             n_steps[b] += 1
             speed_sum[b] += float(np.hypot(X[b][3], X[b][4]))

@@ -127,23 +127,25 @@ def table_markdown(rows) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _batched(methods, jobs, config_dir) -> list:
-    """Every row's trials in one vmapped closed loop per row (experiments/quadrotor/batched.py), in this process."""
+def _batched(methods, jobs, config_dir, perception=None) -> list:
+    """Every row's trials in one vmapped closed loop per row (experiments/quadrotor/batched.py), in this process
+    (``perception``: a perception spec every trial runs under)."""
     import time as _time
 
     from ...methods.batch import batched_methods
+    from ..perception_spec import split_robust
     from .batched import run_row
 
     batched = batched_methods()
     out = []
     for m, fb in methods:
-        if row_method_key(m, fb) not in batched:
+        if row_method_key(m, split_robust(fb)[0]) not in batched:
             raise UsageError(f"--batched: row {m}:{fb} has no batched step (batched: {list(batched)}); "
                              "leave it out with --methods or --baselines")
         trials = [j[2] for j in jobs if (j[0], j[1]) == (m, fb)]
         seed, steps, sensing = next(j[3:] for j in jobs if (j[0], j[1]) == (m, fb))
         t0 = _time.perf_counter()
-        rs = run_row(m, fb, trials, seed, steps, sensing, config_dir)
+        rs = run_row(m, fb, trials, seed, steps, sensing, config_dir, perception)
         print(f"  {m}:{fb}: {len(rs)} trials batched in {_time.perf_counter() - t0:.1f} s, "
               f"{sum(r.failure is not None for r in rs)} failed", flush=True)
         out += rs
@@ -205,6 +207,8 @@ def main_quadrotor(args) -> int:
         return (f"{r.method}:{r.fallback} trial {r.trial:3d} -> {tag}, no certified policy in {r.infeasible_steps} "
                 f"of {r.steps} steps")
 
+    if getattr(args, "perception", None):
+        return _perception(args, methods, jobs, config_dir, out)
     if getattr(args, "batched", False):
         results, failed = _batched(methods, jobs, config_dir), []
     else:
@@ -235,4 +239,36 @@ def main_quadrotor(args) -> int:
         plot_fig3(out / "quadrotor_fig3.png", Path(config_dir), args.seed, args.plot_trial, max(policies),
                   steps=args.steps, sensing_range=float(args.sensing_range))
         print(f"plot: {out / 'quadrotor_fig3.png'}")
+    return 0
+
+
+def _perception(args, methods, jobs, config_dir, out) -> int:
+    """The rows, each also with the file's robust margin (PL-CBF-like rows: fallback + '+robust'), under the
+    perception file at each level, batched: perception.md/.json/.png."""
+    from ...models.quadrotor import STATE_NAMES
+    from ..perception_sweep import sweep_rows, write
+    from ..perception_spec import ROBUST, at_scale, load_spec, parse_scales
+
+    spec = load_spec(args.perception, STATE_NAMES)
+    scales = parse_scales(args.perception_scales)
+    rows_in = []
+    for m, fb in methods:
+        rows_in.append((m, fb))
+        if row_method_key(m, fb) in ("pl_cbf", "pcbf"):
+            rows_in.append((m, fb + ROBUST))
+    jobs = [(m, fb + ROBUST, *j[2:]) for (m, fb) in methods for j in jobs if (j[0], j[1]) == (m, fb)] + list(jobs)
+    levels = {}
+    for s in scales:
+        print(f"plcbf-eval quadrotor --perception {spec['file']} level {s:g}: {len(rows_in)} rows", flush=True)
+        results = _batched(rows_in, jobs, config_dir, at_scale(spec, s))
+        levels[s] = (summarize(results, rows_in), results)
+    rows = sweep_rows(levels, "progress_m")
+    for r in rows:
+        r["fallback"] = fallback_label(r["fallback"])
+    sensing = "none" if not np.isfinite(args.sensing_range) else f"{args.sensing_range:g} m"
+    title = (f"Warehouse quadrotor under the perception model {spec['file']}, levels {args.perception_scales} "
+             f"({args.trials} trials of seed {args.seed}, {args.steps} steps, sensing {sensing}, batched); "
+             "progress = mean route progress")
+    print(write(out, rows, title, "m", spec))
+    print(f"wrote {out / 'perception.md'}, {out / 'perception.json'}, {out / 'perception.png'}")
     return 0

@@ -89,17 +89,22 @@ def row_method_key(method: str, fallback: str) -> str:
 
 def fallback_label(fallback: str) -> str:
     """The Fallback column of a row: a parameters-file row shows the file's name, not its path."""
-    return f"params {Path(fallback[len(PARAMS_ROW):]).name}" if fallback.startswith(PARAMS_ROW) else fallback
+    from ..perception_spec import ROBUST, split_robust
+
+    own, robust = split_robust(fallback)
+    label = f"params {Path(own[len(PARAMS_ROW):]).name}" if own.startswith(PARAMS_ROW) else own
+    return label + (ROBUST if robust else "")
 
 
-def filter_for(method: str, fallback: str, config_dir: Path):
+def filter_for(method: str, fallback: str, config_dir: Path, extra: dict | None = None):
     """The filter of one table row (quadrotor_paper.yaml with the row's method, library and P; a
-    parameters-file row: that file, unchanged)."""
+    parameters-file row: that file, unchanged); ``extra``: more overrides (a ``+robust`` row's margin)."""
     from ...config import load_filter
     from ..rows import method_key, overrides
 
+    extra = extra or {}
     if fallback.startswith(PARAMS_ROW):
-        return load_filter(fallback[len(PARAMS_ROW):])
+        return load_filter(fallback[len(PARAMS_ROW):], overrides=extra or None)
     key = method_key(method)
     if key in ("pl_cbf", "mi_mpc"):
         ov = {"method": key, "library_file": LIBRARIES[method]}
@@ -111,7 +116,7 @@ def filter_for(method: str, fallback: str, config_dir: Path):
             ov["verify_step"] = None            # PL-CBF/PCBF only (parameters.SCHEMA methods)
     if fallback.startswith("P="):
         ov["library_count"] = int(fallback[2:])
-    return load_filter(config_dir / PAPER_CONFIG, overrides=ov)
+    return load_filter(config_dir / PAPER_CONFIG, overrides=ov | extra)
 
 
 _WORKER: dict = {}

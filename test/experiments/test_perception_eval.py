@@ -1,0 +1,76 @@
+"""plcbf-eval highway --perception: levels, the +robust row, level 0 = exact perception, the perception file."""
+import json
+
+import numpy as np
+import pytest
+
+from plcbf_ros.experiments import UsageError, cli
+from plcbf_ros.experiments.perception_spec import at_scale, load_spec, split_robust
+from plcbf_ros.models.vehicle import STATE_NAMES
+
+STEPS = 60
+
+
+@pytest.fixture(scope="module")
+def sweep(tmp_path_factory):
+    out = tmp_path_factory.mktemp("perception")
+    rc = cli.main(["highway", "--perception", "config/highway_perception.yaml", "--perception-scales", "0,2",
+                   "--trials", "1", "--steps", str(STEPS), "--planner", "lane_keep", "--out", str(out),
+                   "--methods", "PL-CBF:library+robust"])
+    assert rc == 0
+    return json.loads((out / "perception.json").read_text()), out
+
+
+def test_level_zero_is_exact_perception_and_the_margin_vanishes(sweep):
+    """At level 0 the perceived world is the truth and the robust bounds are 0: the +robust row drives exactly
+    the closed loop of the exact filter (final x equal to the run without --perception, computed here)."""
+    from plcbf_ros.experiments.highway import trial
+
+    data, _ = sweep
+    trial.init_worker("config", "lane_keep")
+    exact = trial.run_trial(("PL-CBF", "library", 0, 0, 10.0, STEPS))
+    at0 = [r for r in data["rows"] if r["level"] == 0]
+    assert [r["fallback"] for r in at0] == ["library+robust"]
+    for r in at0:
+        assert r["progress"] == pytest.approx(exact.final_x, abs=1e-9)
+        assert r["infeasible_steps"] == exact.infeasible_steps and r["progress_rel"] == pytest.approx(1.0)
+
+
+def test_a_level_changes_the_closed_loop_and_the_files_are_written(sweep):
+    data, out = sweep
+    at2 = {r["fallback"]: r for r in data["rows"] if r["level"] == 2}
+    at0 = {r["fallback"]: r for r in data["rows"] if r["level"] == 0}
+    assert at2["library+robust"]["progress"] != at0["library+robust"]["progress"]     # the noise reached the loop
+    assert data["spec"]["file"] == "highway_perception.yaml"
+    assert (out / "perception.png").stat().st_size > 0
+    md = (out / "perception.md").read_text()
+    assert "| 2 | PL-CBF:library+robust |" in md
+
+
+def test_at_scale_multiplies_the_errors_and_the_bounds():
+    spec = load_spec("config/highway_perception.yaml", STATE_NAMES)
+    half = at_scale(spec, 0.5)
+    assert half["perception"]["state_noise"]["px"] == pytest.approx(0.5 * spec["perception"]["state_noise"]["px"])
+    assert half["perception"]["latency"] == pytest.approx(0.5 * spec["perception"]["latency"])
+    for k, v in spec["robust"].items():
+        assert half["robust"][k] == pytest.approx(0.5 * v) and v > 0
+    assert split_robust("library+robust") == ("library", True) and split_robust("stop") == ("stop", False)
+
+
+@pytest.mark.parametrize("text,match", [
+    ("perception: {state_noise: {speed: 0.1}}\n", "unknown state"),
+    ("robust: {position_error: 0.1}\n", "unknown key"),
+    ("robust: {position_error_bound: -1}\n", "position_error_bound"),
+    ("sensors: {}\n", "unknown section"),
+])
+def test_a_bad_perception_file_is_refused_by_name(tmp_path, text, match):
+    f = tmp_path / "p.yaml"
+    f.write_text(text)
+    with pytest.raises(UsageError, match=match):
+        load_spec(f, STATE_NAMES)
+
+
+def test_the_cli_reports_a_bad_file_in_one_line(tmp_path, capsys):
+    rc = cli.main(["highway", "--perception", str(tmp_path / "missing.yaml"), "--trials", "1"])
+    assert rc == 1 and "no such file" in capsys.readouterr().err
+    assert np.isfinite(rc)
