@@ -1,8 +1,10 @@
 # Perception model of the highway world (plcbf-eval highway --perception config/highway_perception.yaml).
-# Level 1 is a realistic automotive stack: GNSS/INS-grade state estimate, a radar/camera obstacle tracker,
-# a friction estimator that lags. Every error is scaled by --perception-scales (0 = exact perception).
+# Level 1 is a realistic automotive stack: a GNSS/INS-grade state estimate, a radar/camera obstacle tracker,
+# 100 ms of latency, a friction estimate that lags the surface. Errors are bounded (uniform in
+# [-b, b] per component, independent per step), so the robust margin below can state what it covers.
+# --perception-scales multiplies every error and bound (0 = exact perception).
 perception:
-  noise: gaussian                # independent per step; gaussian: the values are standard deviations
+  noise: uniform
   state_noise: {px: 0.05, py: 0.05, psi: 0.005, r: 0.005, beta: 0.005, V: 0.05}   # m, rad, rad/s, m/s
   obstacle_position_noise: 0.1   # m per axis
   obstacle_velocity_noise: 0.05  # m/s per axis (the obstacles are at rest: a tracker's velocity jitter)
@@ -12,10 +14,12 @@ perception:
   drop_probability: 0.05         # an obstacle update lost: the previous one again
   friction_bias: 0.0
   friction_delay: 0.2            # s: the friction estimate lags the surface by 4 steps
-# The robust margin of the PL-CBF:library+robust row (constraints.error_margin) at level 1: about 3 sigma
-# of the norm of a 2-D error (3.4 sigma), the robot's from its position noise and its heading noise over the
-# horizon (0.005 rad x 10 m/s x ~1 s before the lane-keeping corrects it: 0.05 m).
+# The robust margin of the PL-CBF:library+robust row (constraints.error_margin) at level 1:
+#   e_x = 0.07 m (2-D position error) + 0.05 m (heading error 0.005 rad at 10 m/s for ~1 s until the
+#         lane keeping corrects it) + 0.14 m (speed error 0.05 m/s in a braking rollout: dV V / a on dry
+#         asphalt, 0.05 x 10 / 3.6) ~ 0.25 m
+#   e_o = 0.1 sqrt(2) ~ 0.15 m, e_v = 0.05 sqrt(2) ~ 0.07 m/s (2-D norms of the per-axis bounds)
 robust:
   position_error_bound: 0.25
-  obstacle_position_error_bound: 0.35
-  obstacle_velocity_error_bound: 0.17
+  obstacle_position_error_bound: 0.15
+  obstacle_velocity_error_bound: 0.07

@@ -86,3 +86,16 @@ def split_robust(fallback: str):
 
 def robust_overrides(spec, robust: bool) -> dict:
     return dict(spec["robust"]) if (robust and spec is not None) else {}
+
+
+def copy_as_robust(results, robust_rows):
+    """At level 0 the +robust rows are their own rows exactly (no error, no margin: the same compiled step,
+    constraints.make_error_bound gives None): their results as copies under the +robust fallback, instead of
+    running the same closed loops twice."""
+    import dataclasses
+
+    out = []
+    for m, fb in robust_rows:
+        own = split_robust(fb)[0]
+        out += [dataclasses.replace(r, fallback=fb) for r in results if r.method == m and r.fallback == own]
+    return out

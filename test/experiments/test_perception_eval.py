@@ -8,7 +8,7 @@ from plcbf_ros.experiments import UsageError, cli
 from plcbf_ros.experiments.perception_spec import at_scale, load_spec, split_robust
 from plcbf_ros.models.vehicle import STATE_NAMES
 
-STEPS = 60
+STEPS = 120                     # 6 s: the obstacle is sensed (30 m) from about 4.4 s on
 
 
 @pytest.fixture(scope="module")
@@ -16,21 +16,22 @@ def sweep(tmp_path_factory):
     out = tmp_path_factory.mktemp("perception")
     rc = cli.main(["highway", "--perception", "config/highway_perception.yaml", "--perception-scales", "0,2",
                    "--trials", "1", "--steps", str(STEPS), "--planner", "lane_keep", "--out", str(out),
-                   "--methods", "PL-CBF:library+robust"])
+                   "--methods", "PL-CBF:library", "PL-CBF:library+robust"])
     assert rc == 0
     return json.loads((out / "perception.json").read_text()), out
 
 
 def test_level_zero_is_exact_perception_and_the_margin_vanishes(sweep):
-    """At level 0 the perceived world is the truth and the robust bounds are 0: the +robust row drives exactly
-    the closed loop of the exact filter (final x equal to the run without --perception, computed here)."""
+    """At level 0 the perceived world is the truth: the row drives exactly the closed loop without a perception
+    model (final x equal to the run without --perception, computed here); the +robust row, whose bounds are 0
+    there, is reported as the same row (not run twice)."""
     from plcbf_ros.experiments.highway import trial
 
     data, _ = sweep
     trial.init_worker("config", "lane_keep")
     exact = trial.run_trial(("PL-CBF", "library", 0, 0, 10.0, STEPS))
     at0 = [r for r in data["rows"] if r["level"] == 0]
-    assert [r["fallback"] for r in at0] == ["library+robust"]
+    assert [r["fallback"] for r in at0] == ["library", "library+robust"]
     for r in at0:
         assert r["progress"] == pytest.approx(exact.final_x, abs=1e-9)
         assert r["infeasible_steps"] == exact.infeasible_steps and r["progress_rel"] == pytest.approx(1.0)
@@ -40,7 +41,8 @@ def test_a_level_changes_the_closed_loop_and_the_files_are_written(sweep):
     data, out = sweep
     at2 = {r["fallback"]: r for r in data["rows"] if r["level"] == 2}
     at0 = {r["fallback"]: r for r in data["rows"] if r["level"] == 0}
-    assert at2["library+robust"]["progress"] != at0["library+robust"]["progress"]     # the noise reached the loop
+    assert at2["library"]["progress"] != at0["library"]["progress"]          # the noise reached the loop
+    assert at2["library+robust"]["progress"] != at2["library"]["progress"]   # and the margin changed it
     assert data["spec"]["file"] == "highway_perception.yaml"
     assert (out / "perception.png").stat().st_size > 0
     md = (out / "perception.md").read_text()

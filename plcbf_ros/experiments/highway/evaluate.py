@@ -227,7 +227,7 @@ def _perception(args, config_dir, out, engine, describe) -> int:
     """The rows (default PERCEPTION_METHODS) under the perception file at each level: perception.md/.json/.png."""
     from ...models.vehicle import STATE_NAMES
     from ..perception_sweep import sweep_rows, write
-    from ..perception_spec import at_scale, load_spec, parse_scales
+    from ..perception_spec import at_scale, copy_as_robust, load_spec, parse_scales, split_robust
     from ..rows import select
 
     spec = load_spec(args.perception, STATE_NAMES)
@@ -235,9 +235,12 @@ def _perception(args, config_dir, out, engine, describe) -> int:
     methods = (select(list(dict.fromkeys(METHODS + PERCEPTION_METHODS)), args.methods) if args.methods
                else list(PERCEPTION_METHODS))
     levels = {}
+    robust_rows = [(m, fb) for (m, fb) in methods if split_robust(fb)[1]]
     for s in scales:
         level_spec = at_scale(spec, s)
-        jobs = [(m, fb, t, args.seed, args.vref, args.steps, level_spec) for (m, fb) in methods
+        run_rows = [r for r in methods if s > 0 or r not in robust_rows
+                    or (r[0], split_robust(r[1])[0]) not in methods]
+        jobs = [(m, fb, t, args.seed, args.vref, args.steps, level_spec) for (m, fb) in run_rows
                 for t in range(args.trials)]
         print(f"plcbf-eval highway --perception {spec['file']} level {s:g}: {len(methods)} rows x {args.trials} "
               f"trials", flush=True)
@@ -248,6 +251,8 @@ def _perception(args, config_dir, out, engine, describe) -> int:
             progress.close()
         if failed:
             raise CampaignError(f"--perception: {len(failed)} trial(s) failed to run at level {s:g}: {failed[0].error}")
+        if s == 0:
+            results += copy_as_robust(results, [r for r in robust_rows if r not in run_rows])
         levels[s] = (summarize(results, methods), results)
     rows = sweep_rows(levels, "final_x")
     title = (f"Highway with black ice under the perception model {spec['file']}, levels {args.perception_scales} "

@@ -247,7 +247,7 @@ def _perception(args, methods, jobs, config_dir, out) -> int:
     perception file at each level, batched: perception.md/.json/.png."""
     from ...models.quadrotor import STATE_NAMES
     from ..perception_sweep import sweep_rows, write
-    from ..perception_spec import ROBUST, at_scale, load_spec, parse_scales
+    from ..perception_spec import ROBUST, at_scale, copy_as_robust, load_spec, parse_scales
 
     spec = load_spec(args.perception, STATE_NAMES)
     scales = parse_scales(args.perception_scales)
@@ -260,7 +260,11 @@ def _perception(args, methods, jobs, config_dir, out) -> int:
     levels = {}
     for s in scales:
         print(f"plcbf-eval quadrotor --perception {spec['file']} level {s:g}: {len(rows_in)} rows", flush=True)
-        results = _batched(rows_in, jobs, config_dir, at_scale(spec, s))
+        if s == 0:          # the +robust rows are their own rows exactly: copied, not run again
+            results = _batched(methods, jobs, config_dir, at_scale(spec, s))
+            results += copy_as_robust(results, [r for r in rows_in if r not in methods])
+        else:
+            results = _batched(rows_in, jobs, config_dir, at_scale(spec, s))
         levels[s] = (summarize(results, rows_in), results)
     rows = sweep_rows(levels, "progress_m")
     for r in rows:
