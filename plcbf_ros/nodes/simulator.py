@@ -9,6 +9,15 @@ robot without a command timeout does; cmd_timeout 0 also holds), the model of a 
 controller's command timeout or PX4's offboard-loss failsafe. Simulated time only advances once the first command
 has arrived, so start-up order does not matter. The episode ends on collision (if
 stop_on_collision), goal reached, or max_steps; the node then writes ``summary_path`` (JSON) and exits.
+
+With ``perception_file`` (the ``perception:`` section of a perception file, e.g.
+config/highway_perception.yaml, its errors times ``perception_scale``, seeded by ``perception_seed``:
+scenarios/perception.py) state, obstacles and friction carry the perceived world, each state message
+stamped with the time it was measured (the stamp of the tick ``latency`` earlier, so the filter's
+``predict_state_to_now`` can compensate the age; the model's own ``compensate_latency`` is not applied
+here), and the truth goes out on
+~/true_state (JointState) and ~/true_obstacles (PointCloud2) for the bag
+(``plcbf-record --all --topics simulator/true_state simulator/true_obstacles``).
 """
 from __future__ import annotations
 
@@ -41,7 +50,8 @@ DEFAULTS = {"scenario": "double_integrator", "layout_seed": -1, "rate_factor": 1
             "timeout_action": "safe_action",   # safe_action (world.brake) | hold (keep the last command)
             "max_steps": 800,
             "stop_on_collision": True, "stop_on_goal": True, "summary_path": "", "frame_id": "map",
-            "publish_clock": True}
+            "publish_clock": True,
+            "perception_file": "", "perception_scale": 1.0, "perception_seed": 0}
 
 
 class SimulatorNode(Node):
@@ -61,6 +71,7 @@ class SimulatorNode(Node):
                                  f"got {p['cmd_timeout']!r}")
             if p["cmd_timeout"] < 0:
                 p["cmd_timeout"] = CMD_TIMEOUTS.get(p["scenario"], DEFAULT_CMD_TIMEOUT)
+            self.perception = self._perception(p)
         except ValueError as exc:
             raise StartupError(self.get_name(), str(exc)) from None
         self.p = p
@@ -85,10 +96,40 @@ class SimulatorNode(Node):
         self.pub_fric = self.create_publisher(Float64, "friction", 10)
         self.pub_clear = self.create_publisher(Float64, "~/clearance", 10)
         self.pub_clock = self.create_publisher(Clock, "/clock", 10) if p["publish_clock"] else None
+        self._stamps = []              # the stamps of the last ticks: a late state carries its own
+        if self.perception is not None:
+            self.pub_true_state = self.create_publisher(JointState, "~/true_state", 10)
+            self.pub_true_obs = self.create_publisher(PointCloud2, "~/true_obstacles", 10)
         self.create_subscription(Float64MultiArray, "cmd", self._on_cmd, 10)
         self.create_timer(self.world.dt / float(p["rate_factor"]), self._tick)
         self.get_logger().info(f"simulating '{p['scenario']}' at {1.0 / self.world.dt:.0f} Hz x {p['rate_factor']}, "
                                f"cmd_timeout {p['cmd_timeout']:g} s then {p['timeout_action']}")
+
+    def _perception(self, p):
+        """The Perception of ``perception_file`` (None without one); ValueError naming the problem."""
+        if not p["perception_file"]:
+            return None
+        import dataclasses
+        from pathlib import Path
+
+        from ..config import ConfigError, load_yaml
+        from ..scenarios.perception import PERCEPTION_STREAM, Perception, PerceptionModel
+
+        path = Path(str(p["perception_file"]))
+        if not path.is_file():
+            raise ValueError(f"perception_file: no such file {path}")
+        scale = p["perception_scale"]
+        if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not scale >= 0:
+            raise ValueError(f"perception_scale: must be a number >= 0, got {scale!r}")
+        try:
+            raw = load_yaml(path, key=str(path)) or {}
+        except ConfigError as exc:
+            raise ValueError(str(exc)) from None
+        model = PerceptionModel.from_dict(raw.get("perception"), self.world.state_names).scaled(float(scale))
+        model = dataclasses.replace(model, compensate_latency=False)
+        rng = np.random.default_rng([int(p["perception_seed"]), PERCEPTION_STREAM])
+        return Perception(model, self.world.state_names, self.world.dt, rng,
+                          getattr(self.world, "n_map_obstacles", 0))
 
     def _on_cmd(self, msg):
         try:
@@ -105,10 +146,22 @@ class SimulatorNode(Node):
             c = Clock()
             c.clock = conv.to_time_msg(stamp_ns)
             self.pub_clock.publish(c)
-        stamp = self.get_clock().now().to_msg()
-        self.pub_state.publish(conv.joint_state_from_state(self.x, self.world.state_names, stamp, self.p["frame_id"]))
-        self.pub_obs.publish(conv.obstacles_to_cloud(self.world.visible_obstacles(self.x, self.t), self.p["frame_id"], stamp))
-        self.pub_fric.publish(Float64(data=float(self.world.friction(self.x))))
+        now = self.get_clock().now()
+        stamp = now.to_msg()
+        frame = self.p["frame_id"]
+        obs, mu = self.world.visible_obstacles(self.x, self.t), float(self.world.friction(self.x))
+        if self.perception is None:
+            x_pub, obs_pub, mu_pub, measured = self.x, obs, mu, stamp
+        else:
+            x_pub, obs_pub, mu_pub = self.perception.observe(self.x, obs, mu)
+            self._stamps.append(stamp)
+            measured = self._stamps[max(len(self._stamps) - 1 - self.perception.lag, 0)]
+            del self._stamps[:-(self.perception.lag + 1)]
+            self.pub_true_state.publish(conv.joint_state_from_state(self.x, self.world.state_names, stamp, frame))
+            self.pub_true_obs.publish(conv.obstacles_to_cloud(obs, frame, stamp))
+        self.pub_state.publish(conv.joint_state_from_state(x_pub, self.world.state_names, measured, frame))
+        self.pub_obs.publish(conv.obstacles_to_cloud(obs_pub, frame, measured))
+        self.pub_fric.publish(Float64(data=float(mu_pub)))
         self.pub_clear.publish(Float64(data=float(self.world.clearance(self.x, self.t))))
 
     def _tick(self):
