@@ -242,7 +242,7 @@ def _perception(args, config_dir, out, engine, describe) -> int:
                     or (r[0], split_robust(r[1])[0]) not in methods]
         jobs = [(m, fb, t, args.seed, args.vref, args.steps, level_spec) for (m, fb) in run_rows
                 for t in range(args.trials)]
-        print(f"plcbf-eval highway --perception {spec['file']} level {s:g}: {len(methods)} rows x {args.trials} "
+        print(f"plcbf-eval highway --perception {spec['file']} level {s:g}: {len(run_rows)} rows x {args.trials} "
               f"trials", flush=True)
         progress = Progress(len(jobs), describe)
         try:
