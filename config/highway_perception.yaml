@@ -19,7 +19,12 @@ perception:
 #         lane keeping corrects it) + 0.14 m (speed error 0.05 m/s in a braking rollout: dV V / a on dry
 #         asphalt, 0.05 x 10 / 3.6) ~ 0.25 m
 #   e_o = 0.1 sqrt(2) ~ 0.15 m, e_v = 0.05 sqrt(2) ~ 0.07 m/s (2-D norms of the per-axis bounds)
+#   friction: for 0.2 s after the car drives onto the ice the estimate still reads the asphalt's 1.0 against
+#   the ice's 0.25, an error of 0.75; the floor is the lowest friction on this road (the ice), so the margin
+#   plans with the ice's friction everywhere (the floor does not scale with the level)
 robust:
   position_error_bound: 0.25
   obstacle_position_error_bound: 0.15
   obstacle_velocity_error_bound: 0.07
+  friction_error_bound: 0.75
+  friction_floor: 0.25

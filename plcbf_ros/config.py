@@ -213,7 +213,8 @@ def build_filter(cfg: dict, base_dir=None, extra_keys=()):
                              uncertified_h_hysteresis=v["uncertified_h_hysteresis"],
                              position_error_bound=v["position_error_bound"],
                              obstacle_position_error_bound=v["obstacle_position_error_bound"],
-                             obstacle_velocity_error_bound=v["obstacle_velocity_error_bound"])
+                             obstacle_velocity_error_bound=v["obstacle_velocity_error_bound"],
+                             friction_error_bound=v["friction_error_bound"], friction_floor=v["friction_floor"])
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
     spec = FilterSpec(model=model, library=library, horizon_steps=int(round(horizon / dt)), dt=dt,

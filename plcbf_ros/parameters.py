@@ -169,6 +169,11 @@ _FILTER = [
        "position; lowers every obstacle term", low=0.0, unit="m"),
     _p("obstacle_velocity_error_bound", float, 0.0, "robust margin: the largest error of a reported obstacle "
        "velocity; lowers every obstacle term by this times the prediction time", low=0.0, unit="m/s"),
+    _p("friction_error_bound", float, 0.0, "robust margin: how much the friction estimate may exceed the true "
+       "friction (bias, and the change of surface during its delay); the rollouts use max(mu - this, "
+       "`friction_floor`); 0 = the estimate as given", live=True, low=0.0),
+    _p("friction_floor", float, 0.05, "the lowest friction the robot can meet: the friction margin never assumes "
+       "less", live=True, low=0.0, low_open=True),
     _p("uncertified_selection", str, "largest_h", "with no certified policy: `largest_h` (the paper) or "
        "`latest_violation` (latest first violation, ties by H_T) or `held_largest_h` (the largest H_T, "
        "the previous choice held within `uncertified_h_hysteresis`; "

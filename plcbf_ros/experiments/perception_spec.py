@@ -17,7 +17,9 @@ from pathlib import Path
 
 from . import UsageError
 
-ROBUST_KEYS = ("position_error_bound", "obstacle_position_error_bound", "obstacle_velocity_error_bound")
+ROBUST_KEYS = ("position_error_bound", "obstacle_position_error_bound", "obstacle_velocity_error_bound",
+               "friction_error_bound")
+FIXED_KEYS = ("friction_floor",)     # robust settings that do not scale with the level
 ROBUST = "+robust"            # suffix of a row's fallback: the row's filter with the file's robust margin
 
 
@@ -38,14 +40,15 @@ def load_spec(path, state_names) -> dict:
     except ValueError as exc:
         raise UsageError(f"--perception {path}: {exc}") from None
     robust = dict(raw.get("robust") or {})
-    bad = sorted(set(robust) - set(ROBUST_KEYS))
+    bad = sorted(set(robust) - set(ROBUST_KEYS) - set(FIXED_KEYS))
     if bad:
-        raise UsageError(f"--perception {path}: robust: unknown key(s) {bad}; known: {list(ROBUST_KEYS)}")
+        raise UsageError(f"--perception {path}: robust: unknown key(s) {bad}; known: {list(ROBUST_KEYS + FIXED_KEYS)}")
     for k, v in robust.items():
         if not isinstance(v, (int, float)) or not v >= 0:
             raise UsageError(f"--perception {path}: robust.{k}: must be a number >= 0, got {v!r}")
     return {"file": path.name, "scale": 1.0, "perception": model.to_dict(),
-            "robust": {k: float(robust.get(k, 0.0)) for k in ROBUST_KEYS}}
+            "robust": {k: float(robust.get(k, 0.0)) for k in ROBUST_KEYS},
+            "fixed": {k: float(robust[k]) for k in FIXED_KEYS if k in robust}}
 
 
 def at_scale(spec: dict, s: float) -> dict:
@@ -85,7 +88,7 @@ def split_robust(fallback: str):
 
 
 def robust_overrides(spec, robust: bool) -> dict:
-    return dict(spec["robust"]) if (robust and spec is not None) else {}
+    return (dict(spec["robust"]) | dict(spec.get("fixed", {}))) if (robust and spec is not None) else {}
 
 
 def copy_as_robust(results, robust_rows):

@@ -67,6 +67,9 @@ class FilterParams(NamedTuple):
     uncertified_hysteresis: jnp.ndarray = 0.0
     # () m: 'held_largest_h' keeps the previous choice unless another policy's H_T is larger by this much
     uncertified_h_hysteresis: jnp.ndarray = 0.0
+    # () robust margin of the friction estimate: the rollouts use max(mu - this, friction_floor) (0: mu as given)
+    friction_error_bound: jnp.ndarray = 0.0
+    friction_floor: jnp.ndarray = 0.05  # () the lowest friction the robot can meet (the margin assumes no less)
 
 
 class FilterInfo(NamedTuple):
@@ -181,8 +184,10 @@ def _context(spec: FilterSpec, params: FilterParams, x, snapshot: Snapshot, u_no
     x_ok = jnp.all(jnp.isfinite(x))
     snap_ok = _all_finite(snapshot.obstacles, snapshot.friction)
     x = jnp.where(x_ok, x, 0.0)
-    snapshot = Snapshot(jnp.where(snap_ok, snapshot.obstacles, 0.0), snapshot.obstacle_mask,
-                        jnp.where(snap_ok, snapshot.friction, 1.0))
+    mu = jnp.where(snap_ok, snapshot.friction, 1.0)
+    e_mu = jnp.asarray(params.friction_error_bound, mu.dtype)
+    mu = jnp.where(e_mu > 0, jnp.maximum(mu - e_mu, jnp.asarray(params.friction_floor, mu.dtype)), mu)
+    snapshot = Snapshot(jnp.where(snap_ok, snapshot.obstacles, 0.0), snapshot.obstacle_mask, mu)
     u_nom_clean = jnp.where(jnp.isfinite(u_nom), u_nom, 0.0)
     plan = jnp.where(jnp.isfinite(plan), plan, 0.0)
     d = len(spec.model.position_indices)
@@ -354,7 +359,8 @@ def make_params(model: ControlAffineModel, library: Library, robot_radius: float
                 unseen_obstacle_radius: float = 0.0, unseen_obstacle_window: float = np.inf,
                 uncertified_hysteresis: float = 0.0, uncertified_h_hysteresis: float = 0.0,
                 position_error_bound: float = 0.0, obstacle_position_error_bound: float = 0.0,
-                obstacle_velocity_error_bound: float = 0.0) -> FilterParams:
+                obstacle_velocity_error_bound: float = 0.0, friction_error_bound: float = 0.0,
+                friction_floor: float = 0.05) -> FilterParams:
     """Assemble FilterParams from a model, a validated library and constraint settings (sensing_range > 0:
     the sensing frontier, constraints.frontier_value; the error bounds: the robust margin,
     constraints.error_margin)."""
@@ -370,6 +376,11 @@ def make_params(model: ControlAffineModel, library: Library, robot_radius: float
         raise ValueError(f"uncertified_h_hysteresis: must be a finite number >= 0 m, got {uncertified_h_hysteresis!r}")
     if not barrier_margin >= 0:
         raise ValueError("barrier_margin: must be >= 0")
+    if not (np.isfinite(friction_error_bound) and friction_error_bound >= 0):
+        raise ValueError(f"friction_error_bound: must be a finite number >= 0, got {friction_error_bound!r}")
+    if not (np.isfinite(friction_floor) and friction_floor > 0):
+        raise ValueError(f"friction_floor: must be a finite number > 0, got {friction_floor!r}")
     return FilterParams(jnp.asarray(library.alphas), library.params, cp, jnp.asarray(model.u_min, dtype=float),
                         jnp.asarray(model.u_max, dtype=float), jnp.asarray(fb), jnp.asarray(float(barrier_margin)),
-                        jnp.asarray(float(uncertified_hysteresis)), jnp.asarray(float(uncertified_h_hysteresis)))
+                        jnp.asarray(float(uncertified_hysteresis)), jnp.asarray(float(uncertified_h_hysteresis)),
+                        jnp.asarray(float(friction_error_bound)), jnp.asarray(float(friction_floor)))

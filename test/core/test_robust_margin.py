@@ -66,7 +66,7 @@ def test_the_margins_time_derivative_against_finite_differences():
 
 
 @pytest.mark.parametrize("key", ["position_error_bound", "obstacle_position_error_bound",
-                                 "obstacle_velocity_error_bound"])
+                                 "obstacle_velocity_error_bound", "friction_error_bound", "friction_floor"])
 def test_a_negative_or_nonfinite_bound_is_refused_by_name(di_config_path, key):
     for bad in (-0.1, float("nan")):
         with pytest.raises(ConfigError, match=key):
@@ -112,3 +112,21 @@ def test_hand_worked_case_the_exact_certificate_fails_the_robust_one_holds(di_sh
 def test_without_bounds_the_constraint_params_carry_no_margin():
     cp = constraints.make_constraint_params(4, 0.3)
     assert cp.error_bound is None and constraints.error_margin(1.0, cp) == (0.0, 0.0)
+
+
+def test_the_friction_margin_plans_with_the_lowered_estimate(tmp_path):
+    """friction_error_bound e with floor f: the rollouts use max(mu - e, f). The highway filter given mu with
+    the margin has exactly the H_T of the exact filter given max(mu - e, f): (mu 0.6, e 0.35) ~ mu 0.25;
+    (mu 0.3, e 0.35, floor 0.1) ~ mu 0.1; and the H_T differ between mu 0.6 and 0.25 (friction matters here)."""
+    exact = load_filter("config/highway.yaml")
+    robust = load_filter("config/highway.yaml", overrides={"friction_error_bound": 0.35, "friction_floor": 0.1})
+    x = np.array([60.0, 0.0, 0.0, 0.0, 0.0, 10.0, 0.0, 0.0])
+    obstacles = [[81.0, 0.0, 0.0, 0.0, 0.0, 0.0, 2.0]]
+    u_nom = np.zeros(2)
+
+    def H(filt, mu):
+        return np.asarray(filt.step(x, make_snapshot(obstacles, mu, exact.spec.max_obstacles), u_nom)[1].H)
+
+    np.testing.assert_array_equal(H(robust, 0.6), H(exact, 0.25))
+    np.testing.assert_array_equal(H(robust, 0.3), H(exact, 0.1))
+    assert np.max(np.abs(H(exact, 0.6) - H(exact, 0.25))) > 0.1
