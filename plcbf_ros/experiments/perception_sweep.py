@@ -68,7 +68,9 @@ def plot(rows, path: Path, title: str, unit: str) -> None:
     a1.grid(alpha=0.3)
     a2.grid(alpha=0.3)
     a2.legend(fontsize=7)
-    fig.suptitle(title, fontsize=9)
+    import textwrap
+
+    fig.suptitle(textwrap.fill(title, 150), fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
