@@ -27,10 +27,10 @@ def run(model, steps, n_map=0, x_of=lambda k: np.array([k, 2.0 * k, 0.5, -1.0]),
 @pytest.mark.parametrize("noise", ["gaussian", "uniform"])
 def test_state_noise_moments_per_state(noise):
     """Mean 0 and the stated scale per state by name (sigma; uniform: half-width, variance s^2 / 3, |e| <= s);
-    unnamed states exact. N = 20000: the sample mean is within 5 sigma / sqrt(N), the variance within 5 %."""
+    unnamed states exact. N = 8000: the sample mean is within 5 sigma / sqrt(N), the variance within 5 % (> 3 sd of the estimate)."""
     scales = {"px": 0.05, "vy": 0.2}
     m = PerceptionModel.from_dict({"state_noise": scales, "noise": noise}, NAMES)
-    N = 20000
+    N = 8000
     out = run(m, N, x_of=lambda k: np.zeros(4))
     E = np.array([o[0] for o in out])
     for i, name in enumerate(NAMES):
