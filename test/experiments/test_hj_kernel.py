@@ -1,21 +1,29 @@
 """HJ viability kernel of the planar double integrator (plcbf_ros/experiments/safe_sets/hj_kernel.py).
 
-The kernel is solved once per module on a coarse 21^4 grid over a small domain (~10 s);
-analytic labels come from independent NumPy formulas of the per-axis braking trajectory and of a
-provable collision bound, each with a margin of two grid cells.
+The kernel of the analytic tests is the 21^4 grid over a small domain solved over 6 s, read from
+test/data/hj_kernel_21.npz (``hk.load``, which checks it against the spec); what ties the file to the
+code is the fresh solve of the first half second on the same grid (``fresh_first``, every run), which
+must reproduce the values and the convergence record committed with it (hj_reference_data.py writes
+both files). Analytic labels come from independent NumPy formulas of the per-axis braking trajectory and
+of a provable collision bound, each with a margin of two grid cells.
 """
 import re
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from plcbf_ros.experiments.safe_sets import hj_kernel as hk
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import hj_reference_data as REF  # noqa: E402
+
 A_MAX = 0.5
 R = 1.5
-SPEC = hk.KernelSpec(a_max=A_MAX, radius=R, points=(21, 21, 21, 21), lower=(-5.0, -3.0, -2.5, -2.5),
-                     upper=(3.0, 3.0, 2.5, 2.5), horizon=6.0, time_samples=7)
+SPEC = REF.SPEC                          # points (21,)*4 over (-5, -3, -2.5, -2.5) .. (3, 3, 2.5, 2.5), T = 6 s
+assert (SPEC.a_max, SPEC.radius, SPEC.horizon, SPEC.time_samples) == (A_MAX, R, 6.0, 7)
 CELL = np.array(SPEC.cell_sizes())       # 0.4, 0.3, 0.25, 0.25
 MARGIN_X, MARGIN_Y = 2 * CELL[0], 2 * CELL[1]  # two position cells [m]
 MARGIN_P = max(MARGIN_X, MARGIN_Y)
@@ -27,9 +35,16 @@ COMPUTE_WALL_S = {}      # what this module saw compute() take
 
 @pytest.fixture(scope="module")
 def kernel():
+    """The committed 6 s kernel (test/data/hj_kernel_21.npz), checked against SPEC by hk.load."""
+    return hk.load(REF.KERNEL_FILE, SPEC)
+
+
+@pytest.fixture(scope="module")
+def fresh_first():
+    """A fresh solve of the same grid over the first half second (REF.FIRST_SPEC)."""
     t0 = time.perf_counter()
-    k = hk.compute(SPEC)
-    COMPUTE_WALL_S["kernel"] = time.perf_counter() - t0
+    k = hk.compute(REF.FIRST_SPEC)
+    COMPUTE_WALL_S["fresh_first"] = time.perf_counter() - t0
     return k
 
 
@@ -90,15 +105,32 @@ def random_states(n, seed):
 
 # --- (a) analytic facts ---------------------------------------------------------------------------
 
-def test_solve_runs_float32_under_global_x64(kernel):
+def test_solve_runs_float32_under_global_x64(fresh_first, kernel):
     import jax
     assert jax.config.jax_enable_x64  # test/conftest.py enables x64 for the whole suite
-    assert kernel.values.dtype == np.float32 and kernel.values.shape == SPEC.points
-    assert 0 < kernel.run_time_s <= COMPUTE_WALL_S["kernel"]     # seconds of this solve, inside compute()
+    spec = REF.FIRST_SPEC
+    assert fresh_first.values.dtype == np.float32 and fresh_first.values.shape == spec.points
+    assert 0 < fresh_first.run_time_s <= COMPUTE_WALL_S["fresh_first"]   # seconds of this solve, inside compute()
+    assert len(fresh_first.convergence["max_abs_change"]) == spec.time_samples - 1
+    # the committed 6 s solve: V changes a lot early on (the backward tube grows), nothing over the last second
     conv = kernel.convergence
-    assert len(conv["max_abs_change"]) == SPEC.time_samples - 1
-    # V changes a lot early on (the backward tube grows), nothing over the last second
+    assert kernel.values.dtype == np.float32 and len(conv["max_abs_change"]) == SPEC.time_samples - 1
     assert conv["max_abs_change"][0] > 0.5 and conv["last_max_abs_change"] < 1e-2
+
+
+def test_fresh_solve_reproduces_the_committed_first_half_second(fresh_first, kernel):
+    """This checkout's solver gives the values and the convergence record that the committed files were
+    written with (same grid, first 0.5 s): the committed 6 s kernel is what compute() gives here."""
+    values, conv = REF.load_first()
+    got = fresh_first.values[REF.sample_index()]
+    assert (values > 0).any() and (values < 0).any()      # nodes on both sides of the zero level
+    np.testing.assert_allclose(got, values, rtol=0, atol=1e-4)
+    np.testing.assert_allclose(fresh_first.convergence["max_abs_change"], conv["max_abs_change"], rtol=0, atol=1e-4)
+    np.testing.assert_allclose(fresh_first.convergence["node_fraction"], conv["node_fraction"], rtol=0, atol=1e-4)
+    assert fresh_first.convergence["times"] == conv["times"] == [0.0, -0.25, -0.5]
+    # the half-second tube contains the 6 s kernel (V is non-increasing in T) and both start from V(0) = h
+    assert np.all(kernel.values <= fresh_first.values + 1e-3)     # (up to 1.2e-4 above it inside the disk)
+    assert kernel.convergence["node_fraction"][0] == conv["node_fraction"][0]
 
 
 def test_hand_picked_states(kernel):
