@@ -18,8 +18,13 @@ from pathlib import Path
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(Path(__file__).resolve().parents[1] / ".jax_cache"))
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
 
-from plcbf_ros.precision import enable_x64  # noqa: E402
+from plcbf_ros.precision import CPU_XLA_FLAGS, enable_x64  # noqa: E402
 
+# The nodes, launchers, evaluation workers and replay CLIs run with configure_cpu_runtime's XLA_FLAGS, and
+# the flags are part of the compilation cache's key: with the same flags here (set before the backend
+# starts), a step compiled by a test is read back by the node that runs it, and the other way round. The
+# in-process CLI tests (whose main() calls configure_cpu_runtime) no longer change the key halfway through.
+os.environ.setdefault("XLA_FLAGS", CPU_XLA_FLAGS)
 enable_x64()
 
 import pytest  # noqa: E402
