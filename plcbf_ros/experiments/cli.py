@@ -21,6 +21,17 @@ def _slice_args(p) -> None:
     p.add_argument("--kernel-cache", default="out/hj_kernel", help="folder of the cached 4-D kernels (default out/hj_kernel)")
 
 
+def _perception_args(p, scenario: str) -> None:
+    """--perception and --perception-scales of an evaluation (experiments/perception_spec.py)."""
+    p.add_argument("--perception", default=None, metavar="FILE",
+                   help=f"run every trial under this perception model (e.g. config/{scenario}_perception.yaml: noisy, "
+                        "late, biased estimates; the rows ending in +robust add its robust margin); writes "
+                        "perception.md/.json/.png")
+    p.add_argument("--perception-scales", default="1", metavar="S,S,...",
+                   help="with --perception: the levels, each multiplying every error and bound of the file "
+                        "(default 1; e.g. 0,0.5,1,2 for a curve; 0 = exact perception)")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="plcbf-eval", description=__doc__.splitlines()[0])
     sub = ap.add_subparsers(dest="scenario", required=True)
@@ -48,13 +59,7 @@ def main(argv=None) -> int:
     hw.add_argument("--vref-offline", action="store_true",
                     help="compute the paper's offline v_ref^max instead (worst-case clearance of each fallback "
                          "from the friction transition; writes vref_max_offline.json)")
-    hw.add_argument("--perception", default=None, metavar="FILE",
-                    help="run every trial under this perception model (e.g. config/highway_perception.yaml: noisy, "
-                         "late, biased estimates; the rows ending in +robust add its robust margin); writes "
-                         "perception.md/.json/.png")
-    hw.add_argument("--perception-scales", default="1", metavar="S,S,...",
-                    help="with --perception: the levels, each multiplying every error and bound of the file "
-                         "(default 1; e.g. 0,0.5,1,2 for a curve; 0 = exact perception)")
+    _perception_args(hw, "highway")
     hw.add_argument("--plot", action="store_true", help="also draw the Fig. 2-like plot (highway.png)")
     hw.add_argument("--plot-trial", type=int, default=0, help="layout drawn by --plot (default 0)")
     qd = sub.add_parser("quadrotor", help="Table II: warehouse quadrotor")
@@ -96,13 +101,7 @@ def main(argv=None) -> int:
                     help="run every row's trials as one vmapped closed loop in this process "
                          "(experiments/quadrotor/batched.py; not MI-MPC; no stream/--resume; ms = the batch step / "
                          "trials)")
-    qd.add_argument("--perception", default=None, metavar="FILE",
-                    help="run every trial under this perception model (e.g. config/quadrotor_perception.yaml: noisy, "
-                         "late, biased estimates; the rows ending in +robust add its robust margin); writes "
-                         "perception.md/.json/.png")
-    qd.add_argument("--perception-scales", default="1", metavar="S,S,...",
-                    help="with --perception: the levels, each multiplying every error and bound of the file "
-                         "(default 1; e.g. 0,0.5,1,2 for a curve; 0 = exact perception)")
+    _perception_args(qd, "quadrotor")
     qd.add_argument("--plot", action="store_true", help="also draw the Fig. 3-like top view")
     qd.add_argument("--plot-trial", type=int, default=0, help="trial drawn by --plot (default 0)")
     au = sub.add_parser("audit", help="collision audit of the failed trials of a row: avoidable? library or filter?")
