@@ -61,6 +61,7 @@ def plot(rows, path: Path, title: str, unit: str) -> None:
         lv = [r["level"] for r in rs]
         a1.plot(lv, [100.0 * r["failures"] / r["trials"] for r in rs], "o-", label=n)
         a2.plot(lv, [r["progress"] for r in rs], "o-", label=n)
+    a1.set_ylim(0, max(5.0, 1.1 * max(100.0 * r["failures"] / r["trials"] for r in rows)))
     a1.set_xlabel("perception error level (x the file's errors)")
     a1.set_ylabel("failed trials [%]")
     a2.set_xlabel("perception error level (x the file's errors)")
