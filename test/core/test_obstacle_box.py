@@ -104,8 +104,8 @@ def test_positions_only_rollouts_are_the_positions_of_the_states():
     snap = make_snapshot(world.visible_obstacles(x, 0.0), 1.0, pos.spec.max_obstacles, reference_position=x[0:2])
     _, ip = pos.step(x, snap, u, None, planner.path)
     _, i_full = full.step(x, snap, u, None, planner.path)
-    assert np.asarray(ip.rollouts).shape == (5, 81, 2)
-    assert np.asarray(i_full.rollouts).shape == (5, 81, 12)
+    assert np.asarray(ip.rollouts).shape == (5, 61, 2)
+    assert np.asarray(i_full.rollouts).shape == (5, 61, 12)
     np.testing.assert_array_equal(np.asarray(ip.rollouts), np.asarray(i_full.rollouts)[:, :, 0:2])
     np.testing.assert_array_equal(pos.rollout_positions(ip), full.rollout_positions(i_full))
     with pytest.raises(ConfigError, match="rollout_output"):

@@ -25,7 +25,7 @@ W = np.array([(10, 10), (30, 10), (30, 30), (50, 30), (50, 50), (70, 50), (70, 7
 
 # airframe of the experiment (quadrotor.md section 1)
 G, MASS, IXX, IYY, IZZ, ARM, NU, U_MAX = 9.8, 3.0, 0.5, 0.5, 0.5, 0.3, 0.1, 10.0
-DT, STEPS = 0.05, 80
+DT, STEPS = 0.05, 80       # the paper's 4.0 s horizon (mixed_filter)
 ROBOT_R = 2.3
 NAMES = ["x", "y", "z", "vx", "vy", "vz", "phi", "theta", "psi", "p", "q", "r"]
 S = {n: i for i, n in enumerate(NAMES)}
@@ -421,8 +421,9 @@ OBSTACLES = np.array([[cx, cy, 0, 0, 0, 0, 7.0] for cx in (20, 40, 60, 80) for c
 @pytest.fixture(scope="module")
 def mixed_filter():
     """config/quadrotor.yaml (integrator 'exact', sampled condition) with 8 headings, stop, waypoint
-    and retrace: one compile for every rollout check."""
-    return load_filter(CFG, overrides={"library": LIB, "rollout_output": "states", "sensing_range": 0.0})   # no frontier
+    and retrace over the paper's 4.0 s horizon: one compile for every rollout check."""
+    return load_filter(CFG, overrides={"library": LIB, "rollout_output": "states", "sensing_range": 0.0,   # no frontier
+                                       "horizon": STEPS * DT})
 
 
 def _step(filt, x, path):

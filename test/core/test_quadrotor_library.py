@@ -22,7 +22,7 @@ RECOMMENDED = REPO / "config" / "quadrotor_recommended_library.yaml"
 PAPER = REPO / "config" / "quadrotor_library.yaml"
 
 # airframe and attitude loop (shared/reference/quadrotor.md sections 1-2), paper state order
-G, MASS, INERTIA, ARM, NU, U_MAX, DT, STEPS = 9.8, 3.0, 0.5, 0.3, 0.1, 10.0, 0.05, 80
+G, MASS, INERTIA, ARM, NU, U_MAX, DT, STEPS = 9.8, 3.0, 0.5, 0.3, 0.1, 10.0, 0.05, 80   # the paper's 4.0 s horizon
 NAMES = ["x", "y", "z", "vx", "vy", "vz", "phi", "theta", "psi", "p", "q", "r"]
 S = {n: i for i, n in enumerate(NAMES)}
 
@@ -211,7 +211,7 @@ SMALL = [{"name": "swerve", "type": "maneuver", "count": 2, "params": {"heading"
                          ids=["cruise", "tilted"])
 def test_filter_rollouts_match_numpy(x0):
     """The filter's rollouts (exact integrator, memory carried through the scan) against RK4 of the laws."""
-    filt = load_filter(CFG, overrides={"library": SMALL, "rollout_output": "states"})
+    filt = load_filter(CFG, overrides={"library": SMALL, "rollout_output": "states", "horizon": STEPS * DT})
     path = np.array([[10.0, 10.0], [30.0, 10.0], [30.0, 30.0]])
     _, info = filt.step(x0, make_snapshot(OBSTACLES, 1.0, filt.spec.max_obstacles), np.zeros(4), None, path)
     names = filt.policy_names
@@ -319,13 +319,13 @@ def test_paper_gains_are_unstable():
 def test_recommended_library_file(recommended):
     entries, lib = recommended
     names = lib.names
-    assert len(names) == 71
+    assert len(names) == 87
     counts = {t: lib.types.count(t) for t in set(lib.types)}
-    assert counts == {"maneuver": 70, "waypoint": 1}
+    assert counts == {"maneuver": 86, "waypoint": 1}
     assert len(lib.groups) == 2                                # one vmapped group per type
     assert names[:2] == ("fast_00", "fast_01") and names[-2:] == ("stop", "nominal")
     kinds = {e["name"]: e for e in entries}
-    assert sorted({given(e, "speed", -1) for e in entries if e["type"] == "maneuver"}) == [0.0, 1.0, 2.0, 3.0]
+    assert sorted({given(e, "speed", -1) for e in entries if e["type"] == "maneuver"}) == [0.0, 1.5, 3.0, 4.0, 4.5]
     assert given(kinds["swerve"], "speed2", -1) == 0.0 and given(kinds["swerve"], "switch_step", 0) == 20
     assert given(kinds["retreat"], "reverse", 0) == 1
     # every velocity loop in the library is stable by Routh-Hurwitz: kp_v < kd_ang
@@ -337,7 +337,8 @@ def test_quadrotor_yaml_defaults_to_the_recommended_library():
     params = node_parameters(load_yaml(CFG), "safety_filter")
     assert params["library_file"] == RECOMMENDED.name and params["library_count"] == 0
     filt = load_filter(CFG)
-    assert len(filt.policy_names) == 71 and filt.policy_names[-1] == "nominal"
+    assert len(filt.policy_names) == 87 and filt.policy_names[-1] == "nominal"
+    assert filt.spec.horizon_steps == 60                      # 3.0 s (the paper's 4.0 s: quadrotor_paper.yaml)
     # the paper's library is kept for the Table II rows: 64 headings at 3 m/s, kp_v 7, + the nominal
     paper = load_library_entries(PAPER)
     assert [(e["type"], e.get("count"), (e.get("params") or {}).get("kp_v")) for e in paper] == \

@@ -259,7 +259,7 @@ def test_infinite_state_bounds_are_left_out():
 # ================================================================ NumPy quadrotor (from the equations)
 # airframe, gains and library parameters of config/quadrotor.yaml and policies/quadrotor.py docstrings
 G, MASS, IXX, IYY, IZZ, ARM, NU, U_MAX = 9.8, 3.0, 0.5, 0.5, 0.5, 0.3, 0.1, 10.0
-QDT, QSTEPS, QROBOT_R, QALPHA, QEPS = 0.05, 80, 2.3, 6.0, 0.1
+QDT, QSTEPS, QROBOT_R, QALPHA, QEPS = 0.05, 60, 2.3, 6.0, 0.1   # horizon 3.0 s
 A_MAX_XY, K_ANG, KD_ANG, KP_Z, KD_Z = 8.0, 10.0, 4.0, 4.0, 3.0
 S = {n: i for i, n in enumerate(["x", "y", "z", "vx", "vy", "vz", "phi", "theta", "psi", "p", "q", "r"])}
 
@@ -446,7 +446,7 @@ QUAD_STATES = [np.r_[14.0, 9.5, 0.1, 2.5, 0.3, 0.0, 0.02, 0.05, 0.0, 0.1, -0.2, 
 
 
 def test_quadrotor_tangent_layouts_match_numpy_held_step():
-    """3 headings + stop + waypoint (exact ZOH, 80 steps), pillars and moving obstacles: every layout equals
+    """3 headings + stop + waypoint (exact ZOH, 60 steps), pillars and moving obstacles: every layout equals
     the NumPy held step (H, H_next(pi), H_next(u_check), dH_next by central differences)."""
     # the NumPy reference has no sensing frontier (test/core/test_sensing_frontier.py checks that term)
     filt = load_filter(QUAD_CFG, overrides={"library_file": "quadrotor_library_stop.yaml", "library_count": 3,
