@@ -361,8 +361,9 @@ def test_load_by_name_highway_left():
 def test_load_by_name_quadrotor_retrace():
     """The stateful retrace backup (memory index along the path): its rollout flies back toward the
     previous waypoint."""
-    flt = load_filter(QUAD_CFG, overrides={"method": "backup_cbf", "library_file": "quadrotor_baseline_library.yaml",
-                                           "backup_policy": "retrace", "verify_step": None})
+    flt = load_filter(REPO / "config" / "quadrotor_paper.yaml",         # the Table II baselines' 4.0 s horizon
+                      overrides={"method": "backup_cbf", "library_file": "quadrotor_baseline_library.yaml",
+                                 "backup_policy": "retrace", "verify_step": None})
     assert flt.policy_names == ("retrace",) and flt.n_rows == 81
     x = np.zeros(12)
     x[:2] = [30.0, 25.0]
