@@ -83,8 +83,8 @@ def scenario_inputs(name: str, overrides: dict):
         from plcbf_ros.scenarios.closed_loop import run_episode
         from plcbf_ros.scenarios.quadrotor import WarehouseWorld, WaypointPlanner
 
-        def factory(**extra):      # the P sweep is over the paper's library (P - 1 headings + nominal)
-            return load_filter(Path(__file__).resolve().parents[1] / "config" / "quadrotor.yaml",
+        def factory(**extra):      # the P sweep is over the paper's configuration (P - 1 headings + nominal, 4 s)
+            return load_filter(Path(__file__).resolve().parents[1] / "config" / "quadrotor_paper.yaml",
                                overrides={"library_file": "quadrotor_library.yaml", **overrides, **extra})
 
         world = WarehouseWorld.sampled(np.random.default_rng([0, 0]))

@@ -62,7 +62,7 @@ def main(argv=None) -> int:
 
     cfg = Path(__file__).resolve().parents[1] / "config" / {"double_integrator": "double_integrator.yaml",
                                                              "highway": "highway.yaml",
-                                                             "quadrotor": "quadrotor.yaml"}[args.scenario]
+                                                             "quadrotor": "quadrotor_paper.yaml"}[args.scenario]
     methods = [m for m in args.methods.split(",") if m]
     filters, compile_s = {}, {}
     for m in methods:
