@@ -21,6 +21,7 @@ segment"); filter and planner use it for their whole horizon.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 
 import jax
@@ -80,7 +81,7 @@ class HighwayWorld:
         self.obstacles = np.asarray(self.obstacles, float).reshape(-1, 7)
         self.model = vehicle()
         self.x0 = np.array([self.x_start, 0.0, 0.0, 0.0, 0.0, self.v0, 0.0, 0.0])
-        self._step = _rk4_step(self.model, self.dt)
+        self._step = _rk4_step(float(self.dt))
 
     # -- environment -----------------------------------------------------------------------
     def true_friction(self, x) -> float:
@@ -128,9 +129,15 @@ class HighwayWorld:
         return np.array([-8.0 * x[6], 20.0 * (-4000.0 - x[7])])
 
 
-def _rk4_step(model, dt):
-    """The true dynamics: RK4 over dt with the command held (the rollouts' integrator, constant u)."""
+@functools.lru_cache(maxsize=None)
+def _rk4_step(dt: float):
+    """The true dynamics of the default vehicle (every world's model): RK4 over dt with the command held
+    (the rollouts' integrator, constant u). One jitted step per dt in a process: every world (one per
+    trial) then reuses its trace and compilation (~0.7 s of CPU each, below the persistent cache's
+    threshold)."""
     from ..core.rollout import integrate_step
+
+    model = vehicle()
 
     @jax.jit
     def step(x, u, mu):

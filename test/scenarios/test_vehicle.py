@@ -120,6 +120,23 @@ def test_straight_run_stays_straight():
     assert x[0] == pytest.approx(10.0 * 200 * w.dt, rel=1e-12)
 
 
+def test_world_step_is_rk4_over_its_own_dt_and_shared_between_worlds():
+    """The world's true dynamics: one RK4 step of eqs. 23-25 over the world's dt with the command held
+    (the NumPy reference, test/core/highway_reference.py), on ice and on dry asphalt, for two control
+    periods. Worlds with the same dt share one jitted step (one trace and compilation per process);
+    a world with another dt gets its own."""
+    x = np.array([72.0, 0.4, 0.05, 0.3, -0.1, 9.0, 0.04, -1500.0])      # on the ice patch, slipping, braking
+    u = np.array([0.2, -3000.0])
+    for dt in (0.05, 0.1, 0.05):
+        w = _no_road(dt=dt)
+        for xk in (x, x + np.array([-40.0, 0, 0, 0, 0, 0, 0, 0])):        # ice (mu 0.25), dry (mu 1)
+            mu = w.true_friction(xk)
+            np.testing.assert_allclose(w.step(xk, u), REF.integrate(xk, u, mu, dt, "rk4"), rtol=1e-11, atol=1e-9)
+    assert {_no_road(dt=0.05).true_friction(x), _no_road(dt=0.05).true_friction(x - [40.0, 0, 0, 0, 0, 0, 0, 0])} \
+        == {0.25, 1.0}
+    assert _no_road()._step is HighwayWorld()._step is not _no_road(dt=0.1)._step
+
+
 # -- (4) autodiff Jacobian vs finite differences ---------------------------------------------
 def _random_states(rng, n):
     out = []
