@@ -4,6 +4,9 @@ References are independent: the host filters' own per-robot step for the batchin
 simulations of the policies written from their definitions (paper Sec. VI-A) for the certificates.
 """
 import json
+import shutil
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -11,7 +14,11 @@ import pytest
 from plcbf_ros.experiments import UsageError
 from plcbf_ros.experiments.safe_sets import safe_sets as ss
 from plcbf_ros.methods.batch import run_batch
+from plcbf_ros.experiments.safe_sets import hj_kernel as hk
 from plcbf_ros.experiments.safe_sets.coverage import certificates
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import hj_reference_data as HJ_REF  # noqa: E402
 
 R_OBS = 1.0
 A_MAX = 0.5
@@ -119,13 +126,33 @@ def test_parse_slice():
         ss.parse_slice("vx=fast")
 
 
-def test_safe_sets_and_coverage_commands_on_a_tiny_grid(tmp_path, di_config_path):
+def test_the_commands_kernel_file_is_what_compute_gives_here():
+    """test/data/hj_kernel_15.npz, the kernel the commands' test reads (hj_reference_data.py), against a fresh
+    solve of the same grid over the first half second: the values at the seeded nodes and the convergence
+    record committed with it; the 8 s kernel starts from the same V(0) = h and has converged."""
+    fresh = hk.compute(HJ_REF.SAFE_SETS_FIRST_SPEC)
+    values, conv = HJ_REF.load_first(HJ_REF.SAFE_SETS_FIRST_FILE, HJ_REF.SAFE_SETS_FIRST_SPEC)
+    assert (values > 0).any() and (values < 0).any()
+    np.testing.assert_allclose(fresh.values[HJ_REF.sample_index(HJ_REF.SAFE_SETS_FIRST_SPEC)], values, rtol=0, atol=1e-4)
+    for k in ("max_abs_change", "node_fraction"):
+        np.testing.assert_allclose(fresh.convergence[k], conv[k], rtol=0, atol=1e-4)
+    kernel = hk.load(HJ_REF.SAFE_SETS_KERNEL_FILE, HJ_REF.SAFE_SETS_SPEC)
+    assert kernel.convergence["node_fraction"][0] == conv["node_fraction"][0]
+    assert kernel.convergence["last_max_abs_change"] < 1e-2 < kernel.convergence["max_abs_change"][0]
+
+
+def test_safe_sets_and_coverage_commands_on_a_tiny_grid(tmp_path, di_config_path, capsys):
     from plcbf_ros.experiments.cli import main
 
     common = ["--step", "2", "--hj-points", "15", "--kernel-cache", str(tmp_path / "hj"), "--params",
               str(di_config_path)]
+    # the 15^4 kernel the commands ask for, committed (checked against a fresh solve above): read, not solved
+    cached = hk.cache_path(HJ_REF.SAFE_SETS_SPEC, tmp_path / "hj")
+    cached.parent.mkdir()
+    shutil.copy(HJ_REF.SAFE_SETS_KERNEL_FILE, cached)
     assert main(["safe-sets", "--out", str(tmp_path / "fig"), "--steps", "20", "--methods", "mps", "pl_cbf"]
                 + common) == 0
+    assert f"hj_kernel: loaded {cached}" in capsys.readouterr().out
     for f in ("fig1.png", "fig1.md", "fig1.json"):
         assert (tmp_path / "fig" / f).stat().st_size > 0
     rows = json.loads((tmp_path / "fig" / "fig1.json").read_text())["rows"]
