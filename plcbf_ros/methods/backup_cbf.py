@@ -79,7 +79,7 @@ from ..core.rollout import batched_values
 from ..core.snapshot import Snapshot
 from ..core.status import Status
 from ..core.volume import admissible_fraction
-from .base import FilterInfo, FilterParams, FilterSpec, HostFilter, _all_finite, _context, _layout_of, _pack
+from .base import FilterInfo, FilterParams, FilterSpec, HostFilter, _all_finite, _context, _first_call, _pack
 from .contract import BatchedStep, StepInputs
 
 DEFAULT_SOLVER = "daqp"
@@ -353,9 +353,10 @@ class BackupCBFFilter(HostFilter):
     def analyze(self, x, snapshot: Snapshot, u_nom, plan=None, path=None) -> Analysis:
         """The jitted part of a step (rows, values, status) as NumPy arrays."""
         args = self._inputs(x, snapshot, u_nom, plan, path)
-        if self._an_layout is None:
-            self._an_layout = _layout_of(jax.tree_util.tree_leaves(jax.eval_shape(self._pure_analyze, *args)))
-        flat = np.asarray(self._analyze_packed(*args))
+        if self._an_layout is None:     # the layout recorded while the first call traces (no second trace)
+            flat, self._an_layout = _first_call(self._analyze_packed, self._pure_analyze, args)
+        else:
+            flat = np.asarray(self._analyze_packed(*args))
         return Analysis(*[flat[a:b].reshape(shape) if dtype is None else flat[a:b].reshape(shape).astype(dtype)
                           for a, b, shape, dtype in self._an_layout])
 

@@ -376,3 +376,30 @@ def test_load_by_name_quadrotor_retrace():
     assert ro.shape == (81, 2)
     target = path[1]
     assert np.linalg.norm(ro[-1] - target) < np.linalg.norm(ro[0] - target) - 3.0
+
+
+def test_first_step_traces_the_analysis_once(di, monkeypatch):
+    """The first step's layout of the packed analysis comes from the trace of its jitted call (as for the other
+    methods, base._first_call): the analysis is traced once, not once more by jax.eval_shape (~2 s for the
+    highway, ~5 s for the quadrotor), and what the steps unpack is the analysis of the module's filter."""
+    import plcbf_ros.methods.backup_cbf as bc
+
+    traced = []
+    real = bc.analyze
+
+    def counting(*a, **kw):
+        traced.append(1)
+        return real(*a, **kw)
+
+    monkeypatch.setattr(bc, "analyze", counting)
+    fresh = load_filter(DI_CFG, overrides=DI_STOP)
+    snap = make_snapshot(OBS_AHEAD, max_obstacles=8)
+    got = [fresh.analyze(X_AHEAD + dx, snap, np.zeros(2)) for dx in (0.0, 0.01)]
+    assert len(traced) == 1
+    monkeypatch.setattr(bc, "analyze", real)
+    for dx, an in zip((0.0, 0.01), got):
+        want = di.analyze(X_AHEAD + dx, snap, np.zeros(2))
+        for name, a, b in zip(an._fields, an, want):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b), err_msg=name)
+    u, info = fresh.step(X_AHEAD, snap, np.zeros(2))
+    assert len(traced) == 1 and np.all(np.isfinite(u)) and info.status == di.step(X_AHEAD, snap, np.zeros(2))[1].status
