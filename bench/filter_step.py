@@ -188,7 +188,8 @@ def main(argv=None) -> int:
     ap.add_argument("--max-obstacles", type=int, default=None, help="override max_obstacles")
     ap.add_argument("--library", default=None,
                     help="quadrotor: time this library file (e.g. quadrotor_recommended_library.yaml) against the "
-                         "paper's library of the same size")
+                         "paper's library of the same size; highway: time it (e.g. highway_library_rich.yaml) "
+                         "on the same states after the shipped library (library_p50_ms, library_over_shipped_p50)")
     ap.add_argument("--integrator", default=None, help="override the config's integrator (euler, rk2, rk4)")
     ap.add_argument("--cbf-condition", default=None, help="override the config's cbf_condition (continuous, sampled)")
     ap.add_argument("--tangent-layout", default=None,
@@ -230,6 +231,15 @@ def main(argv=None) -> int:
         "osqp_over_closed_form_p50": round(float(np.percentile(ms_osqp, 50) / np.percentile(ms, 50)), 3),
         "machine": machine(),
     }
+    if args.library and args.scenario == "highway":
+        lib = factory(library_file=args.library)
+        lib_compile_s, ms_lib = time_steps(lib, inputs, args.steps)
+        res.update(library=args.library, library_policies=len(lib.policy_names), library_compile_s=round(lib_compile_s, 3),
+                   library_p50_ms=round(float(np.percentile(ms_lib, 50)), 4),
+                   library_p99_ms=round(float(np.percentile(ms_lib, 99)), 4),
+                   library_over_shipped_p50=round(float(np.percentile(ms_lib, 50) / np.percentile(ms, 50)), 3))
+        print(f"highway {args.library}: {res['library_policies']} policies, p50 {res['library_p50_ms']} ms "
+              f"(x{res['library_over_shipped_p50']} the shipped library's)")
     print(f"{args.scenario}: {res['policies']} policies x {res['horizon_steps']} steps ({res['integrator']}), "
           f"compile {compile_s:.2f} s; closed-form QP p50 {res['p50_ms']} ms p99 {res['p99_ms']} ms; "
           f"persistent OSQP p50 {res['qpsolvers_osqp_p50_ms']} ms (x{res['osqp_over_closed_form_p50']}); "

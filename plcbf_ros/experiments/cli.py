@@ -59,6 +59,24 @@ def main(argv=None) -> int:
     hw.add_argument("--vref-offline", action="store_true",
                     help="compute the paper's offline v_ref^max instead (worst-case clearance of each fallback "
                          "from the friction transition; writes vref_max_offline.json)")
+    hw.add_argument("--per-layout", action="store_true",
+                    help="with --sweep-vref: every layout's own closed-loop v_ref^max on --vref-grid (default "
+                         "10:20:0.5; an upward scan to each layout's first failure; writes vref_max_layouts.json/.md)")
+    hw.add_argument("--vref-grid", default=None, metavar="START:STOP:STEP",
+                    help="the speeds of --sweep-vref (default the paper's 0.25:10:0.25) and --physical-limit "
+                         "(default 10:20:0.5)")
+    hw.add_argument("--physical-limit", action="store_true",
+                    help="compute every layout's physical limit instead: the highest v_ref on --vref-grid with an "
+                         "escape (brute force, true model and friction; docs/highway_speed.md); writes "
+                         "physical_limit.json/.md")
+    hw.add_argument("--limit-search", choices=("bisect", "grid"), default="bisect",
+                    help="--physical-limit: bisect per layout (assumes escaping is monotone in speed; default) or "
+                         "evaluate every grid speed (checks it)")
+    hw.add_argument("--library", default=None, metavar="FILE",
+                    help="the policy library of the PL-CBF row (default highway.yaml's, config/highway_library.yaml)")
+    hw.add_argument("--filter-set", action="append", default=None, metavar="KEY=VALUE",
+                    help="set a filter parameter on every row (repeatable), e.g. friction_error_bound=0.75 "
+                         "friction_floor=0.25: the rollouts assume ice everywhere")
     _perception_args(hw, "highway")
     hw.add_argument("--plot", action="store_true", help="also draw the Fig. 2-like plot (highway.png)")
     hw.add_argument("--plot-trial", type=int, default=0, help="layout drawn by --plot (default 0)")

@@ -82,3 +82,28 @@ def vehicle_nominal(x, k, params, ctx):
     tau_des = params["k_v"] * (params["v_ref"] - x[5]) * MASS * R_WHEEL
     u_keep = _track(_lateral_steer(x, lane_y, params, ctx.mu), tau_des, x, params)
     return jnp.where(ctx.has_plan, u_plan, u_keep)
+
+
+@register_policy("swerve", schema={"target_y": "scalar", "tau": "scalar", "switch_step": "scalar", "target_y2": "scalar",
+                                   "a_frac2": "scalar", "tau2": "scalar", **LATERAL},
+                 models=("vehicle",),
+                 defaults={**LATERAL_DEFAULTS, "tau": 0.0, "switch_step": 1e6, "target_y2": 0.0, "a_frac2": 1.2,
+                           "tau2": 0.0},
+                 doc={"target_y": ("m", "first stage: lateral position py driven to (a lane centre, or between)"),
+                      "tau": ("N m", "first stage: wheel torque target (negative: braking)"),
+                      "switch_step": ("steps", "rollout step of the second stage (1e6: never)"),
+                      "target_y2": ("m", "second stage: lateral position py driven to"),
+                      "a_frac2": ("-", "second stage: lateral acceleration limit as a fraction of mu g"),
+                      "tau2": ("N m", "second stage: wheel torque target"), **LATERAL_DOC})
+def vehicle_swerve(x, k, params, ctx):
+    """Two-stage lateral maneuver: a lane change with a torque target, to any lateral position, at any
+    lateral rate. By the rollout step k: drive py to target_y with the lateral acceleration limit
+    a_frac mu g and the torque target tau for k < switch_step, then to target_y2 (a_frac2, tau2).
+    Brake-and-swerve (tau < 0), partial lane changes (target_y between lane centres), braking in lane
+    (target_y = the lane's centre) and lane changes at several lateral rates are its cases; with the
+    defaults (tau = 0, no switch) it is lane_change."""
+    early = k < params["switch_step"]
+    y = jnp.where(early, params["target_y"], params["target_y2"])
+    a = jnp.where(early, params["a_frac"], params["a_frac2"])
+    tau = jnp.where(early, params["tau"], params["tau2"])
+    return _track(_lateral_steer(x, y, {**params, "a_frac": a}, ctx.mu), tau, x, params)

@@ -8,7 +8,8 @@ Written from the equations, not from the library (nothing of plcbf_ros is import
   in the slip angles and beta', kinematics with max(V, 0), and the projection V in [0, V_max], |delta| <=
   delta_max, |tau| <= tau_max after each step, as docs/scenarios.md (highway) states them;
 * policies (POLICY_DEFAULTS holds their documented default gains; the library file may override them):
-  brake, lane_change and plan_or_lane_keep, all first-order tracking of a steering and a torque target
+  brake, lane_change, swerve (two stages by the rollout step k: a lateral target, an acceleration fraction and
+  a torque target for k < switch_step, then the second ones) and plan_or_lane_keep, all first-order tracking of a steering and a torque target
   u = [k_delta (clip(delta_des) - delta), k_tau (tau_des - tau)] clipped to the input box. The lateral law
   delta_des = L r_des / V + k_r (r_des - r) - k_psi psi, r_des = a_y / V,
   a_y = clip(kp (y_target - py) - kd V sin(psi + beta), +-a_frac mu g), V taken as max(V, 1 m/s) in both
@@ -59,6 +60,7 @@ POLICY_DEFAULTS = {
     "brake": dict(tau_brake=-4000.0, k_delta=8.0, k_tau=20.0),
     "lane_change": dict(_LATERAL),
     "plan_or_lane_keep": dict(_LATERAL, lane_width=4.0, v_ref=10.0, k_v=1.0, hold_last=1.0),
+    "swerve": dict(_LATERAL, tau=0.0, switch_step=1e6, target_y2=0.0, a_frac2=1.2, tau2=0.0),
 }
 
 
@@ -207,6 +209,11 @@ def policy_input(pol: Policy, x, k: int, mu, plan=None):
         u = _tracking(np.zeros_like(x[..., 0]), p["tau_brake"], x, p)
     elif pol.type == "lane_change":
         u = _tracking(_steer_to(p["target_y"], x, p, mu), 0.0, x, p)
+    elif pol.type == "swerve":            # two stages by the rollout step: (target_y, a_frac, tau), then the 2s
+        first = k < p["switch_step"]
+        q = dict(p, a_frac=p["a_frac"] if first else p["a_frac2"])
+        u = _tracking(_steer_to(p["target_y"] if first else p["target_y2"], x, q, mu),
+                      p["tau"] if first else p["tau2"], x, p)
     elif pol.type == "plan_or_lane_keep":
         if plan is not None and len(plan):
             row = plan[min(k, len(plan) - 1)] if (k < len(plan) or p["hold_last"] >= 0.5) else np.zeros(2)

@@ -123,6 +123,19 @@ def reverse():
     return filt, cfg, _run(filt, cfg, CASES[::2], continuous=True)      # 16 states: 16 x 33 rollouts each
 
 
+RICH = {"library_file": "highway_library_rich.yaml"}
+
+
+@pytest.fixture(scope="module")
+def rich():
+    """config/highway_library_rich.yaml (the paper's four policies and two-stage swerves, whose stage switches
+    inside the horizon) on every third state."""
+    cfg = R.HighwayConfig.from_yaml(RICH)
+    filt = load_filter(R.CONFIG, overrides=RICH)
+    assert sum(p.type == "swerve" for p in cfg.policies) >= 8 and filt.policy_names == tuple(p.name for p in cfg.policies)
+    return filt, cfg, _run(filt, cfg, CASES[::3])
+
+
 # Overrides: a QP margin of 0.3, |psi| <= 0.25 rad and V <= 12.5 m/s besides the shipped bounds, and the lower
 # road edge given with a z component ([0, 1, 0.5, off]: scaled to a unit normal and read at z = 0, it keeps
 # py >= (off / |n| + r) = -4.64 m; read with the planar normal only it would be -5.38 m).
@@ -256,6 +269,18 @@ def test_rollouts_and_policy_inputs(shipped):
         err = np.abs(info.rollouts - ref["rollouts"]).max(axis=(0, 1))
         assert np.all(err <= ROLLOUT_ATOL * scale), (label, dict(zip(R.STATE_NAMES, err)))
         np.testing.assert_allclose(info.u_policy, ref["pi"], rtol=0, atol=1e-12 * R.U_HI.max(), err_msg=label)
+
+
+def test_rich_library_rollouts_inputs_and_values(rich):
+    """The swerve policies (two stages by the rollout step) of the rich library: rollouts, pi(x0) and H_T."""
+    _, cfg, results = rich
+    assert len(results) >= 10 and any(p.params["switch_step"] < cfg.steps for p in cfg.policies if p.type == "swerve")
+    for (label, x, *_), _, info, ref in results:
+        scale = 1.0 + np.abs(ref["rollouts"]).max(axis=(0, 1))
+        err = np.abs(info.rollouts - ref["rollouts"]).max(axis=(0, 1))
+        assert np.all(err <= ROLLOUT_ATOL * scale), (label, dict(zip(R.STATE_NAMES, err)))
+        np.testing.assert_allclose(info.u_policy, ref["pi"], rtol=0, atol=1e-12 * R.U_HI.max(), err_msg=label)
+        np.testing.assert_allclose(info.H, ref["H"], rtol=0, atol=H_ATOL, err_msg=label)
 
 
 def test_values_and_certified_set(shipped):

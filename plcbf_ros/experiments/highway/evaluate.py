@@ -47,9 +47,11 @@ def run_trials(jobs, config_dir: str, planner: str = "mpcc", progress=None) -> l
     return run_jobs(run_trial, jobs, init_worker, (config_dir, planner), 1, progress)
 
 
-def _parallel(jobs, config_dir, planner, workers, progress, engine=None, stream=None):
-    # sorted by row so each worker reuses its compiled filters; results (or JobFailures) in job order
-    return run_jobs(run_trial, jobs, init_worker, (config_dir, planner), workers or 1, progress,
+def _parallel(jobs, config_dir, planner, workers, progress, engine=None, stream=None, library=None):
+    # sorted by row so each worker reuses its compiled filters; results (or JobFailures) in job order;
+    # library: (library file or None, {filter overrides}) or a library file
+    lib, over = library if isinstance(library, tuple) else (library, {})
+    return run_jobs(run_trial, jobs, init_worker, (config_dir, planner, lib, over), workers or 1, progress,
                     sort_key=lambda j: (j[0], j[1], j[2]), engine=engine, stream=stream)
 
 
@@ -116,14 +118,43 @@ def table_markdown(rows, vmax=None, vmax_offline=None) -> str:
     return "\n".join(lines) + "\n"
 
 
+PAPER_GRID = tuple(0.25 * k for k in range(1, 41))      # the paper's sweep: 0.25 .. 10 m/s
+
+
+def parse_grid(text: str) -> tuple:
+    """'START:STOP:STEP' (STOP included) -> the grid of speeds, e.g. '10:20:0.5' -> 10, 10.5, ..., 20."""
+    try:
+        a, b, c = (float(v) for v in text.split(":"))
+    except ValueError:
+        raise CampaignError(f"--vref-grid: START:STOP:STEP, not {text!r}") from None
+    if c <= 0 or b < a:
+        raise CampaignError(f"--vref-grid {text}: STEP > 0 and STOP >= START")
+    n = int(round((b - a) / c))
+    return tuple(round(a + c * k, 9) for k in range(n + 1) if a + c * k <= b + 1e-9)
+
+
+def parse_overrides(items) -> dict:
+    """['friction_error_bound=0.75', ...] -> {'friction_error_bound': 0.75}: filter parameters (YAML values)."""
+    import yaml
+
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise CampaignError(f"--filter-set: KEY=VALUE, not {item!r}")
+        out[key.strip()] = yaml.safe_load(value)
+    return out
+
+
 def sweep_vref(methods, layouts: int, seed: int, config_dir: str, planner: str, workers: int, progress,
-               engine=None) -> dict:
-    """Largest v_ref on the 0.25 m/s grid up to 10 m/s for which every layout passes (per method).
+               engine=None, grid=PAPER_GRID, library=None) -> dict:
+    """Largest v_ref on the grid (default the paper's, 0.25 m/s steps up to 10 m/s) for which every layout
+    passes (per method).
 
     Bisection on the grid, assuming that passing is monotone in speed (checked at the end: the
     reported speed passed and the next grid speed, if any, failed).
     """
-    grid = [0.25 * k for k in range(1, 41)]
+    grid = list(grid)
     out = {}
     for method, fallback in methods:
         cache = {}
@@ -131,7 +162,8 @@ def sweep_vref(methods, layouts: int, seed: int, config_dir: str, planner: str, 
         def passes(i):
             if i not in cache:
                 jobs = [(method, fallback, t, seed, grid[i]) for t in range(layouts)]
-                res, failed = split_failures(_parallel(jobs, config_dir, planner, workers, progress, engine))
+                res, failed = split_failures(_parallel(jobs, config_dir, planner, workers, progress, engine,
+                                                       library=library))
                 if failed:
                     raise CampaignError(f"--sweep-vref: {len(failed)} trial(s) failed to run at v_ref {grid[i]}: "
                                         f"{failed[0].error}")
@@ -149,6 +181,31 @@ def sweep_vref(methods, layouts: int, seed: int, config_dir: str, planner: str, 
             else:
                 hi = mid
         out[f"{method}:{fallback}"] = grid[lo] if lo >= 0 else None
+    return out
+
+
+def sweep_vref_layouts(method: str, fallback: str, layouts: int, seed: int, config_dir: str, planner: str,
+                       workers: int, progress, grid, engine=None, library=None) -> list:
+    """The closed-loop v_ref^max of every layout: the highest grid speed at which the layout's trial passes
+    (no collision, off-road, loss of control), and so does every grid speed below it from grid[0] (an upward
+    scan: all still-passing layouts run at the next speed, a layout stops at its first failure; no
+    monotonicity assumed). Per layout {'trial', 'vref_max' (None: fails at grid[0]), 'failed_at',
+    'failure' (at failed_at; None: passed the whole grid)}."""
+    out = [{"trial": t, "vref_max": None, "failed_at": None, "failure": None} for t in range(layouts)]
+    open_ = list(range(layouts))
+    for v in grid:
+        if not open_:
+            break
+        jobs = [(method, fallback, t, seed, float(v)) for t in open_]
+        res, failed = split_failures(_parallel(jobs, config_dir, planner, workers, progress, engine, library=library))
+        if failed:
+            raise CampaignError(f"--per-layout: {len(failed)} trial(s) failed to run at v_ref {v}: {failed[0].error}")
+        for r in res:
+            if r.failure is None:
+                out[r.trial]["vref_max"] = float(v)
+            else:
+                out[r.trial].update(failed_at=float(v), failure=r.failure)
+        open_ = [r.trial for r in res if r.failure is None]
     return out
 
 
@@ -179,9 +236,19 @@ def main_highway(args) -> int:
         (out / "vref_max_offline.json").write_text(json.dumps(vmax, indent=2))
         print(json.dumps(vmax))
         return 0
+    library = getattr(args, "library", None)
+    if library and Path(library).is_file():
+        library = str(Path(library).resolve())
+    library = (library, parse_overrides(getattr(args, "filter_set", None) or []))
+    if getattr(args, "physical_limit", False):
+        return _physical_limit(args, out)
+    if args.sweep_vref and getattr(args, "per_layout", False):
+        return _per_layout(args, methods, config_dir, out, engine, describe, library)
     if args.sweep_vref:
         progress = Progress(None, describe)
-        vmax = sweep_vref(methods, args.trials, args.seed, config_dir, args.planner, args.workers, progress, engine)
+        grid = parse_grid(args.vref_grid) if getattr(args, "vref_grid", None) else PAPER_GRID
+        vmax = sweep_vref(methods, args.trials, args.seed, config_dir, args.planner, args.workers, progress, engine,
+                          grid, library)
         progress.close()
         (out / "vref_max.json").write_text(json.dumps(vmax, indent=2))
         print(json.dumps(vmax))
@@ -197,7 +264,7 @@ def main_highway(args) -> int:
     stream = TrialStream(out / "trials.jsonl", TrialResult, resume=getattr(args, "resume", False))
     try:
         results, failed = split_failures(_parallel(jobs, config_dir, args.planner, args.workers, progress,
-                                                   engine, stream))
+                                                   engine, stream, library))
     finally:
         stream.close()
         progress.close()
@@ -210,7 +277,9 @@ def main_highway(args) -> int:
     (out / "trials.json").write_text(json.dumps([dataclasses.asdict(r) | {"ms": None} for r in results] +
                                                 [failure_record(f) for f in failed], indent=1))
     md = (f"Highway with black ice, {args.trials} trials at v_ref = {args.vref} m/s (seed {args.seed}, "
-          f"planner {args.planner}, sensing range 30 m)\n\n" + table_markdown(rows, vmax, vmax_off)
+          f"planner {args.planner}, sensing range 30 m"
+          + (f", library {Path(library[0]).name}" if library[0] else "")
+          + (f", filter {library[1]}" if library[1] else "") + ")\n\n" + table_markdown(rows, vmax, vmax_off)
           + failures_markdown(failed))
     (out / "results.md").write_text(md)
     print(md)
@@ -220,6 +289,82 @@ def main_highway(args) -> int:
 
         plot_trial(out / "highway.png", config_dir, args.seed, args.plot_trial, args.vref, args.planner)
         print(f"plot: {out / 'highway.png'}")
+    return 0
+
+
+LIMIT_GRID = "10:20:0.5"
+
+
+def _physical_limit(args, out) -> int:
+    """--physical-limit: physical_limit.json / .md (experiments/highway/physical_limit.py)."""
+    from ...scenarios.highway import sample_layout
+    from .physical_limit import HORIZON_S, physical_limit
+
+    grid = parse_grid(args.vref_grid or LIMIT_GRID)
+    layouts = [sample_layout(np.random.default_rng([args.seed, t])) for t in range(args.trials)]
+    print(f"plcbf-eval highway --physical-limit: {args.trials} layouts of seed {args.seed}, grid {grid[0]:g} .. "
+          f"{grid[-1]:g} m/s ({len(grid)} speeds), search {args.limit_search}", flush=True)
+    r = physical_limit(layouts, grid, search=args.limit_search, progress=lambda m: print(m, flush=True))
+    rows = [{"trial": t, "limit": r.limit[t], "highest_escape": r.highest_escape[t],
+             "obstacles": [[float(o[0]), float(o[1])] for o in layouts[t]],
+             "evaluated": {f"{v:g}": {"escapes": e, "example": ex, "ref_x": rx}
+                           for v, (e, ex, rx) in sorted(r.evaluated[t].items())}} for t in range(args.trials)]
+    doc = {"seed": args.seed, "grid": list(grid), "search": r.search, "family_size": r.family_size,
+           "horizon_s": HORIZON_S, "non_monotone": r.non_monotone(), "layouts": rows}
+    (out / "physical_limit.json").write_text(json.dumps(doc, indent=1))
+    lines = [f"Physical limit, {args.trials} layouts of seed {args.seed} (grid {grid[0]:g} .. {grid[-1]:g} m/s, "
+             f"step {grid[1] - grid[0] if len(grid) > 1 else 0:g}; {r.family_size} maneuvers, {HORIZON_S:g} s; search "
+             f"{r.search})", "", "| Layout | Obstacles (x, y) [m] | Limit [m/s] | Escapes at the limit | Example |",
+             "|---|---|---|---|---|"]
+    for t, row in enumerate(rows):
+        lim = row["limit"]
+        at = row["evaluated"].get(f"{lim:g}") if lim is not None else None
+        obs = ", ".join(f"({x:.1f}, {y:g})" for x, y in row["obstacles"])
+        lines.append(f"| {t} | {obs} | {'< ' + format(grid[0], 'g') if lim is None else format(lim, 'g')} | "
+                     f"{at['escapes'] if at else 0} | {at['example'] if at else '-'} |")
+    lim = [v for v in r.limit if v is not None]
+    if lim:
+        lines += ["", f"limit: min {min(lim):g}, median {float(np.median(lim)):g}, max {max(lim):g} m/s; "
+                  f"{len(r.limit) - len(lim)} layout(s) below {grid[0]:g}"]
+    if r.search == "grid":
+        lines.append(f"non-monotone layouts (an escape above the limit): {r.non_monotone() or 'none'}")
+    md = "\n".join(lines) + "\n"
+    (out / "physical_limit.md").write_text(md)
+    print(md)
+    print(f"wrote {out / 'physical_limit.md'}, {out / 'physical_limit.json'}")
+    return 0
+
+
+def _per_layout(args, methods, config_dir, out, engine, describe, library) -> int:
+    """--sweep-vref --per-layout: every layout's closed-loop v_ref^max (vref_max_layouts.json / .md)."""
+    grid = parse_grid(args.vref_grid or LIMIT_GRID)
+    doc = {"seed": args.seed, "grid": list(grid), "planner": args.planner, "library": library[0],
+           "filter_set": library[1], "rows": {}}
+    lines = []
+    for method, fallback in methods:
+        key = f"{method}:{fallback}"
+        print(f"plcbf-eval highway --sweep-vref --per-layout {key}: {args.trials} layouts of seed {args.seed}, "
+              f"grid {grid[0]:g} .. {grid[-1]:g} m/s", flush=True)
+        progress = Progress(None, describe)
+        try:
+            res = sweep_vref_layouts(method, fallback, args.trials, args.seed, config_dir, args.planner,
+                                     args.workers, progress, grid, engine, library)
+        finally:
+            progress.close()
+        doc["rows"][key] = res
+        lines += [f"### {key}" + (f" ({Path(library[0]).name})" if library[0] else "")
+                  + (f", {library[1]}" if library[1] else ""), "",
+                  "| Layout | v_ref^max [m/s] | First failure |", "|---|---|---|"]
+        for r in res:
+            v = "< " + format(grid[0], "g") if r["vref_max"] is None else format(r["vref_max"], "g")
+            lines.append(f"| {r['trial']} | {v} | "
+                         f"{'-' if r['failed_at'] is None else format(r['failed_at'], 'g') + ' m/s: ' + r['failure']} |")
+        lines.append("")
+    (out / "vref_max_layouts.json").write_text(json.dumps(doc, indent=1))
+    md = "\n".join(lines)
+    (out / "vref_max_layouts.md").write_text(md)
+    print(md)
+    print(f"wrote {out / 'vref_max_layouts.md'}, {out / 'vref_max_layouts.json'}")
     return 0
 
 

@@ -59,12 +59,15 @@ def planner(v_ref: float, kind: str):
 _WORKER: dict = {}
 
 
-def init_worker(config_dir: str, planner: str):
+def init_worker(config_dir: str, planner: str, library: str | None = None, overrides: dict | None = None):
+    """``library``: a policy library file for the rows with fallback 'library' (default: highway.yaml's);
+    ``overrides``: filter parameters set on every row's filter (e.g. friction_error_bound)."""
     from ...precision import configure_cpu_runtime, enable_x64
 
     configure_cpu_runtime()
     enable_x64()
-    _WORKER.update(config_dir=config_dir, planner=planner, filters={})
+    _WORKER.update(config_dir=config_dir, planner=planner, library=library, overrides=dict(overrides or {}),
+                   filters={})
 
 
 def run_trial(job) -> TrialResult:
@@ -80,6 +83,9 @@ def run_trial(job) -> TrialResult:
     spec = rest[1] if len(rest) > 1 else None
     own, robust = split_robust(fallback)
     extra = robust_overrides(spec, robust)
+    if own == "library" and _WORKER.get("library"):
+        extra = {**extra, "library_file": str(_WORKER["library"])}
+    extra = {**extra, **_WORKER.get("overrides", {})}
     key = (method, fallback, tuple(sorted(extra.items())))
     filters = _WORKER["filters"]
     if key not in filters:
