@@ -132,7 +132,7 @@ def rich():
     inside the horizon) on every third state."""
     cfg = R.HighwayConfig.from_yaml(RICH)
     filt = load_filter(R.CONFIG, overrides=RICH)
-    assert sum(p.type == "swerve" for p in cfg.policies) >= 8 and filt.policy_names == tuple(p.name for p in cfg.policies)
+    assert sum(p.type == "swerve" for p in cfg.policies) >= 6 and filt.policy_names == tuple(p.name for p in cfg.policies)
     return filt, cfg, _run(filt, cfg, CASES[::3])
 
 

@@ -81,3 +81,21 @@ def test_fallback_counting_separates_lost_certificates_from_qp_fallbacks():
     status = [Status.OK, Status.NO_SAFE_POLICY, Status.QP_INFEASIBLE, Status.QP_INFEASIBLE, Status.OK]
     # step 1: no policy certified; step 2: certified, QP infeasible; step 3: H = 0 is not certified
     assert count_fallbacks(H, [int(s) for s in status]) == (2, 1)
+
+
+def test_per_layout_sweep_stops_at_each_layouts_first_failure(tmp_path):
+    """--sweep-vref --per-layout on layout 0 of seed 0 with the grid 10, 20, 10.5 m/s (given out of order on
+    purpose): the paper's library passes at 10 (Table I) and collides at 20 m/s (its physical limit, 19.5 m/s,
+    docs/highway_speed.md, is below); the scan stops there, so 10.5, which it would pass, is not run and
+    v_ref^max is 10."""
+    from plcbf_ros.experiments.highway.evaluate import PAPER_GRID, parse_grid, sweep_vref_layouts
+
+    assert parse_grid("10:20:0.5") == tuple(10.0 + 0.5 * k for k in range(21))
+    assert parse_grid("0.25:10:0.25") == PAPER_GRID
+    from plcbf_ros.config import resolve_path
+
+    seen = []
+    res = sweep_vref_layouts("PL-CBF", "library", 1, 0, str(resolve_path("highway.yaml", key="config").parent),
+                             "mpcc", 1, seen.append, (10.0, 20.0, 10.5))
+    assert res == [{"trial": 0, "vref_max": 10.0, "failed_at": 20.0, "failure": "collision"}]
+    assert [r.v_ref for r in seen] == [10.0, 20.0]

@@ -102,3 +102,28 @@ def test_escapes_match_a_numpy_integration():
     ref = _numpy_escapes(world, x0, lay, fam.rows, es.steps)
     assert 0 < ok.sum() < len(ok) // 10                   # a discriminating case: few escapes
     assert np.array_equal(ok, ref)
+
+
+def test_cli_physical_limit_files(tmp_path):
+    """plcbf-eval highway --physical-limit on seed 0's layout 0 (centre lane at 80.1 m, left lane at 76.7 m):
+    physical_limit.json/.md; the limit is the definition's (the last grid speed before the first without
+    an escape) of the counts it reports."""
+    import json
+
+    from plcbf_ros.experiments import cli
+
+    assert cli.main(["highway", "--physical-limit", "--trials", "1", "--vref-grid", "18:20:1", "--limit-search", "grid",
+                     "--out", str(tmp_path)]) == 0
+    doc = json.loads((tmp_path / "physical_limit.json").read_text())
+    assert doc["grid"] == [18.0, 19.0, 20.0] and doc["family_size"] == pl.limit_family().size
+    row = doc["layouts"][0]
+    counts = [row["evaluated"][f"{v:g}"]["escapes"] for v in doc["grid"]]
+    expect = None
+    for v, c in zip(doc["grid"], counts):
+        if c == 0:
+            break
+        expect = v
+    assert row["limit"] == expect and counts[0] > 0 and counts[-1] == 0       # escapes at 18, none at 20 m/s
+    assert row["obstacles"][0][1] == 0.0 and abs(row["obstacles"][0][0] - 80.08) < 0.01
+    md = (tmp_path / "physical_limit.md").read_text()
+    assert f"| 0 | (80.1, 0), (76.7, 4) | {expect:g} | " in md

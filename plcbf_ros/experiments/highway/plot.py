@@ -69,3 +69,26 @@ def plot_trial(path, config_dir, seed: int, trial: int, v_ref: float, planner: s
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def plot_speed(path, limit_doc: dict, sweeps: dict, grid_step: float = 0.5):
+    """Per layout: the physical limit (physical_limit.json) against each closed-loop per-layout v_ref^max
+    (``sweeps``: label -> a row's list of vref_max_layouts.json); a layout below a grid is drawn at its
+    start minus one step."""
+    layouts = [r["trial"] for r in limit_doc["layouts"]]
+    lo = limit_doc["grid"][0] - grid_step
+    fig, ax = plt.subplots(figsize=(max(6.0, 0.35 * len(layouts) + 2.0), 3.6))
+    lim = [lo if r["limit"] is None else r["limit"] for r in limit_doc["layouts"]]
+    ax.bar(layouts, np.array(lim) - lo, bottom=lo, color="0.85", edgecolor="0.6", label="physical limit (escape exists)")
+    marks = ("o", "s", "^", "D", "v")
+    for (label, rows), m in zip(sweeps.items(), marks):
+        by = {r["trial"]: (lo if r["vref_max"] is None else r["vref_max"]) for r in rows}
+        ax.plot([t for t in layouts if t in by], [by[t] for t in layouts if t in by], m, ls="none", label=label)
+    ax.set_xlabel(f"layout (seed {limit_doc['seed']})")
+    ax.set_ylabel("v_ref [m/s]")
+    ax.set_xticks(layouts)
+    ax.set_ylim(lo, limit_doc["grid"][-1] + grid_step)
+    ax.legend(loc="upper right", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
