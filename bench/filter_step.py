@@ -232,12 +232,26 @@ def main(argv=None) -> int:
         "machine": machine(),
     }
     if args.library and args.scenario == "highway":
+        # interleaved rounds (shipped, library, shipped, ...) on the same states, so that a load shared with
+        # other jobs falls on both alike; the ratio is the median over rounds of the p50s' ratio
         lib = factory(library_file=args.library)
-        lib_compile_s, ms_lib = time_steps(lib, inputs, args.steps)
+        lib_compile_s, _ = time_steps(lib, inputs, 20)
+        rounds, per = 5, max(args.steps // 5, 50)
+        p50 = {"shipped": [], "library": []}
+        ms_lib = []
+        for _ in range(rounds):
+            p50["shipped"].append(float(np.percentile(time_steps(filt, inputs, per)[1], 50)))
+            m = time_steps(lib, inputs, per)[1]
+            ms_lib.append(m)
+            p50["library"].append(float(np.percentile(m, 50)))
+        ms_lib = np.concatenate(ms_lib)
+        ratio = float(np.median(np.array(p50["library"]) / np.array(p50["shipped"])))
         res.update(library=args.library, library_policies=len(lib.policy_names), library_compile_s=round(lib_compile_s, 3),
                    library_p50_ms=round(float(np.percentile(ms_lib, 50)), 4),
                    library_p99_ms=round(float(np.percentile(ms_lib, 99)), 4),
-                   library_over_shipped_p50=round(float(np.percentile(ms_lib, 50) / np.percentile(ms, 50)), 3))
+                   library_interleaved_p50_ms=[round(v, 4) for v in p50["library"]],
+                   shipped_interleaved_p50_ms=[round(v, 4) for v in p50["shipped"]],
+                   library_over_shipped_p50=round(ratio, 3))
         print(f"highway {args.library}: {res['library_policies']} policies, p50 {res['library_p50_ms']} ms "
               f"(x{res['library_over_shipped_p50']} the shipped library's)")
     print(f"{args.scenario}: {res['policies']} policies x {res['horizon_steps']} steps ({res['integrator']}), "

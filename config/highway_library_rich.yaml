@@ -9,8 +9,8 @@
 # or library_file: highway_library_rich.yaml in the node's parameters.
 policies:
   - {name: stop, type: brake, alpha: 0.5, params: {tau_brake: -4000.0}}
-  - {name: left, type: lane_change, alpha: 5.0, params: {target_y: 4.0}}
-  - {name: right, type: lane_change, alpha: 5.0, params: {target_y: -4.0}}
+  - {name: left, type: swerve, alpha: 5.0, params: {target_y: 4.0}}      # = lane_change (the swerve's defaults:
+  - {name: right, type: swerve, alpha: 5.0, params: {target_y: -4.0}}    # no torque, no switch); one type less
   - name: nominal
     type: plan_or_lane_keep
     alpha: 5.0
