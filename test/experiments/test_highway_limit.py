@@ -60,6 +60,10 @@ def test_wall_on_dry_road_braking_escapes_at_12():
              if row[0] == 1 and row[1] == 0 and row[3] == -4000 and row[5] == 0 and row[7] == -4000)
     ok = np.asarray(es.fn(es.start_state(0, 12.0)[None], es.obst, es.x_clear, fam.rows[i:i + 1]))
     assert ok.all()
+    # over 2 s the same braking neither collides nor stops (V >= 12 - 3.59 * 2 = 4.8 m/s) nor passes the
+    # wall: not an escape (the horizon's end must be at rest or past every obstacle)
+    short = pl.EscapeSearch([WALL], world_kw=DRY, family=fam, horizon_s=2.0)
+    assert not np.asarray(short.fn(short.start_state(0, 12.0)[None], short.obst, short.x_clear, fam.rows[i:i + 1])).any()
 
 
 def _numpy_escapes(world, x0, obstacles, rows, steps):
