@@ -77,7 +77,7 @@ def plot_speed(path, limit_doc: dict, sweeps: dict, grid_step: float = 0.5):
     start minus one step."""
     layouts = [r["trial"] for r in limit_doc["layouts"]]
     lo = limit_doc["grid"][0] - grid_step
-    fig, ax = plt.subplots(figsize=(max(6.0, 0.35 * len(layouts) + 2.0), 3.6))
+    fig, ax = plt.subplots(figsize=(max(6.0, 0.35 * len(layouts) + 2.0) + 3.0, 3.6))
     lim = [lo if r["limit"] is None else r["limit"] for r in limit_doc["layouts"]]
     ax.bar(layouts, np.array(lim) - lo, bottom=lo, color="0.85", edgecolor="0.6", label="physical limit (escape exists)")
     marks = ("o", "s", "^", "D", "v")
@@ -88,7 +88,7 @@ def plot_speed(path, limit_doc: dict, sweeps: dict, grid_step: float = 0.5):
     ax.set_ylabel("v_ref [m/s]")
     ax.set_xticks(layouts)
     ax.set_ylim(lo, limit_doc["grid"][-1] + grid_step)
-    ax.legend(loc="upper right", fontsize=8)
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
