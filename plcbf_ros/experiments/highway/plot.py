@@ -71,10 +71,10 @@ def plot_trial(path, config_dir, seed: int, trial: int, v_ref: float, planner: s
     plt.close(fig)
 
 
-def plot_speed(path, limit_doc: dict, sweeps: dict, grid_step: float = 0.5):
+def plot_speed(path, limit_doc: dict, sweeps: dict, grid_step: float = 0.5, title: str | None = None):
     """Per layout: the physical limit (physical_limit.json) against each closed-loop per-layout v_ref^max
     (``sweeps``: label -> a row's list of vref_max_layouts.json); a layout below a grid is drawn at its
-    start minus one step."""
+    start minus one step. ``title``: e.g. the machine and date of the measurement."""
     layouts = [r["trial"] for r in limit_doc["layouts"]]
     lo = limit_doc["grid"][0] - grid_step
     fig, ax = plt.subplots(figsize=(max(6.0, 0.35 * len(layouts) + 2.0) + 3.0, 3.6))
@@ -89,6 +89,8 @@ def plot_speed(path, limit_doc: dict, sweeps: dict, grid_step: float = 0.5):
     ax.set_xticks(layouts)
     ax.set_ylim(lo, limit_doc["grid"][-1] + grid_step)
     ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8)
+    if title:
+        ax.set_title(title, fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
