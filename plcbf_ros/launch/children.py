@@ -5,7 +5,9 @@ stopped in order, and what to report when one of them dies.
 filter or planner that exits at any time before it is stopped, a simulator that exits before it has
 written its summary (an episode it did not finish, not one that ended normally). ``signals_interrupt``
 turns SIGINT and SIGTERM to the launcher into ``Interrupted`` (main thread only), once: a second
-signal during the clean-up is noted and does not abort it.
+signal during the clean-up is noted and does not abort it. Inside ``signals_held()`` (the recorder's
+turn: its bag writes and flushes) the interruption waits for the end of the block, so a signal never
+leaves the bag with a chunk taken from the writer and not yet written.
 """
 from __future__ import annotations
 
@@ -172,16 +174,39 @@ class Interrupted(Exception):
         self.signum = signum
 
 
+class _Gate:
+    """Process-wide (signals are): how many ``signals_held`` blocks are open, the signal that waits."""
+    held = 0
+    pending = None
+
+
+@contextlib.contextmanager
+def signals_held():
+    """Defer the Interrupted of ``signals_interrupt`` to the end of this block (nestable). For code that
+    must not stop half-way: a bag write or flush takes the chunk in progress from the writer before it
+    writes it, and an exception between the two loses every message of that chunk."""
+    _Gate.held += 1
+    try:
+        yield
+    finally:
+        _Gate.held -= 1
+    if _Gate.held == 0 and _Gate.pending is not None:
+        signum, _Gate.pending = _Gate.pending, None
+        raise Interrupted(signum)
+
+
 @contextlib.contextmanager
 def signals_interrupt(signums=(signal.SIGINT, signal.SIGTERM)):
-    """While active (main thread only; elsewhere a no-op), the first of ``signums`` raises Interrupted;
-    ``disarm()`` (the yielded function) makes later ones only noted in ``seen`` (the clean-up must run
-    to its end). The previous handlers are restored on exit. Yields (disarm, seen)."""
+    """While active (main thread only; elsewhere a no-op), the first of ``signums`` raises Interrupted,
+    at once or, inside ``signals_held()``, at the end of that block; ``disarm()`` (the yielded function)
+    makes later ones only noted in ``seen`` (the clean-up must run to its end). The previous handlers
+    are restored on exit. Yields (disarm, seen)."""
     seen: list = []
     armed = [threading.current_thread() is threading.main_thread()]
 
     def disarm():
         armed[0] = False
+        _Gate.pending = None
 
     if not armed[0]:
         yield disarm, seen
@@ -191,11 +216,15 @@ def signals_interrupt(signums=(signal.SIGINT, signal.SIGTERM)):
         seen.append(signal_name(signum))
         if armed[0]:
             armed[0] = False
-            raise Interrupted(signum)
+            if _Gate.held:
+                _Gate.pending = signum
+            else:
+                raise Interrupted(signum)
 
     previous = {s: signal.signal(s, handler) for s in signums}
     try:
         yield disarm, seen
     finally:
+        _Gate.pending = None
         for s, h in previous.items():
             signal.signal(s, h)

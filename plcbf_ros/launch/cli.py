@@ -36,8 +36,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .children import (Interrupted, NodeFailure, check_nodes, not_ready, signals_interrupt, start_command,
-                       start_node, stop_nodes)
+from .children import (Interrupted, NodeFailure, check_nodes, not_ready, signals_held, signals_interrupt,
+                       start_command, start_node, stop_nodes)
 from .report import (Progress, command_accounting, deadline_summary, join_lines, progress_line, status_counts,
                      summary_lines)
 from .metadata import RUN_METADATA, run_metadata
@@ -162,11 +162,12 @@ class _Session:
         """One turn: take what has arrived, then fail if a child the episode needs has exited."""
         import rclpy
 
-        rclpy.spin_once(self.rec, timeout_sec=timeout_s)
-        now = time.monotonic()
-        if now - self._flushed >= FLUSH_PERIOD_S:     # a killed launcher leaves run.mcap readable (recover=True)
-            self._flushed = now
-            self.rec.bag.flush()
+        with signals_held():        # a signal waits until the bag's writes and flush are complete
+            rclpy.spin_once(self.rec, timeout_sec=timeout_s)
+            now = time.monotonic()
+            if now - self._flushed >= FLUSH_PERIOD_S:     # a killed launcher leaves run.mcap readable (recover=True)
+                self._flushed = now
+                self.rec.bag.flush()
         check_nodes(self.procs, self.out, self.sim_path)
 
     def start(self, name, args) -> None:

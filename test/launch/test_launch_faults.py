@@ -280,6 +280,62 @@ def test_the_first_signal_interrupts_and_a_signal_during_the_clean_up_is_only_no
     assert (signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)) == before
 
 
+def test_a_signal_inside_signals_held_interrupts_at_the_end_of_the_block():
+    from plcbf_ros.launch.children import Interrupted, signals_held, signals_interrupt
+
+    done = []
+    with signals_interrupt() as (disarm, seen):
+        with pytest.raises(Interrupted) as err:
+            with signals_held():
+                with signals_held():                 # nested: the outer block's end raises
+                    _deliver(signal.SIGTERM)
+                    done.append("inner")
+                done.append("outer")
+        assert done == ["inner", "outer"] and str(err.value) == "SIGTERM" and seen == ["SIGTERM"]
+        with signals_held():                         # nothing pending any more
+            pass
+    with signals_interrupt() as (disarm, seen):
+        with signals_held():
+            _deliver(signal.SIGINT)
+            disarm()                                 # the clean-up began: the waiting signal is dropped
+        assert seen == ["SIGINT"]
+
+
+def test_a_signal_during_the_recorders_flush_waits_for_the_flush(monkeypatch, tmp_path):
+    """The launcher's turn writes and flushes the bag. A SIGTERM that arrives while the writer compresses
+    the chunk it has already taken from its buffer must not abort the flush: every counted message must
+    be in the file (an exception there loses the whole chunk)."""
+    import types
+
+    import mcap.writer
+    import rclpy
+
+    from plcbf_ros.launch import cli
+    from plcbf_ros.launch.children import Interrupted, signals_interrupt
+    from plcbf_ros.ros.bag import BagWriter, read_bag
+
+    bag = BagWriter(tmp_path / "b.mcap", compression="zstd")
+    bag.add_topic("/cmd", "std_msgs/msg/Float64")
+    real_compress = mcap.writer.zstandard.compress
+
+    def compress_hit_by_a_signal(data):
+        _deliver(signal.SIGTERM)                     # the handler runs here, inside the chunk's finish
+        return real_compress(data)
+
+    monkeypatch.setattr(mcap.writer, "zstandard", types.SimpleNamespace(compress=compress_hit_by_a_signal))
+    monkeypatch.setattr(rclpy, "spin_once", lambda node, timeout_sec=None: [
+        bag.write("/cmd", b"\x00\x01\x00\x00" + bytes(8), 1000 + i) for i in range(5)])
+    session = types.SimpleNamespace(rec=types.SimpleNamespace(bag=bag), _flushed=-1e9, procs={},
+                                    out=tmp_path, sim_path=tmp_path / "sim_summary.json")
+    with signals_interrupt():
+        with pytest.raises(Interrupted):
+            cli._Session.spin(session, 0.0)
+    monkeypatch.setattr(mcap.writer, "zstandard", types.SimpleNamespace(compress=real_compress))
+    bag.close()
+    assert bag.counts["/cmd"] == 5
+    assert [t for t, _, _, _ in read_bag(tmp_path / "b.mcap")] == ["/cmd"] * 5
+
+
 def _live(pid: int) -> bool:
     try:
         return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
