@@ -107,6 +107,40 @@ class Analysis(NamedTuple):
     status: jnp.ndarray       # status before the QP
     bad_input: jnp.ndarray    # state or snapshot non-finite
     rollouts: jnp.ndarray
+    H_row: jnp.ndarray        # (P,) the H_T the rows a, b are built on: H, or with moving_obstacle_margin the
+                              # rollouts' against the grown moving obstacles (moving_margin_snapshot)
+
+
+def sampled_row(H, H_next, dH_next, u_pol, H_chk, u_chk, dt):
+    """(a, LfH) of the sampled condition (eq. 11 over one held step) from the rollout values: dH_next tilted
+    along d = u_chk - pi(x) where the linear model over-predicts the exactly rolled-out H_next(u_chk), so
+    it is exact at both ends (never made more optimistic). Per policy: (P,) / (P, m) arrays."""
+    d = u_chk[None, :] - u_pol                                             # (P, m)
+    lin = H_next + jnp.sum(dH_next * d, axis=1)
+    gap = jnp.minimum(H_chk - lin, 0.0)
+    dd = jnp.sum(d * d, axis=1)
+    dH_next = dH_next + jnp.where(dd > 1e-12, gap / jnp.where(dd > 1e-12, dd, 1.0), 0.0)[:, None] * d
+    return dH_next / dt, (H_next - H - jnp.sum(dH_next * u_pol, axis=1)) / dt
+
+
+def selected_rows(lib, params: FilterParams, sel):
+    """The parameter row of policy ``sel`` in every group (one row per group, so one small scan serves any
+    selection under jit) and (groups,) which group holds it."""
+    ones, holds = [], []
+    for g, gp in zip(lib.groups, params.policy_params):
+        here = jnp.asarray(g.indices) == sel
+        j = jnp.argmax(here)
+        ones.append(jax.tree_util.tree_map(lambda a, j=j: jax.lax.dynamic_slice_in_dim(a, j, 1), gp))
+        holds.append(jnp.any(here))
+    return tuple(ones), jnp.asarray(holds)
+
+
+def moving_margin_snapshot(snapshot: Snapshot, margin: float) -> Snapshot:
+    """The snapshot with the radius of every moving obstacle (a row with a non-zero velocity) grown by
+    ``margin``; rows at rest (a map's pillars, walls as obstacles) keep theirs."""
+    obs = jnp.asarray(snapshot.obstacles)
+    moving = jnp.any(obs[:, 3:6] != 0.0, axis=1)
+    return snapshot._replace(obstacles=obs.at[:, 6].add(jnp.where(moving, margin, 0.0)))
 
 
 def analyze(spec: FilterSpec, params: FilterParams, x, snapshot: Snapshot, u_nom, plan, plan_len, path=None,
@@ -127,19 +161,18 @@ def analyze(spec: FilterSpec, params: FilterParams, x, snapshot: Snapshot, u_nom
     args = (model, lib.groups, params.policy_params, x, env, ctx, snapshot, params.constraints, spec.dt,
             spec.horizon_steps, spec.integrator, spec.unroll)
     zoh = spec.policy_hold == "zoh"
+    H_row = None                                   # the H_T the rows are built on: H, or against the grown obstacles
     if spec.cbf_condition == "sampled":
         u_chk = jnp.clip(u_nom_clean, params.u_min, params.u_max)
         H, H_next, dH_next, xs, u_pol, H_chk = library_values_and_step_derivatives(
             *args, zoh=zoh, u_check=u_chk, tangent_layout=spec.resolved_tangent_layout())
-        # Secant check at the nominal: where the linear model over-predicts H_next(u_nom), tilt it
-        # along d = u_nom - pi(x) so it is exact at both ends (never made more optimistic).
-        d = u_chk[None, :] - u_pol                                         # (P, m)
-        lin = H_next + jnp.sum(dH_next * d, axis=1)
-        gap = jnp.minimum(H_chk - lin, 0.0)
-        dd = jnp.sum(d * d, axis=1)
-        dH_next = dH_next + jnp.where(dd > 1e-12, gap / jnp.where(dd > 1e-12, dd, 1.0), 0.0)[:, None] * d
-        a = dH_next / spec.dt                                              # (P, m)
-        lfh = (H_next - H - jnp.sum(dH_next * u_pol, axis=1)) / spec.dt    # (P,)
+        a, lfh = sampled_row(H, H_next, dH_next, u_pol, H_chk, u_chk, spec.dt)     # (P, m), (P,)
+        if spec.moving_obstacle_margin > 0:
+            # the rows (QP, volumes) from the rollouts against the grown moving obstacles; H stays certification's
+            grown = moving_margin_snapshot(snapshot, spec.moving_obstacle_margin)
+            H_row, Hq_next, dHq_next, _, _, Hq_chk = library_values_and_step_derivatives(
+                *args[:6], grown, *args[7:], zoh=zoh, u_check=u_chk, tangent_layout=spec.resolved_tangent_layout())
+            a, lfh = sampled_row(H_row, Hq_next, dHq_next, u_pol, Hq_chk, u_chk, spec.dt)
         grad_H = jnp.full((H.shape[0], x.shape[0]), jnp.nan, dtype=x.dtype)
     elif spec.gradient == "lie":
         H, a, lfh, xs, u_pol = library_values_and_lie_derivatives(*args, zoh=zoh)
@@ -150,7 +183,9 @@ def analyze(spec: FilterSpec, params: FilterParams, x, snapshot: Snapshot, u_nom
         a = grad_H @ G                              # (P, m) = (g^T grad H)^T
         lfh = grad_H @ f + dH_dt                    # dH_dt != 0 only for moving obstacles
     order = jnp.asarray(lib.order)
+    H_row = H if H_row is None else H_row
     H, grad_H, a, lfh, xs, u_pol = H[order], grad_H[order], a[order], lfh[order], xs[order], u_pol[order]
+    H_row = H_row[order]
     any_safe = jnp.any(H > 0)
     if spec.uncertified_selection == "latest_violation":
         # only evaluated when nothing is certified (under vmap both branches run)
@@ -166,7 +201,7 @@ def analyze(spec: FilterSpec, params: FilterParams, x, snapshot: Snapshot, u_nom
         xs = xs[:, :, jnp.asarray(model.position_indices)]
     # (P,): K_cbf = {u : a . u >= b} (eq. 11), tightened by barrier_margin: the sampled closed loop
     # then settles at H ~ eps instead of creeping a few O(dt^2) below 0 and losing certification.
-    b = -params.alphas * (H - params.barrier_margin) - lfh
+    b = -params.alphas * (H_row - params.barrier_margin) - lfh
     safe = H > 0
     vol = jnp.where(safe, admissible_fraction(a, b, params.u_min, params.u_max), 0.0)
     any_safe = jnp.any(safe)
@@ -177,7 +212,7 @@ def analyze(spec: FilterSpec, params: FilterParams, x, snapshot: Snapshot, u_nom
     status = jnp.where(bad_input, jnp.where(x_ok, int(Status.NONFINITE_SNAPSHOT), int(Status.NONFINITE_STATE)),
                        jnp.where(~nom_ok, int(Status.NONFINITE_NOMINAL),
                                  jnp.where(any_safe, int(Status.OK), int(Status.NO_SAFE_POLICY))))
-    return Analysis(H, grad_H, safe, vol, sel, u_pol, a, b, lfh, u_nom_eff, status, bad_input, xs)
+    return Analysis(H, grad_H, safe, vol, sel, u_pol, a, b, lfh, u_nom_eff, status, bad_input, xs, H_row)
 
 
 def finalize(params: FilterParams, an: Analysis, u_qp, feasible, verify_scale=1.0):
@@ -242,18 +277,15 @@ def verify_step(spec: FilterSpec, params: FilterParams, an: Analysis, x, snapsho
     cands = jnp.clip(pi[None, :] + lam[:, None] * (u_qp - pi)[None, :], params.u_min, params.u_max)   # (C, m)
     xc, snap, env, ctx = _context(spec, params, x, snapshot, u_nom, plan, plan_len, path, path_len)
     # the selected policy's row of every group (one scan for all groups; only the group holding it counts)
-    ones, holds = [], []
-    for g, gp in zip(lib.groups, params.policy_params):
-        here = jnp.asarray(g.indices) == sel
-        j = jnp.argmax(here)
-        ones.append(jax.tree_util.tree_map(lambda a, j=j: jax.lax.dynamic_slice_in_dim(a, j, 1), gp))
-        holds.append(jnp.any(here))
+    ones, holds = selected_rows(lib, params, sel)
+    if spec.moving_obstacle_margin > 0:         # the QP's condition was built against the grown moving obstacles
+        snap = moving_margin_snapshot(snap, spec.moving_obstacle_margin)
     hn = held_input_next_values(model, lib.groups, tuple(ones), xc, cands, env, ctx, snap, params.constraints,
                                 spec.dt, spec.horizon_steps, spec.integrator, VERIFY_UNROLL,
                                 spec.policy_hold == "zoh")                       # hn: (groups, C)
-    h_next = jnp.sum(jnp.where(jnp.asarray(holds)[:, None], hn, 0.0), axis=0)
+    h_next = jnp.sum(jnp.where(holds[:, None], hn, 0.0), axis=0)
     eps = params.barrier_margin
-    need = (1.0 - params.alphas[sel] * spec.dt) * (an.H[sel] - eps) + eps
+    need = (1.0 - params.alphas[sel] * spec.dt) * (an.H_row[sel] - eps) + eps
     ok = h_next >= need
     pick = jnp.where(jnp.any(ok), jnp.argmax(ok), jnp.argmax(h_next))     # BACKTRACK is in decreasing l
     return cands[pick], jnp.where(jnp.any(ok), lam[pick], -1.0)
