@@ -126,7 +126,7 @@ class FilterSpec:
     verify_step: bool = False
     rollout_output: str = "states"
     uncertified_selection: str = "largest_h"
-    moving_obstacle_margin: float = 0.0     # m: the QP's extra margin from moving obstacles (pl_cbf.moving_margin_row)
+    moving_obstacle_margin: float = 0.0     # m: every moving obstacle grown by this (pl_cbf.moving_margin_snapshot)
 
     def resolved_tangent_layout(self) -> str:
         """'rows', 'vmap', 'reverse' or 'forward' (rollout.library_values_and_step_derivatives); 'auto':
@@ -169,8 +169,6 @@ class FilterSpec:
                              f"(known: {list(UNCERTIFIED_SELECTIONS)})")
         if not (np.isfinite(self.moving_obstacle_margin) and self.moving_obstacle_margin >= 0):
             raise ValueError(f"moving_obstacle_margin: must be a finite number >= 0, got {self.moving_obstacle_margin!r}")
-        if self.moving_obstacle_margin > 0 and self.cbf_condition != "sampled":
-            raise ValueError("moving_obstacle_margin: needs cbf_condition 'sampled'")
         if self.tangent_layout not in TANGENT_LAYOUTS:
             raise ValueError(f"tangent_layout: unknown '{self.tangent_layout}' (known: {list(TANGENT_LAYOUTS)})")
         if self.qp_backend not in QP_BACKENDS:

@@ -107,8 +107,6 @@ class Analysis(NamedTuple):
     status: jnp.ndarray       # status before the QP
     bad_input: jnp.ndarray    # state or snapshot non-finite
     rollouts: jnp.ndarray
-    H_row: jnp.ndarray        # (P,) the H_T the rows a, b are built on: H, or with moving_obstacle_margin the
-                              # rollouts' against the grown moving obstacles (moving_margin_snapshot)
 
 
 def sampled_row(H, H_next, dH_next, u_pol, H_chk, u_chk, dt):
@@ -157,22 +155,17 @@ def analyze(spec: FilterSpec, params: FilterParams, x, snapshot: Snapshot, u_nom
         nom_ok = nom_ok & jnp.all(jnp.isfinite(path))
     bad_input = ~(x_ok & snap_ok)
     x, snapshot, env, ctx = _context(spec, params, x, snapshot, u_nom, plan, plan_len, path, path_len)
+    if spec.moving_obstacle_margin > 0:         # every moving obstacle grown: certification, rows, QP alike
+        snapshot = moving_margin_snapshot(snapshot, spec.moving_obstacle_margin)
     u_nom_clean = ctx.u_nom
     args = (model, lib.groups, params.policy_params, x, env, ctx, snapshot, params.constraints, spec.dt,
             spec.horizon_steps, spec.integrator, spec.unroll)
     zoh = spec.policy_hold == "zoh"
-    H_row = None                                   # the H_T the rows are built on: H, or against the grown obstacles
     if spec.cbf_condition == "sampled":
         u_chk = jnp.clip(u_nom_clean, params.u_min, params.u_max)
         H, H_next, dH_next, xs, u_pol, H_chk = library_values_and_step_derivatives(
             *args, zoh=zoh, u_check=u_chk, tangent_layout=spec.resolved_tangent_layout())
         a, lfh = sampled_row(H, H_next, dH_next, u_pol, H_chk, u_chk, spec.dt)     # (P, m), (P,)
-        if spec.moving_obstacle_margin > 0:
-            # the rows (QP, volumes) from the rollouts against the grown moving obstacles; H stays certification's
-            grown = moving_margin_snapshot(snapshot, spec.moving_obstacle_margin)
-            H_row, Hq_next, dHq_next, _, _, Hq_chk = library_values_and_step_derivatives(
-                *args[:6], grown, *args[7:], zoh=zoh, u_check=u_chk, tangent_layout=spec.resolved_tangent_layout())
-            a, lfh = sampled_row(H_row, Hq_next, dHq_next, u_pol, Hq_chk, u_chk, spec.dt)
         grad_H = jnp.full((H.shape[0], x.shape[0]), jnp.nan, dtype=x.dtype)
     elif spec.gradient == "lie":
         H, a, lfh, xs, u_pol = library_values_and_lie_derivatives(*args, zoh=zoh)
@@ -183,9 +176,7 @@ def analyze(spec: FilterSpec, params: FilterParams, x, snapshot: Snapshot, u_nom
         a = grad_H @ G                              # (P, m) = (g^T grad H)^T
         lfh = grad_H @ f + dH_dt                    # dH_dt != 0 only for moving obstacles
     order = jnp.asarray(lib.order)
-    H_row = H if H_row is None else H_row
     H, grad_H, a, lfh, xs, u_pol = H[order], grad_H[order], a[order], lfh[order], xs[order], u_pol[order]
-    H_row = H_row[order]
     any_safe = jnp.any(H > 0)
     if spec.uncertified_selection == "latest_violation":
         # only evaluated when nothing is certified (under vmap both branches run)
@@ -201,7 +192,7 @@ def analyze(spec: FilterSpec, params: FilterParams, x, snapshot: Snapshot, u_nom
         xs = xs[:, :, jnp.asarray(model.position_indices)]
     # (P,): K_cbf = {u : a . u >= b} (eq. 11), tightened by barrier_margin: the sampled closed loop
     # then settles at H ~ eps instead of creeping a few O(dt^2) below 0 and losing certification.
-    b = -params.alphas * (H_row - params.barrier_margin) - lfh
+    b = -params.alphas * (H - params.barrier_margin) - lfh
     safe = H > 0
     vol = jnp.where(safe, admissible_fraction(a, b, params.u_min, params.u_max), 0.0)
     any_safe = jnp.any(safe)
@@ -212,7 +203,7 @@ def analyze(spec: FilterSpec, params: FilterParams, x, snapshot: Snapshot, u_nom
     status = jnp.where(bad_input, jnp.where(x_ok, int(Status.NONFINITE_SNAPSHOT), int(Status.NONFINITE_STATE)),
                        jnp.where(~nom_ok, int(Status.NONFINITE_NOMINAL),
                                  jnp.where(any_safe, int(Status.OK), int(Status.NO_SAFE_POLICY))))
-    return Analysis(H, grad_H, safe, vol, sel, u_pol, a, b, lfh, u_nom_eff, status, bad_input, xs, H_row)
+    return Analysis(H, grad_H, safe, vol, sel, u_pol, a, b, lfh, u_nom_eff, status, bad_input, xs)
 
 
 def finalize(params: FilterParams, an: Analysis, u_qp, feasible, verify_scale=1.0):
@@ -278,14 +269,14 @@ def verify_step(spec: FilterSpec, params: FilterParams, an: Analysis, x, snapsho
     xc, snap, env, ctx = _context(spec, params, x, snapshot, u_nom, plan, plan_len, path, path_len)
     # the selected policy's row of every group (one scan for all groups; only the group holding it counts)
     ones, holds = selected_rows(lib, params, sel)
-    if spec.moving_obstacle_margin > 0:         # the QP's condition was built against the grown moving obstacles
+    if spec.moving_obstacle_margin > 0:         # as in analyze
         snap = moving_margin_snapshot(snap, spec.moving_obstacle_margin)
     hn = held_input_next_values(model, lib.groups, tuple(ones), xc, cands, env, ctx, snap, params.constraints,
                                 spec.dt, spec.horizon_steps, spec.integrator, VERIFY_UNROLL,
                                 spec.policy_hold == "zoh")                       # hn: (groups, C)
     h_next = jnp.sum(jnp.where(holds[:, None], hn, 0.0), axis=0)
     eps = params.barrier_margin
-    need = (1.0 - params.alphas[sel] * spec.dt) * (an.H_row[sel] - eps) + eps
+    need = (1.0 - params.alphas[sel] * spec.dt) * (an.H[sel] - eps) + eps
     ok = h_next >= need
     pick = jnp.where(jnp.any(ok), jnp.argmax(ok), jnp.argmax(h_next))     # BACKTRACK is in decreasing l
     return cands[pick], jnp.where(jnp.any(ok), lam[pick], -1.0)

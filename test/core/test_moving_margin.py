@@ -1,9 +1,8 @@
-"""moving_obstacle_margin: the QP's reserve from moving obstacles (methods/pl_cbf.py, analyze).
+"""moving_obstacle_margin: every moving obstacle's radius grown by the margin (methods/pl_cbf.py,
+moving_margin_snapshot), in certification, the rows and the QP alike; rows at rest keep theirs.
 
-The rows a . u >= b (the QP's and the volumes') are built from the rollouts against the snapshot with
-every moving obstacle's radius grown by the margin; certification (H_T > 0) keeps the true radii.
-References: the unchanged filter (margin 0) on a snapshot grown by hand, its row solved by the
-independent 2-D QP of test_filter.py."""
+References: H_T by hand for a robot at rest, and the unchanged filter (margin 0) on a snapshot grown by
+hand, whose rows and command test_filter.py checks against an independent QP and volume."""
 import numpy as np
 import pytest
 
@@ -11,8 +10,6 @@ from plcbf_ros.config import ConfigError, load_filter
 from plcbf_ros.core.snapshot import make_snapshot
 from plcbf_ros.methods.pl_cbf import moving_margin_snapshot
 from plcbf_ros.scenarios.double_integrator import GoToGoalPlanner
-
-from test_filter import clipped_fraction, qp_on_segment
 
 CONFIG = "config/double_integrator.yaml"
 MARGIN = 0.4
@@ -43,50 +40,39 @@ def test_the_snapshot_grows_the_moving_rows_only():
     np.testing.assert_array_equal(np.asarray(grown.obstacles)[:, :6], np.asarray(snap(rows).obstacles)[:, :6])
 
 
-def test_certification_keeps_the_true_radii(filters):
+def test_hand_worked_H_of_the_stop_policy_at_rest(filters):
+    """At rest, 'stop' stays put: H_T = min over its rollout = the clearance now. A moving obstacle 3 m
+    away (radius 1) moving away at 0.5 m/s and a pillar 4 m away (radius 1), robot radius 0.55:
+    without the margin H = min(3 - 1.55, 4 - 1.55) = 1.45, with 0.4 on the moving one 1.05."""
     plain, margin = filters
-    s = snap([[0.0, 0.0, 0.0, -0.3, 0.05, 0.0, 1.0], [2.0, 2.5, 0.0, 0.0, 0.0, 0.0, 0.8]])
-    for x in states():
-        _, a = plain.step(x, s, PLANNER.command(x))
-        _, b = margin.step(x, s, PLANNER.command(x))
-        for key in ("H", "safe", "u_policy", "rollouts"):
-            np.testing.assert_array_equal(np.asarray(getattr(a, key)), np.asarray(getattr(b, key)), err_msg=key)
+    rows = [[3.0, 0.0, 0.0, 0.5, 0.0, 0.0, 1.0], [0.0, -4.0, 0.0, 0.0, 0.0, 0.0, 1.0]]
+    stop = list(plain.spec.library.names).index("stop")
+    x = np.zeros(4)
+    for filt, want in ((plain, 1.45), (margin, 1.05)):
+        _, info = filt.step(x, snap(rows), np.zeros(2))
+        np.testing.assert_allclose(np.asarray(info.H)[stop], want, rtol=0, atol=1e-12)
+    rows[0][3] = 0.0                                           # the same obstacle at rest: no margin
+    _, info = margin.step(x, snap(rows), np.zeros(2))
+    np.testing.assert_allclose(np.asarray(info.H)[stop], 1.45, rtol=0, atol=1e-12)
 
 
-def test_rows_volumes_and_qp_are_those_against_the_grown_moving_obstacle(filters):
-    """Moving obstacle ahead: LgH, LfH and the volumes equal the plain filter's on the hand-grown snapshot,
-    the selection is the largest of those volumes among the policies certified with the TRUE radii, and the
-    command is the QP (the independent 2-D solver of test_filter.py) of the selected row."""
+def test_everything_is_the_plain_filter_on_the_grown_snapshot(filters):
+    """A moving obstacle ahead and a pillar: H, rows, volumes, selection and command equal the plain
+    filter's with the moving obstacle's radius grown by hand, and the margin changes the command."""
     plain, margin = filters
-    row = [0.0, 0.0, 0.0, -0.3, 0.05, 0.0, 1.0]
-    grown_row = row[:6] + [row[6] + MARGIN]
-    lo, hi = np.asarray(plain.params.u_min), np.asarray(plain.params.u_max)
-    alphas, eps = np.asarray(plain.params.alphas), float(plain.params.barrier_margin)
+    rows = [[0.0, 0.0, 0.0, -0.3, 0.05, 0.0, 1.0], [2.0, 2.5, 0.0, 0.0, 0.0, 0.0, 0.8]]
+    grown = [rows[0][:6] + [rows[0][6] + MARGIN], rows[1]]
     changed = 0
     for x in states():
         u_nom = PLANNER.command(x)
-        u, info = margin.step(x, snap([row]), u_nom)
-        u_plain, true = plain.step(x, snap([row]), u_nom)
-        _, g = plain.step(x, snap([grown_row]), u_nom)
-        for key in ("LgH", "LfH"):
-            np.testing.assert_allclose(np.asarray(getattr(info, key)), np.asarray(getattr(g, key)), rtol=0,
+        u, info = margin.step(x, snap(rows), u_nom)
+        u_ref, ref = plain.step(x, snap(grown), u_nom)
+        for key in ("H", "LgH", "LfH", "volume", "selected", "status"):
+            np.testing.assert_allclose(np.asarray(getattr(info, key)), np.asarray(getattr(ref, key)), rtol=0,
                                        atol=1e-12, err_msg=key)
-        A = np.asarray(g.LgH)
-        B = -alphas * (np.asarray(g.H) - eps) - np.asarray(g.LfH)
-        safe = np.asarray(true.H) > 0
-        vol = [clipped_fraction(A[i], B[i], lo, hi) if safe[i] else 0.0 for i in range(len(safe))]
-        np.testing.assert_allclose(np.asarray(info.volume), vol, rtol=0, atol=1e-9)
-        sel = int(info.selected)
-        if safe.any():
-            best = max(vol)
-            assert safe[sel] and vol[sel] >= best - 1e-9
-        a, b = A[sel], B[sel]
-        u_ref = qp_on_segment(u_nom, a, b, lo, hi)
-        if u_ref is None:                                   # infeasible: the selected policy's own input
-            u_ref = np.clip(np.asarray(info.u_policy)[sel], lo, hi)
-        np.testing.assert_allclose(u, u_ref, rtol=0, atol=1e-9, err_msg=str(x))
-        changed += np.linalg.norm(u - u_plain) > 1e-3
-    assert changed >= 5, changed                            # the margin acts in these states
+        np.testing.assert_allclose(u, u_ref, rtol=0, atol=1e-12)
+        changed += np.linalg.norm(u - plain.step(x, snap(rows), u_nom)[0]) > 1e-3
+    assert changed >= 5, changed
 
 
 def test_an_obstacle_at_rest_gets_no_margin(filters):
@@ -97,9 +83,7 @@ def test_an_obstacle_at_rest_gets_no_margin(filters):
         np.testing.assert_allclose(margin.step(x, s, u_nom)[0], plain.step(x, s, u_nom)[0], rtol=0, atol=1e-12)
 
 
-@pytest.mark.parametrize("bad,match", [({"moving_obstacle_margin": -0.1}, "moving_obstacle_margin"),
-                                       ({"moving_obstacle_margin": 0.5, "cbf_condition": "continuous"},
-                                        "sampled")])
-def test_bad_settings_are_refused_by_name(bad, match):
-    with pytest.raises((ConfigError, ValueError), match=match):
-        load_filter(CONFIG, overrides=bad)
+@pytest.mark.parametrize("value", [-0.1, float("nan")])
+def test_bad_values_are_refused_by_name(value):
+    with pytest.raises((ConfigError, ValueError), match="moving_obstacle_margin"):
+        load_filter(CONFIG, overrides={"moving_obstacle_margin": value})
