@@ -151,11 +151,11 @@ _FILTER = [
     _p("state_upper", list, None, "n values in state order, `null` for none (none: unbounded)", items=float,
        items_none=True),
     _p("barrier_margin", float, 0.0, "the QP keeps H >= this (certification is still H > 0)", live=True, low=0.0),
-    _p("moving_obstacle_margin", float, 0.0, "the QP keeps the selected policy's H_T >= barrier_margin + this from "
-       "moving obstacles (rows with a non-zero velocity) and >= barrier_margin from the rest, a reserve for what "
-       "the sensor has not reported yet; certification and selection use the true radii "
-       "([methods.md](methods.md#a-margin-from-moving-obstacles-moving_obstacle_margin)); pl_cbf / pcbf with "
-       "`cbf_condition: sampled`", low=0.0, unit="m"),
+    _p("moving_obstacle_margin", float, 0.0, "added to the radius of every moving obstacle (a row with a non-zero "
+       "velocity) in certification and the QP alike; rows at rest (a map's pillars) keep theirs, so "
+       "`robot_radius` can stay small against what is known exactly "
+       "([methods.md](methods.md#a-margin-for-moving-obstacles-moving_obstacle_margin)); pl_cbf / pcbf",
+       low=0.0, unit="m"),
     _p("sensing_range", float, 0.0, "your sensor's range (surface distance), 0 = none (every obstacle is in the "
        "snapshot). The filter keeps every rollout clear of what may lie beyond it over its first "
        "`unseen_obstacle_window` ([methods.md](methods.md#limited-sensing-the-sensing-frontier-sensing_range)); the "
