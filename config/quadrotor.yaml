@@ -16,11 +16,15 @@
     alpha: 6.0
     cbf_condition: sampled    # eq. 11 over one held 0.05 s step; needs alpha * dt <= 1
     qp_backend: closed_form
-    barrier_margin: 0.1       # QP keeps H >= 0.1 m (sampled-data gap; certification still H > 0)
+    barrier_margin: 1.0       # QP keeps H >= 1.0 m (certification still H > 0): a reserve for obstacles the
+                              # sensor reports late (they lower H_T by 0.4-2.3 m in one step)
+    moving_obstacle_margin: 0.9   # moving obstacles grown by 0.9 m (they keep 1.4 + 0.9 = 2.3 m, the research
+                              # code's inflation); the pillars, known exactly, only robot_radius (docs/methods.md)
     rollout_output: positions # FilterInfo.rollouts (P, 61, 2): what markers and plots use
     obstacle_box: [2.0, 98.0, 2.0, 98.0]   # dynamic obstacles predicted to bounce off the arena walls (one mirror reflection)
     verify_step: true         # exact rollout check of the QP input, backtracking toward the policy (methods/pl_cbf.py, verify_step); pl_cbf / pcbf only
-    robot_radius: 2.3         # m: 1.0 m airframe + 1.3 m safety margin (research code)
+    robot_radius: 1.4         # m: 1.0 m airframe + 0.4 m (the research code's 2.3 m for everything would close the
+                              # 6 m corridors between pillars to a 1.0 m QP reserve: 2 (2.3 + 1.0) > 6)
     # Limited sensing (sensing_range, unseen_obstacle_*: docs/methods.md, sensing frontier) and
     # uncertified_selection: latest_violation are available but off here: with the previous library on 50
     # seed-0 trials, latest_violation raised collisions from 4 to 12 (docs/reproduce.md, the recommended

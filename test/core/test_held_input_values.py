@@ -16,7 +16,7 @@ from plcbf_ros.models.base import Env
 from plcbf_ros.precision import enable_x64
 
 enable_x64()
-CFG = Path(__file__).resolve().parents[2] / "config" / "quadrotor.yaml"
+CFG = Path(__file__).resolve().parents[2] / "test" / "data" / "quadrotor_reference_setup.yaml"   # one 2.3 m inflation
 PATH = np.array([(10, 10), (30, 10), (30, 30), (31.5, 31.0)], float)
 OBSTACLES = np.array([[40.0, 40.0, 0, 0, 0, 0, 7.0], [24.0, 26.0, 0, -1.5, 0.5, 0, 2.4],
                       [36.0, 25.0, 0, -2.0, 0.0, 0, 2.4]])

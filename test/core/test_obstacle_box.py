@@ -10,7 +10,7 @@ from plcbf_ros.core import constraints
 from plcbf_ros.config import ConfigError, load_filter
 from plcbf_ros.core.snapshot import make_snapshot
 
-CFG = Path(__file__).resolve().parents[2] / "config" / "quadrotor.yaml"
+CFG = Path(__file__).resolve().parents[2] / "test" / "data" / "quadrotor_reference_setup.yaml"   # one 2.3 m inflation
 BOX = (2.0, 98.0, 2.0, 98.0)
 R_ROBOT = 2.3
 

@@ -19,7 +19,7 @@ from plcbf_ros.core.snapshot import make_snapshot
 from plcbf_ros.scenarios.quadrotor import WaypointPlanner
 
 REPO = Path(__file__).resolve().parents[2]
-CFG = REPO / "config" / "quadrotor.yaml"
+CFG = REPO / "test" / "data" / "quadrotor_reference_setup.yaml"   # config/quadrotor.yaml, one 2.3 m inflation
 # the nine warehouse waypoints (quadrotor.md section 4)
 W = np.array([(10, 10), (30, 10), (30, 30), (50, 30), (50, 50), (70, 50), (70, 70), (90, 70), (90, 90)], float)
 

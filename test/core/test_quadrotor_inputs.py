@@ -8,7 +8,7 @@ from plcbf_ros.config import ConfigError, load_filter
 from plcbf_ros.core.snapshot import make_snapshot
 from plcbf_ros.core.status import Status
 
-CFG = Path(__file__).resolve().parents[2] / "config" / "quadrotor.yaml"
+CFG = Path(__file__).resolve().parents[2] / "test" / "data" / "quadrotor_reference_setup.yaml"   # one 2.3 m inflation
 PATH = np.array([[10.0, 10.0], [30.0, 10.0]])
 
 

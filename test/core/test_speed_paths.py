@@ -34,7 +34,7 @@ from plcbf_ros.scenarios.closed_loop import run_episode
 from plcbf_ros.scenarios.quadrotor import WarehouseWorld, WaypointPlanner
 
 REPO = Path(__file__).resolve().parents[2]
-QUAD_CFG = REPO / "config" / "quadrotor.yaml"
+QUAD_CFG = REPO / "test" / "data" / "quadrotor_reference_setup.yaml"   # one 2.3 m inflation
 DI_CFG = REPO / "config" / "double_integrator.yaml"
 
 
@@ -564,7 +564,7 @@ def _one_policy_entry(i):
 
 @pytest.fixture(scope="module")
 def big():
-    """config/quadrotor.yaml as shipped (sampled condition, barrier_margin 0.1, verify_step) with LIB20."""
+    """The reference setup (one 2.3 m inflation, sampled condition, barrier_margin 0.1, verify_step) with LIB20."""
     return load_filter(QUAD_CFG, overrides={"library": LIB20, "sensing_range": 0.0})   # NumPy reference: no frontier
 
 
