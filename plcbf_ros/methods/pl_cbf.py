@@ -141,6 +141,15 @@ def moving_margin_snapshot(snapshot: Snapshot, margin: float) -> Snapshot:
     return snapshot._replace(obstacles=obs.at[:, 6].add(jnp.where(moving, margin, 0.0)))
 
 
+def rollout_clearance(spec: FilterSpec, params: FilterParams, snapshot: Snapshot, xs):
+    """(P,) min over each rollout xs (P, N + 1, n) of h against ``snapshot`` (no sensing frontier): H_T of the
+    same samples for another obstacle set (the uncertified rule with moving_obstacle_margin)."""
+    X = jnp.swapaxes(xs, 0, 1)                                             # (N + 1, P, n)
+    ts = jnp.arange(X.shape[0]) * spec.dt
+    cp = params.constraints._replace(frontier=None)
+    return jnp.min(constraints.h_on_samples(X, ts, snapshot, cp, spec.model.position_indices), axis=0)
+
+
 def analyze(spec: FilterSpec, params: FilterParams, x, snapshot: Snapshot, u_nom, plan, plan_len, path=None,
             path_len=None, previous=None) -> Analysis:
     """Rollouts, H_T and gradients of all policies, volumes and selection (Alg. 1 lines 1-5).
@@ -155,6 +164,7 @@ def analyze(spec: FilterSpec, params: FilterParams, x, snapshot: Snapshot, u_nom
         nom_ok = nom_ok & jnp.all(jnp.isfinite(path))
     bad_input = ~(x_ok & snap_ok)
     x, snapshot, env, ctx = _context(spec, params, x, snapshot, u_nom, plan, plan_len, path, path_len)
+    as_given = snapshot
     if spec.moving_obstacle_margin > 0:         # every moving obstacle grown: certification, rows, QP alike
         snapshot = moving_margin_snapshot(snapshot, spec.moving_obstacle_margin)
     u_nom_clean = ctx.u_nom
@@ -186,6 +196,10 @@ def analyze(spec: FilterSpec, params: FilterParams, x, snapshot: Snapshot, u_nom
         sel_unc = select_uncertified(tv, H, prev, params.uncertified_hysteresis / spec.dt - 1e-9)
     elif spec.uncertified_selection == "held_largest_h":
         sel_unc = select_held(H, jnp.asarray(-1 if previous is None else previous), params.uncertified_h_hysteresis)
+    elif spec.moving_obstacle_margin > 0:
+        # nothing certified: compare the rollouts' clearance with one inflation (the obstacles as given), so a
+        # policy about to enter a pillar's 0.4 m is not preferred to one inside a moving obstacle's extra margin
+        sel_unc = jnp.argmax(jax.lax.cond(any_safe, lambda: H, lambda: rollout_clearance(spec, params, as_given, xs)))
     else:
         sel_unc = jnp.argmax(H)
     if spec.rollout_output == "positions":

@@ -87,3 +87,37 @@ def test_an_obstacle_at_rest_gets_no_margin(filters):
 def test_bad_values_are_refused_by_name(value):
     with pytest.raises((ConfigError, ValueError), match="moving_obstacle_margin"):
         load_filter(CONFIG, overrides={"moving_obstacle_margin": value})
+
+
+def np_clearance(rollouts, rows, robot_r, dt):
+    """(P,) min over each rollout (P, K, >= 2) of ||p - c(t)|| - r - robot_r for rows moving at constant velocity."""
+    t = np.arange(rollouts.shape[1]) * dt
+    out = np.full(rollouts.shape[0], np.inf)
+    for row in rows:
+        c = np.asarray(row[:2])[None, :] + t[:, None] * np.asarray(row[3:5])[None, :]
+        d = np.hypot(*(rollouts[:, :, :2] - c[None]).transpose(2, 0, 1)) - row[6] - robot_r
+        out = np.minimum(out, d.min(axis=1))
+    return out
+
+
+def test_with_nothing_certified_the_policy_with_the_most_clearance_as_given_is_taken(filters):
+    """Nothing certified: the choice is the largest H_T against the obstacles as given (NumPy, from the
+    reported rollouts), not against the grown ones, which would prefer a policy heading into the pillar."""
+    plain, margin = filters
+    R, dt = float(plain.params.constraints.robot_radius), plain.spec.dt
+    pillar = [0.0, 1.75, 0.0, 0.0, 0.0, 0.0, 1.0]
+    uncertified = differs = 0
+    for py in np.linspace(-0.2, 0.3, 6):
+        for vx in (0.4, 0.8):
+            mover = [0.9, py - 1.2, 0.0, -0.6, 0.0, 0.0, 0.6]
+            rows = [pillar, mover]
+            x = np.array([-0.8, py, vx, 0.0])
+            _, info = margin.step(x, snap(rows), PLANNER.command(x))
+            H = np.asarray(info.H)
+            if np.any(H > 0):
+                continue
+            uncertified += 1
+            clear = np_clearance(np.asarray(info.rollouts), rows, R, dt)
+            assert int(info.selected) == int(np.argmax(clear)), (x, clear, H)
+            differs += int(np.argmax(clear)) != int(np.argmax(H))
+    assert uncertified >= 3 and differs >= 1, (uncertified, differs)
