@@ -223,7 +223,8 @@ def build_filter(cfg: dict, base_dir=None, extra_keys=()):
                       qp_solver=v["qp_solver"], gradient=v["gradient"], policy_hold=v["policy_hold"],
                       cbf_condition=v["cbf_condition"], tangent_layout=v["tangent_layout"],
                       verify_step=v["verify_step"], rollout_output=v["rollout_output"],
-                      uncertified_selection=v["uncertified_selection"])
+                      uncertified_selection=v["uncertified_selection"],
+                      rollout_precision=v["rollout_precision"])
     try:
         return methods.build(method, spec, params, options)
     except ValueError as exc:

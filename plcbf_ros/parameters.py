@@ -27,7 +27,7 @@ from pathlib import Path
 from . import methods
 from .core.rollout import INTEGRATORS
 from .methods.base import (CBF_CONDITIONS, GRADIENT_MODES, POLICY_HOLDS, QP_BACKENDS, ROLLOUT_OUTPUTS,
-                           TANGENT_LAYOUTS, UNCERTIFIED_SELECTIONS)
+                           ROLLOUT_PRECISIONS, TANGENT_LAYOUTS, UNCERTIFIED_SELECTIONS)
 from .models import MODELS
 
 # Choices of node parameters (the node layer imports them from here; runtime.py keeps its own MODES and
@@ -139,6 +139,11 @@ _FILTER = [
     _p("tangent_layout", str, "auto", "how the sampled condition's input derivatives are computed, the same "
        "values; `auto` = `forward` (sensitivities carried forward, h evaluated after the rollout scan)",
        choices=TANGENT_LAYOUTS, methods=PL_CBF_OWN),
+    _p("rollout_precision", str, "float64", "arithmetic of the sampled condition's rollouts (`tangent_layout` "
+       "`forward`): `float32` (in a frame centred on the robot for the quadrotor) makes the large-library "
+       "step ~1.5x faster and moves H_T and its input derivatives by float32 rounding (~1e-5 m over the "
+       "quadrotor's horizon); the QP, the secant check and `verify_step` stay float64",
+       choices=ROLLOUT_PRECISIONS, methods=PL_CBF_OWN),
     _p("obstacle_box", list, None, "`[x_lo, x_hi, y_lo, y_hi]` [m]: walls the predicted obstacles bounce off, one "
        "mirror reflection each; an obstacle reported just outside a wall is mirrored too, at most ~2 v dt off; "
        "none: no walls", items=float),

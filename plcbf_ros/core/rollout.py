@@ -25,6 +25,7 @@ from .registry import PolicyContext
 from .snapshot import Snapshot
 
 INTEGRATORS = ("euler", "rk2", "rk4", "exact")
+PRECISIONS = ("float64", "float32")
 
 
 def integrate_step(model: ControlAffineModel, u_of, x, k, env: Env, dt, integrator: str, zoh: bool = True):
@@ -211,7 +212,8 @@ def library_values_and_lie_derivatives(model, groups, group_params, x0, env, ctx
 
 
 def library_values_and_step_derivatives(model, groups, group_params, x0, env, ctx, snapshot, cp, dt, steps,
-                                        integrator, unroll=1, zoh=True, u_check=None, tangent_layout="rows"):
+                                        integrator, unroll=1, zoh=True, u_check=None, tangent_layout="rows",
+                                        precision="float64"):
     """The sampled-data form of eq. 11: values now and one held control period later.
 
     With x_1(u) = x_0 advanced over dt with u held and the policy from x_1 on,
@@ -234,12 +236,23 @@ def library_values_and_step_derivatives(model, groups, group_params, x0, env, ct
     after the scan (_step_derivatives_forward): the fastest at every library size measured
     (bench/filter_step.py; docs/benchmarks.md). Same values; at an exact tie between rollout samples
     'forward' differentiates the earliest, the others average the tied samples' tangents.
+
+    precision: 'float64' (the values above to rounding) or 'float32' ('forward' only; _forward_float32):
+    the rollout, its sensitivities and h in float32, in a frame centred on x0's position where the model
+    is translation-invariant; the outputs are float64 (pi(x_0) recomputed in it), to float32 accuracy.
     """
     m = model.m
     check = u_check is not None
     if tangent_layout == "reverse":
         return _step_derivatives_reverse(model, groups, group_params, x0, env, ctx, snapshot, cp, dt, steps,
                                          integrator, unroll, zoh, u_check)
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision: unknown '{precision}' (known: {list(PRECISIONS)})")
+    if precision == "float32":
+        if tangent_layout != "forward":
+            raise ValueError("precision: 'float32' needs tangent_layout 'forward'")
+        return _forward_float32(model, groups, group_params, x0, env, ctx, snapshot, cp, dt, steps, integrator,
+                                unroll, zoh, u_check)
     if tangent_layout == "forward":
         return _step_derivatives_forward(model, groups, group_params, x0, env, ctx, snapshot, cp, dt, steps,
                                          integrator, unroll, zoh, u_check)
@@ -496,6 +509,57 @@ def _step_derivatives_forward(model, groups, group_params, x0, env, ctx, snapsho
     Xc = jnp.concatenate([t[1] for t in traj], axis=1)                     # (N + 1, P, r)
     Hc = jnp.min(all_sample_values(Xc, cp.state_lower is None)[1], axis=0)
     return H, Hn, dHn, xs, u0, Hc
+
+
+def recentre(model, x0, snapshot: Snapshot, cp: constraints.ConstraintParams, ctx: PolicyContext):
+    """(x0 - s, snapshot, cp, ctx) of the world translated by -s, s = x0's position coordinates (the
+    start at the origin): obstacle centres, walls (obstacle_box), half-plane offsets, state bounds and
+    the nominal path move with it, so every difference the constraints and the policies read is the
+    same. Only for model.translation_invariant (otherwise nothing moves); returns s (n,) too."""
+    pos = jnp.asarray(model.position_indices)
+    d = len(model.position_indices)
+    if not model.translation_invariant:
+        return x0, snapshot, cp, ctx, jnp.zeros_like(x0)
+    sp = x0[pos]
+    s = jnp.zeros_like(x0).at[pos].set(sp)
+    obstacles = jnp.asarray(snapshot.obstacles)
+    snapshot = snapshot._replace(obstacles=obstacles.at[:, :d].add(-sp.astype(obstacles.dtype)))
+    hp = jnp.asarray(cp.halfplanes)
+    cp = cp._replace(halfplanes=hp.at[:, 3].add(-(hp[:, :d] @ sp)))
+    if cp.obstacle_box is not None:
+        cp = cp._replace(obstacle_box=cp.obstacle_box - jnp.repeat(sp[:2], 2))
+    if cp.state_lower is not None:
+        cp = cp._replace(state_lower=cp.state_lower - s, state_upper=cp.state_upper - s)
+    if ctx.path is not None:
+        ctx = ctx._replace(path=ctx.path - sp[:ctx.path.shape[-1]])
+    return x0 - s, snapshot, cp, ctx, s
+
+
+def _as_dtype(tree, dtype):
+    return jax.tree_util.tree_map(
+        lambda a: a.astype(dtype) if hasattr(a, "dtype") and jnp.issubdtype(a.dtype, jnp.floating) else a, tree)
+
+
+def _forward_float32(model, groups, group_params, x0, env, ctx, snapshot, cp, dt, steps, integrator, unroll, zoh,
+                     u_check):
+    """_step_derivatives_forward in float32 (library_values_and_step_derivatives, precision 'float32'):
+    the world recentred on x0's position (recentre), every input cast to float32, the outputs cast back
+    (the rollouts translated back) and pi(x_0) recomputed in x0's dtype (the QP and the secant check then
+    run in float64). Roughly half the float64 time of the scan; H, H_next and the rollouts to float32
+    accuracy (~1e-5 m over the quadrotor's 4 s horizon, test/core/test_speed_paths.py)."""
+    dtype = x0.dtype
+    xr, snap_r, cp_r, ctx_r, s = recentre(model, x0, snapshot, cp, ctx)
+    f32 = _as_dtype((xr, snap_r, cp_r, ctx_r, env, group_params, u_check), jnp.float32)
+    out = _step_derivatives_forward(model, groups, f32[5], f32[0], f32[4], f32[3], f32[1], f32[2], dt, steps,
+                                    integrator, unroll, zoh, f32[6])
+    out = _as_dtype(out, dtype)
+    xs = out[3] + s
+    u_ofs = [clipped_policy(g, ctx) for g in groups]
+    u0 = []
+    for g, u_of, p in zip(groups, u_ofs, group_params):
+        S0 = jax.vmap(lambda pp, g=g: g.init_state(pp, ctx))(p) if g.stateful else None
+        u0.append(jax.vmap(lambda pp, sm, u_of=u_of: u_of(x0, 0, pp, sm)[0])(p, S0))
+    return out[:3] + (xs, jnp.concatenate(u0)) + out[5:]
 
 
 def library_values_and_gradients(model, groups, group_params, x0, env, ctx, snapshot, cp, dt, steps, integrator,

@@ -43,6 +43,9 @@ TANGENT_LAYOUTS = ("auto", "rows", "vmap", "reverse", "forward")
 # FilterInfo.rollouts: the predicted 'states' (P, N + 1, n) or only their 'positions' (P, N + 1, d), which
 # is what markers and plots use (65 quadrotor rollouts: 6x less to copy out of the step every time).
 ROLLOUT_OUTPUTS = ("states", "positions")
+# The arithmetic of the sampled condition's rollouts (tangent_layout 'forward'): 'float64', or 'float32' in a
+# frame centred on the robot (rollout.library_values_and_step_derivatives; H_T to ~1e-5 m, the QP in float64).
+ROLLOUT_PRECISIONS = ("float64", "float32")
 # Which policy PL-CBF applies when none is certified (every H_T <= 0): 'largest_h' (the paper's rule),
 # 'latest_violation' (the one whose rollout first violates a constraint latest, ties by H_T, with
 # hysteresis; methods/pl_cbf.py, select_uncertified), 'held_largest_h' (the largest H_T, the previous
@@ -126,6 +129,7 @@ class FilterSpec:
     verify_step: bool = False
     rollout_output: str = "states"
     uncertified_selection: str = "largest_h"
+    rollout_precision: str = "float64"
 
     def resolved_tangent_layout(self) -> str:
         """'rows', 'vmap', 'reverse' or 'forward' (rollout.library_values_and_step_derivatives); 'auto':
@@ -168,6 +172,11 @@ class FilterSpec:
                              f"(known: {list(UNCERTIFIED_SELECTIONS)})")
         if self.tangent_layout not in TANGENT_LAYOUTS:
             raise ValueError(f"tangent_layout: unknown '{self.tangent_layout}' (known: {list(TANGENT_LAYOUTS)})")
+        if self.rollout_precision not in ROLLOUT_PRECISIONS:
+            raise ValueError(f"rollout_precision: unknown '{self.rollout_precision}' (known: {list(ROLLOUT_PRECISIONS)})")
+        if self.rollout_precision == "float32" and (self.cbf_condition != "sampled"
+                                                    or self.resolved_tangent_layout() != "forward"):
+            raise ValueError("rollout_precision: 'float32' needs cbf_condition 'sampled' and tangent_layout 'forward'")
         if self.qp_backend not in QP_BACKENDS:
             raise ValueError(f"qp_backend: unknown '{self.qp_backend}' (known: {list(QP_BACKENDS)})")
 

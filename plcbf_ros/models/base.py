@@ -47,6 +47,10 @@ class ControlAffineModel:
         vehicle's single speed state V, the planar or 3-D velocity of the others); () if none.
       linear: optional (A, B) NumPy matrices when the model is linear, x' = A x + B u (f = A x,
         g = B); enables the exact zero-order-hold integrator ('exact').
+      translation_invariant: True when the dynamics and every policy registered for the model read the
+        position coordinates only through differences (with the obstacles, the nominal path, the
+        walls): the float32 rollout (rollout_dtype) then runs in a frame centred on the start position,
+        so that the positions keep float32's relative precision near the robot.
     """
 
     name: str
@@ -60,6 +64,7 @@ class ControlAffineModel:
     project: Callable = _identity_projection
     velocity_indices: tuple = ()
     linear: tuple | None = dataclasses.field(default=None, compare=False, repr=False)
+    translation_invariant: bool = False
 
     @property
     def n(self) -> int:
@@ -109,3 +114,4 @@ def zoh_matrices(A, B, dt: float):
     A = np.ascontiguousarray(A, dtype=np.float64)
     B = np.ascontiguousarray(B, dtype=np.float64)
     return _zoh_cached(A.tobytes(), B.tobytes(), A.shape[0], B.shape[1], float(dt))
+

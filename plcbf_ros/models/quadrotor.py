@@ -105,4 +105,5 @@ def quadrotor(**params) -> ControlAffineModel:
         position_indices=(IX, IY),
         velocity_indices=(IVX, IVY, IVZ),
         linear=(A, B),
+        translation_invariant=True,     # A has no position columns; the policies read p - path, p - c only
     )

@@ -748,3 +748,129 @@ def test_verify_step_config_errors():
     # without it the same configurations load
     for overrides in ({"cbf_condition": "continuous"}, {"qp_backend": "osqp"}):
         assert not load_filter(QUAD_CFG, overrides=dict(overrides, library_count=4, verify_step=False)).spec.verify_step
+
+
+# ================================================================ 5. rollout_precision float32 (recentred)
+# The held-step setup of section 2 moved far from the origin (where float32 positions lose the most):
+# the states, the pillars, the movers and the path shifted by FAR_SHIFT, the movers bouncing off the
+# configured walls [2, 98]^2 (the NumPy reference mirrors them too).
+FAR_SHIFT = np.array([58.0, 61.0])
+F32_ATOL = 1e-5            # m: H, H_next, H_next(u_check), rollouts of the float32 rollout vs float64
+
+
+def _shifted(rows):
+    out = np.array(rows, float)
+    out[:, 0:2] += FAR_SHIFT
+    return out
+
+
+def _f32_setup():
+    filt = load_filter(QUAD_CFG, overrides={"library_file": "quadrotor_library_stop.yaml", "library_count": 3,
+                                            "sensing_range": 0.0, "rollout_precision": "float32"})
+    spec, params = filt.spec, filt.params
+    assert spec.rollout_precision == "float32" and spec.model.translation_invariant
+    laws = [("heading", 2 * math.pi * i / 3) for i in range(3)] + [("stop",), ("waypoint",)]
+    return filt, laws
+
+
+def test_float32_rollout_matches_numpy_held_step_far_from_origin():
+    """precision 'float32': H, H_next, H_next(u_check) and the rollouts within F32_ATOL of the float64 NumPy
+    held step, pi(x0) to 1e-10 (recomputed in float64), dH_next against central differences within
+    float32 accuracy where the active term does not switch."""
+    filt, laws = _f32_setup()
+    spec, params = filt.spec, filt.params
+    obstacles = _shifted(QUAD_OBSTACLES)
+    path = W[:2] + FAR_SHIFT
+    u_nom = np.array([3.0, -2.0, 1.0, 0.5])
+    snap = make_snapshot(obstacles, 1.0, spec.max_obstacles)
+    ctx = _ctx(spec.model, u_nom, path, spec.max_path)
+
+    @jax.jit
+    def run(x, u_check):
+        return library_values_and_step_derivatives(spec.model, spec.library.groups, params.policy_params, x,
+                                                   default_env(), ctx, snap, params.constraints, spec.dt,
+                                                   spec.horizon_steps, spec.integrator, u_check=u_check,
+                                                   tangent_layout="forward", precision="float32")
+    box = _box(filt)
+    assert box is not None
+    checked = total = 0
+    worst = {"H": 0.0, "dH": 0.0}
+    eps = 1e-5
+    for x0 in QUAD_STATES:
+        x0 = x0.copy()
+        x0[0:2] += FAR_SHIFT
+        H, Hn, dHn, xs, u0, Hc = [np.asarray(v) for v in run(jnp.asarray(x0), jnp.asarray(u_nom))]
+        assert H.dtype == np.float64 and dHn.dtype == np.float64
+        for i, law in enumerate(laws):
+            u_pi = np_law(law, x0[None], path)[0]
+            np.testing.assert_allclose(u0[i], u_pi, rtol=0, atol=1e-10)
+            U = np.concatenate([u_pi[None], u_pi + eps * np.eye(4), u_pi - eps * np.eye(4), u_nom[None]])
+            traj = np_quad_rollout(law, x0, U, path)
+            Hr, Hnr, act = np_values(traj, obstacles, box=box)
+            np.testing.assert_allclose(xs[i][:, 0:2], traj[0, :-1, 0:2], rtol=0, atol=F32_ATOL)
+            for got, want in ((H[i], Hr[0]), (Hn[i], Hnr[0]), (Hc[i], Hnr[-1])):
+                assert abs(got - want) <= F32_ATOL, (i, got, want)
+                worst["H"] = max(worst["H"], abs(got - want))
+            total += 1
+            if np.all(act[:9] == act[0]):
+                fd = (Hnr[1:5] - Hnr[5:9]) / (2 * eps)
+                np.testing.assert_allclose(dHn[i], fd, rtol=0, atol=1e-6 * (1 + np.abs(fd).max()))
+                worst["dH"] = max(worst["dH"], float(np.abs(dHn[i] - fd).max()))
+                checked += 1
+    assert checked >= 0.8 * total, (checked, total)
+    print("float32 vs NumPy float64, largest deviations:", worst)
+
+
+def test_recentre_is_exact_in_float64():
+    """rollout.recentre moves the obstacles, the walls, a half-plane, position bounds and the path with the
+    start: the float64 forward values of the recentred world equal those of the original to rounding (the
+    half-plane and the bounds are active: leaving either out changes some H)."""
+    from plcbf_ros.core.rollout import recentre
+
+    filt, _ = _f32_setup()
+    spec, params = filt.spec, filt.params
+    n = spec.model.n
+    snap = make_snapshot(_shifted(QUAD_OBSTACLES), 1.0, spec.max_obstacles)
+    u_nom = np.array([3.0, -2.0, 1.0, 0.5])
+    ctx = _ctx(spec.model, u_nom, W[:2] + FAR_SHIFT, spec.max_path)
+
+    def world(x0, halfplane=True, bounds=True):
+        """y >= y0 - 4 + r (n = (0.2, 1) normalised), x >= x0 - 1.5, y <= y0 + 1, the walls [2, 98]^2."""
+        lo, hi = np.full(n, -np.inf), np.full(n, np.inf)
+        if bounds:
+            lo[0], hi[1] = x0[0] - 1.5, x0[1] + 1.0
+        hp = [[0.2, 1.0, 0.0, 0.2 * x0[0] + x0[1] - 4.0]] if halfplane else None
+        return make_constraint_params(n, QROBOT_R, hp, lo, hi, obstacle_box=[2.0, 98.0, 2.0, 98.0])
+
+    def values(x, sn, c, cx):
+        return library_values_and_step_derivatives(spec.model, spec.library.groups, params.policy_params, x,
+                                                   default_env(), cx, sn, c, spec.dt, spec.horizon_steps,
+                                                   spec.integrator, u_check=jnp.asarray(u_nom),
+                                                   tangent_layout="forward")
+
+    @jax.jit
+    def both(x, cp):
+        xr, sr, cr, cxr, s = recentre(spec.model, x, snap, cp, ctx)
+        out = values(xr, sr, cr, cxr)
+        return values(x, snap, cp, ctx), out[:3] + (out[3] + s,) + out[4:], s
+
+    active = {"halfplane": 0, "bounds": 0}
+    for x0 in QUAD_STATES:
+        x0 = x0.copy()
+        x0[0:2] += FAR_SHIFT
+        ref, moved, s = both(jnp.asarray(x0), world(x0))
+        np.testing.assert_array_equal(np.asarray(s)[0:2], x0[0:2])
+        for a, b, what in zip(ref, moved, ("H", "H_next", "dH_next", "rollouts", "u0", "H_next(u_check)")):
+            np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=0, atol=1e-9, err_msg=what)
+        for key, cp in (("halfplane", world(x0, halfplane=False)), ("bounds", world(x0, bounds=False))):
+            active[key] += int(np.sum(np.abs(np.asarray(both(jnp.asarray(x0), cp)[0][0]) - np.asarray(ref[0])) > 1e-3))
+    assert active["halfplane"] >= 1 and active["bounds"] >= 1, active
+
+
+def test_rollout_precision_config_key():
+    filt = load_filter(QUAD_CFG, overrides={"library_file": "quadrotor_library.yaml", "library_count": 4})
+    assert filt.spec.rollout_precision == "float64"
+    with pytest.raises(ConfigError, match=r"^rollout_precision"):
+        load_filter(QUAD_CFG, overrides={"rollout_precision": "float32", "tangent_layout": "rows"})
+    with pytest.raises(ConfigError, match=r"^rollout_precision"):
+        load_filter(QUAD_CFG, overrides={"rollout_precision": "float16"})
