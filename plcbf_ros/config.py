@@ -224,7 +224,7 @@ def build_filter(cfg: dict, base_dir=None, extra_keys=()):
                       cbf_condition=v["cbf_condition"], tangent_layout=v["tangent_layout"],
                       verify_step=v["verify_step"], rollout_output=v["rollout_output"],
                       uncertified_selection=v["uncertified_selection"],
-                      rollout_precision=v["rollout_precision"])
+                      rollout_precision=v["rollout_precision"], policy_chunk=v["policy_chunk"])
     try:
         return methods.build(method, spec, params, options)
     except ValueError as exc:

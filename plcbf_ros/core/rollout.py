@@ -213,7 +213,7 @@ def library_values_and_lie_derivatives(model, groups, group_params, x0, env, ctx
 
 def library_values_and_step_derivatives(model, groups, group_params, x0, env, ctx, snapshot, cp, dt, steps,
                                         integrator, unroll=1, zoh=True, u_check=None, tangent_layout="rows",
-                                        precision="float64"):
+                                        precision="float64", chunk=0):
     """The sampled-data form of eq. 11: values now and one held control period later.
 
     With x_1(u) = x_0 advanced over dt with u held and the policy from x_1 on,
@@ -240,6 +240,9 @@ def library_values_and_step_derivatives(model, groups, group_params, x0, env, ct
     precision: 'float64' (the values above to rounding) or 'float32' ('forward' only; _forward_float32):
     the rollout, its sensitivities and h in float32, in a frame centred on x0's position where the model
     is translation-invariant; the outputs are float64 (pi(x_0) recomputed in it), to float32 accuracy.
+
+    chunk ('forward' only; by_chunks): a policy group of more than chunk policies is rolled out chunk
+    policies at a time, the chunks one after another (0: every policy in one scan). The same values.
     """
     m = model.m
     check = u_check is not None
@@ -252,10 +255,11 @@ def library_values_and_step_derivatives(model, groups, group_params, x0, env, ct
         if tangent_layout != "forward":
             raise ValueError("precision: 'float32' needs tangent_layout 'forward'")
         return _forward_float32(model, groups, group_params, x0, env, ctx, snapshot, cp, dt, steps, integrator,
-                                unroll, zoh, u_check)
+                                unroll, zoh, u_check, chunk)
     if tangent_layout == "forward":
-        return _step_derivatives_forward(model, groups, group_params, x0, env, ctx, snapshot, cp, dt, steps,
-                                         integrator, unroll, zoh, u_check)
+        return by_chunks(lambda gs, ps: _step_derivatives_forward(model, gs, ps, x0, env, ctx, snapshot, cp, dt, steps,
+                                                                  integrator, unroll, zoh, u_check),
+                         groups, group_params, chunk)
     if tangent_layout == "vmap":
         return _step_derivatives_vmapped(model, groups, group_params, x0, env, ctx, snapshot, cp, dt, steps,
                                          integrator, unroll, zoh, u_check)
@@ -540,8 +544,41 @@ def _as_dtype(tree, dtype):
         lambda a: a.astype(dtype) if hasattr(a, "dtype") and jnp.issubdtype(a.dtype, jnp.floating) else a, tree)
 
 
+def by_chunks(run, groups, group_params, chunk: int):
+    """run(groups, group_params) -> a tuple of (P, ...) arrays in concatenated group order, with every group
+    of more than ``chunk`` policies split into chunks of ``chunk`` policies (the last padded with copies of
+    its final policy, dropped again) that run one after another (lax.map: one compiled copy); the groups
+    of at most ``chunk`` run together as before. Per policy the arithmetic is the same; what changes is
+    the working set of each scan step, which for 1024 quadrotor policies (states, m tangents, the u_check
+    start point: ~0.6 MB in float64) leaves the core's cache (0: no chunks)."""
+    sizes = [int(p["_index"].shape[0]) for p in group_params]
+    if not chunk or max(sizes) <= chunk:
+        return run(groups, group_params)
+    parts = {}
+    small = [i for i, G in enumerate(sizes) if G <= chunk]
+    if small:
+        out = run(tuple(groups[i] for i in small), tuple(group_params[i] for i in small))
+        start = 0
+        for i in small:
+            parts[i] = tuple(o[start:start + sizes[i]] for o in out)
+            start += sizes[i]
+    for i, G in enumerate(sizes):
+        if G <= chunk:
+            continue
+        n = -(-G // chunk)
+
+        def split(a, G=G, n=n):
+            a = jnp.asarray(a)
+            if n * chunk > G:
+                a = jnp.concatenate([a, jnp.repeat(a[-1:], n * chunk - G, axis=0)])
+            return a.reshape((n, chunk) + a.shape[1:])
+        out = jax.lax.map(lambda p, g=groups[i]: run((g,), (p,)), jax.tree_util.tree_map(split, group_params[i]))
+        parts[i] = tuple(o.reshape((n * chunk,) + o.shape[2:])[:G] for o in out)
+    return tuple(jnp.concatenate([parts[i][j] for i in range(len(sizes))]) for j in range(len(parts[0])))
+
+
 def _forward_float32(model, groups, group_params, x0, env, ctx, snapshot, cp, dt, steps, integrator, unroll, zoh,
-                     u_check):
+                     u_check, chunk=0):
     """_step_derivatives_forward in float32 (library_values_and_step_derivatives, precision 'float32'):
     the world recentred on x0's position (recentre), every input cast to float32, the outputs cast back
     (the rollouts translated back) and pi(x_0) recomputed in x0's dtype (the QP and the secant check then
@@ -550,8 +587,9 @@ def _forward_float32(model, groups, group_params, x0, env, ctx, snapshot, cp, dt
     dtype = x0.dtype
     xr, snap_r, cp_r, ctx_r, s = recentre(model, x0, snapshot, cp, ctx)
     f32 = _as_dtype((xr, snap_r, cp_r, ctx_r, env, group_params, u_check), jnp.float32)
-    out = _step_derivatives_forward(model, groups, f32[5], f32[0], f32[4], f32[3], f32[1], f32[2], dt, steps,
-                                    integrator, unroll, zoh, f32[6])
+    out = by_chunks(lambda gs, ps: _step_derivatives_forward(model, gs, ps, f32[0], f32[4], f32[3], f32[1], f32[2], dt,
+                                                             steps, integrator, unroll, zoh, f32[6]),
+                    groups, f32[5], chunk)
     out = _as_dtype(out, dtype)
     xs = out[3] + s
     u_ofs = [clipped_policy(g, ctx) for g in groups]

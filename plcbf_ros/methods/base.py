@@ -130,6 +130,7 @@ class FilterSpec:
     rollout_output: str = "states"
     uncertified_selection: str = "largest_h"
     rollout_precision: str = "float64"
+    policy_chunk: int = 64
 
     def resolved_tangent_layout(self) -> str:
         """'rows', 'vmap', 'reverse' or 'forward' (rollout.library_values_and_step_derivatives); 'auto':
@@ -172,6 +173,8 @@ class FilterSpec:
                              f"(known: {list(UNCERTIFIED_SELECTIONS)})")
         if self.tangent_layout not in TANGENT_LAYOUTS:
             raise ValueError(f"tangent_layout: unknown '{self.tangent_layout}' (known: {list(TANGENT_LAYOUTS)})")
+        if not (isinstance(self.policy_chunk, (int, np.integer)) and self.policy_chunk >= 0):
+            raise ValueError(f"policy_chunk: must be an integer >= 0, got {self.policy_chunk!r}")
         if self.rollout_precision not in ROLLOUT_PRECISIONS:
             raise ValueError(f"rollout_precision: unknown '{self.rollout_precision}' (known: {list(ROLLOUT_PRECISIONS)})")
         if self.rollout_precision == "float32" and (self.cbf_condition != "sampled"

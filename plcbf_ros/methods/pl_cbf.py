@@ -131,7 +131,7 @@ def analyze(spec: FilterSpec, params: FilterParams, x, snapshot: Snapshot, u_nom
         u_chk = jnp.clip(u_nom_clean, params.u_min, params.u_max)
         H, H_next, dH_next, xs, u_pol, H_chk = library_values_and_step_derivatives(
             *args, zoh=zoh, u_check=u_chk, tangent_layout=spec.resolved_tangent_layout(),
-            precision=spec.rollout_precision)
+            precision=spec.rollout_precision, chunk=spec.policy_chunk)
         # Secant check at the nominal: where the linear model over-predicts H_next(u_nom), tilt it
         # along d = u_nom - pi(x) so it is exact at both ends (never made more optimistic).
         d = u_chk[None, :] - u_pol                                         # (P, m)

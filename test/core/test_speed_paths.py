@@ -874,3 +874,37 @@ def test_rollout_precision_config_key():
         load_filter(QUAD_CFG, overrides={"rollout_precision": "float32", "tangent_layout": "rows"})
     with pytest.raises(ConfigError, match=r"^rollout_precision"):
         load_filter(QUAD_CFG, overrides={"rollout_precision": "float16"})
+
+
+# ================================================================ 6. policy_chunk (rollout.by_chunks)
+def test_policy_chunks_match_one_scan_and_numpy(big):
+    """LIB20 with policy_chunk 4: the 18 headings run as 5 chunks of 4 (the last padded with 2 copies), the
+    stop and waypoint groups in their own scan; FilterInfo equals the one-scan filter's (policy_chunk 64,
+    the default: no group is larger) to 1e-10, and the NumPy held step (H, rollouts, H_next(pi))."""
+    chunked = load_filter(QUAD_CFG, overrides={"library": LIB20, "sensing_range": 0.0, "policy_chunk": 4})
+    assert chunked.spec.policy_chunk == 4 and big.spec.policy_chunk == 64
+    assert [len(g.indices) for g in chunked.spec.library.groups] == [1, 18, 1]
+    path = W[:3]
+    u_nom = np.array([2.0, -1.0, 0.5, 3.0])
+    snap = make_snapshot(QUAD_OBSTACLES, 1.0, chunked.spec.max_obstacles)
+    for x0 in BIG_STATES:
+        _, info = chunked.step(x0, snap, u_nom, None, path)
+        _, ref = big.step(x0, snap, u_nom, None, path)
+        for what in ("H", "LgH", "LfH", "u_policy", "rollouts", "volume"):
+            np.testing.assert_allclose(getattr(info, what), getattr(ref, what), rtol=0, atol=1e-10, err_msg=what)
+        assert int(info.selected) == int(ref.selected)
+        for i, law in enumerate(LAWS20):
+            u_pi = np_law(law, x0[None], path)[0]
+            np.testing.assert_allclose(info.u_policy[i], u_pi, rtol=0, atol=1e-10)
+            traj = np_quad_rollout(law, x0, u_pi[None], path)
+            H, Hn, _ = np_values(traj, QUAD_OBSTACLES, box=_box(chunked))
+            np.testing.assert_allclose(info.rollouts[i], _as_reported(info.rollouts, traj[0, :-1]), rtol=0, atol=1e-9)
+            assert info.H[i] == pytest.approx(H[0], abs=1e-9)
+            assert info.H[i] + QDT * (info.LfH[i] + info.LgH[i] @ u_pi) == pytest.approx(Hn[0], abs=1e-9)
+
+
+def test_policy_chunk_config_key():
+    assert load_filter(QUAD_CFG, overrides={"library_count": 4}).spec.policy_chunk == 64
+    assert load_filter(QUAD_CFG, overrides={"library_count": 4, "policy_chunk": 0}).spec.policy_chunk == 0
+    with pytest.raises(ConfigError, match=r"^policy_chunk"):
+        load_filter(QUAD_CFG, overrides={"library_count": 4, "policy_chunk": -1})
