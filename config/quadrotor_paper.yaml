@@ -12,6 +12,7 @@
     horizon: 4.0              # s (80 steps)
     dt: 0.05
     integrator: exact         # zero-order-hold matrix exponential of the linear model (exact for held inputs)
+    unroll: 3                 # lax.scan unroll of the rollouts: ~12 % faster at P = 65 to 1025 (docs/benchmarks.md)
     alpha: 6.0
     cbf_condition: sampled    # eq. 11 over one held 0.05 s step; needs alpha * dt <= 1
     qp_backend: closed_form

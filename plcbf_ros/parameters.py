@@ -144,7 +144,7 @@ _FILTER = [
        "step ~1.5x faster and moves H_T and its input derivatives by float32 rounding (~1e-5 m over the "
        "quadrotor's horizon); the QP, the secant check and `verify_step` stay float64",
        choices=ROLLOUT_PRECISIONS, methods=PL_CBF_OWN),
-    _p("policy_chunk", int, 64, "sampled condition, `tangent_layout` `forward`: a policy type with more policies is "
+    _p("policy_chunk", int, 32, "sampled condition, `tangent_layout` `forward`: a policy type with more policies is "
        "rolled out this many at a time, one chunk after another (the same values; a smaller working set per "
        "scan step); 0 = all at once", low=0, methods=PL_CBF_OWN),
     _p("obstacle_box", list, None, "`[x_lo, x_hi, y_lo, y_hi]` [m]: walls the predicted obstacles bounce off, one "

@@ -130,7 +130,7 @@ class FilterSpec:
     rollout_output: str = "states"
     uncertified_selection: str = "largest_h"
     rollout_precision: str = "float64"
-    policy_chunk: int = 64
+    policy_chunk: int = 32
 
     def resolved_tangent_layout(self) -> str:
         """'rows', 'vmap', 'reverse' or 'forward' (rollout.library_values_and_step_derivatives); 'auto':

@@ -879,10 +879,10 @@ def test_rollout_precision_config_key():
 # ================================================================ 6. policy_chunk (rollout.by_chunks)
 def test_policy_chunks_match_one_scan_and_numpy(big):
     """LIB20 with policy_chunk 4: the 18 headings run as 5 chunks of 4 (the last padded with 2 copies), the
-    stop and waypoint groups in their own scan; FilterInfo equals the one-scan filter's (policy_chunk 64,
+    stop and waypoint groups in their own scan; FilterInfo equals the one-scan filter's (policy_chunk 32,
     the default: no group is larger) to 1e-10, and the NumPy held step (H, rollouts, H_next(pi))."""
     chunked = load_filter(QUAD_CFG, overrides={"library": LIB20, "sensing_range": 0.0, "policy_chunk": 4})
-    assert chunked.spec.policy_chunk == 4 and big.spec.policy_chunk == 64
+    assert chunked.spec.policy_chunk == 4 and big.spec.policy_chunk == 32
     assert [len(g.indices) for g in chunked.spec.library.groups] == [1, 18, 1]
     path = W[:3]
     u_nom = np.array([2.0, -1.0, 0.5, 3.0])
@@ -904,7 +904,7 @@ def test_policy_chunks_match_one_scan_and_numpy(big):
 
 
 def test_policy_chunk_config_key():
-    assert load_filter(QUAD_CFG, overrides={"library_count": 4}).spec.policy_chunk == 64
+    assert load_filter(QUAD_CFG, overrides={"library_count": 4}).spec.policy_chunk == 32
     assert load_filter(QUAD_CFG, overrides={"library_count": 4, "policy_chunk": 0}).spec.policy_chunk == 0
     with pytest.raises(ConfigError, match=r"^policy_chunk"):
         load_filter(QUAD_CFG, overrides={"library_count": 4, "policy_chunk": -1})
