@@ -141,8 +141,9 @@ _FILTER = [
        choices=TANGENT_LAYOUTS, methods=PL_CBF_OWN),
     _p("rollout_precision", str, "float64", "arithmetic of the sampled condition's rollouts (`tangent_layout` "
        "`forward`): `float32` (in a frame centred on the robot for the quadrotor) makes the large-library "
-       "step ~1.5x faster and moves H_T and its input derivatives by float32 rounding (~1e-5 m over the "
-       "quadrotor's horizon); the QP, the secant check and `verify_step` stay float64",
+       "step ~1.4x faster and moves H_T and H_next by float32 rounding (~1e-5 m over the quadrotor's "
+       "horizon) and, where two rollout samples nearly tie for the minimum, the input derivative to the "
+       "other sample's; the QP, the secant check and `verify_step` stay float64",
        choices=ROLLOUT_PRECISIONS, methods=PL_CBF_OWN),
     _p("policy_chunk", int, 32, "sampled condition, `tangent_layout` `forward`: a policy type with more policies is "
        "rolled out this many at a time, one chunk after another (the same values; a smaller working set per "

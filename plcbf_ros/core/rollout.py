@@ -12,7 +12,9 @@ than a vmap over jvp(scan): measured 1.7x faster for the 8-state vehicle (XLA ke
 body). The sampled condition's input derivatives (library_values_and_step_derivatives) default to
 tangent_layout 'forward': the scan carries only the dynamics, the policies and the m input
 sensitivities, and h is evaluated for all samples after it (constraints.h_on_samples), differentiated
-at the minimising sample only.
+at the minimising sample only. With 'forward', a policy group larger than the chunk size (policy_chunk)
+is rolled out in chunks one after another (by_chunks: the scan's working set stays in the core's cache),
+and precision 'float32' runs the rollout in float32 in a frame centred on the robot (recentre).
 """
 from __future__ import annotations
 
