@@ -215,7 +215,7 @@ def library_values_and_lie_derivatives(model, groups, group_params, x0, env, ctx
 
 def library_values_and_step_derivatives(model, groups, group_params, x0, env, ctx, snapshot, cp, dt, steps,
                                         integrator, unroll=1, zoh=True, u_check=None, tangent_layout="rows",
-                                        precision="float64", chunk=0):
+                                        precision="float64", chunk=0, positions_only=False):
     """The sampled-data form of eq. 11: values now and one held control period later.
 
     With x_1(u) = x_0 advanced over dt with u held and the policy from x_1 on,
@@ -245,6 +245,8 @@ def library_values_and_step_derivatives(model, groups, group_params, x0, env, ct
 
     chunk ('forward' only; by_chunks): a policy group of more than chunk policies is rolled out chunk
     policies at a time, the chunks one after another (0: every policy in one scan). The same values.
+    positions_only ('forward' only): where h reads the positions alone (no state bounds), the scan keeps
+    only the rollouts' positions and the rollouts returned are (P, N + 1, d) positions; the same values.
     """
     m = model.m
     check = u_check is not None
@@ -257,10 +259,11 @@ def library_values_and_step_derivatives(model, groups, group_params, x0, env, ct
         if tangent_layout != "forward":
             raise ValueError("precision: 'float32' needs tangent_layout 'forward'")
         return _forward_float32(model, groups, group_params, x0, env, ctx, snapshot, cp, dt, steps, integrator,
-                                unroll, zoh, u_check, chunk)
+                                unroll, zoh, u_check, chunk, positions_only)
     if tangent_layout == "forward":
         return by_chunks(lambda gs, ps: _step_derivatives_forward(model, gs, ps, x0, env, ctx, snapshot, cp, dt, steps,
-                                                                  integrator, unroll, zoh, u_check),
+                                                                  integrator, unroll, zoh, u_check,
+                                                                  positions_only),
                          groups, group_params, chunk)
     if tangent_layout == "vmap":
         return _step_derivatives_vmapped(model, groups, group_params, x0, env, ctx, snapshot, cp, dt, steps,
@@ -403,7 +406,7 @@ def held_input_next_values(model, groups, group_params, x0, U, env, ctx, snapsho
 
 
 def _step_derivatives_forward(model, groups, group_params, x0, env, ctx, snapshot, cp, dt, steps, integrator,
-                              unroll, zoh, u_check):
+                              unroll, zoh, u_check, positions_only=False):
     """library_values_and_step_derivatives with tangent_layout 'forward' (same outputs): the input
     sensitivities are propagated forward with the rollout and h is evaluated after the scan.
 
@@ -416,12 +419,14 @@ def _step_derivatives_forward(model, groups, group_params, x0, env, ctx, snapsho
     constraints.h (at an exact tie between samples the earliest is used). The scan body holds the
     dynamics and the policies alone; every h(x_k, k dt) of the 2 start points (the policy's own first
     input, the held u_check) is one vectorised evaluation of (N + 1) x P x 2 samples after it. Without
-    state bounds only the position rows of Phi are kept (h reads the positions only)."""
+    state bounds only the position rows of Phi are kept (h reads the positions only), and with
+    positions_only only the position rows of the rollouts too (returned as (P, N + 1, d))."""
     m = model.m
     n = x0.shape[0]
     check = u_check is not None
     pos = jnp.asarray(model.position_indices)
     keep_rows = pos if cp.state_lower is None else jnp.arange(n)
+    rows_only = positions_only and cp.state_lower is None          # the scan stores positions only
     origin = jax.lax.stop_gradient(x0[pos])
     cp_world = cp._replace(frontier=None)
     u_chk = jnp.zeros(m, x0.dtype) if u_check is None else u_check
@@ -454,7 +459,8 @@ def _step_derivatives_forward(model, groups, group_params, x0, env, ctx, snapsho
                 return x_next, xc_next, s_next, phi_next
             Xn, Xcn, Sn, Phin = jax.vmap(one)(p, X, Xc, S, Phi)
             new.append((Xn, Xcn, Sn, Phin))
-            out.append((Xn, Xcn[:, keep_rows] if check else None, Phin[:, keep_rows, :]))
+            out.append((Xn[:, keep_rows] if rows_only else Xn, Xcn[:, keep_rows] if check else None,
+                        Phin[:, keep_rows, :]))
         return tuple(new), tuple(out)
 
     init = []
@@ -464,7 +470,7 @@ def _step_derivatives_forward(model, groups, group_params, x0, env, ctx, snapsho
         Xg = jnp.broadcast_to(x0, (G, n))
         init.append((Xg, Xg, S0, jnp.zeros((G, n, m), x0.dtype)))
     _, traj = jax.lax.scan(body, tuple(init), jnp.arange(steps + 1), unroll=unroll)
-    Xs = jnp.concatenate([t[0] for t in traj], axis=1)                     # (N + 1, P, n): samples 1 .. N + 1
+    Xs = jnp.concatenate([t[0] for t in traj], axis=1)                     # (N + 1, P, n or d): samples 1 .. N + 1
     Phis = jnp.concatenate([t[2] for t in traj], axis=1)                   # (N + 1, P, r, m)
     ks = jnp.arange(1, steps + 2)
 
@@ -490,7 +496,7 @@ def _step_derivatives_forward(model, groups, group_params, x0, env, ctx, snapsho
         """A kept-rows state back to (n,) (zeros elsewhere: h reads no other entry)."""
         return xr if cp.state_lower is not None else jnp.zeros(n, xr.dtype).at[pos].set(xr)
 
-    hH, hN = all_sample_values(Xs, False)                                 # (N + 1, P) each
+    hH, hN = all_sample_values(Xs, rows_only)                                 # (N + 1, P) each
     h0 = h_world(x0, 0)
     if cp.frontier is not None:
         h0 = jnp.minimum(h0, h_frontier(x0, 0))
@@ -499,6 +505,8 @@ def _step_derivatives_forward(model, groups, group_params, x0, env, ctx, snapsho
     kstar = jnp.argmin(hN, axis=0)                                         # (P,)
     P = kstar.shape[0]
     x_star = Xs[kstar, jnp.arange(P)]
+    if rows_only:
+        x_star = jax.vmap(expand)(x_star)
     phi_star = Phis[kstar, jnp.arange(P)]                                  # (P, r, m)
 
     def grad_at(x, k, ph):
@@ -507,7 +515,8 @@ def _step_derivatives_forward(model, groups, group_params, x0, env, ctx, snapsho
         return jax.vmap(lambda col: jax.jvp(hn_of, (x,), (expand(col) if cp.state_lower is None else col,))[1],
                         in_axes=1)(ph)
     dHn = jax.vmap(grad_at)(x_star, ks[kstar], phi_star)                  # (P, m)
-    xs = jnp.concatenate([x0[None, None].repeat(P, axis=1), Xs[:steps]]).swapaxes(0, 1)   # (P, N + 1, n)
+    start = x0[pos] if rows_only else x0
+    xs = jnp.concatenate([start[None, None].repeat(P, axis=1), Xs[:steps]]).swapaxes(0, 1)   # (P, N + 1, n or d)
     u0 = jnp.concatenate([jax.vmap(lambda pp, s, u_of=u_of: u_of(x0, 0, pp, s)[0])(p, S0)
                           for u_of, p, (_, _, S0, _) in zip(u_ofs, group_params, init)])
     if not check:
@@ -580,7 +589,7 @@ def by_chunks(run, groups, group_params, chunk: int):
 
 
 def _forward_float32(model, groups, group_params, x0, env, ctx, snapshot, cp, dt, steps, integrator, unroll, zoh,
-                     u_check, chunk=0):
+                     u_check, chunk=0, positions_only=False):
     """_step_derivatives_forward in float32 (library_values_and_step_derivatives, precision 'float32'):
     the world recentred on x0's position (recentre), every input cast to float32, the outputs cast back
     (the rollouts translated back) and pi(x_0) recomputed in x0's dtype (the QP and the secant check then
@@ -590,10 +599,10 @@ def _forward_float32(model, groups, group_params, x0, env, ctx, snapshot, cp, dt
     xr, snap_r, cp_r, ctx_r, s = recentre(model, x0, snapshot, cp, ctx)
     f32 = _as_dtype((xr, snap_r, cp_r, ctx_r, env, group_params, u_check), jnp.float32)
     out = by_chunks(lambda gs, ps: _step_derivatives_forward(model, gs, ps, f32[0], f32[4], f32[3], f32[1], f32[2], dt,
-                                                             steps, integrator, unroll, zoh, f32[6]),
+                                                             steps, integrator, unroll, zoh, f32[6], positions_only),
                     groups, f32[5], chunk)
     out = _as_dtype(out, dtype)
-    xs = out[3] + s
+    xs = out[3] + (s if out[3].shape[-1] == x0.shape[0] else s[jnp.asarray(model.position_indices)])
     u_ofs = [clipped_policy(g, ctx) for g in groups]
     u0 = []
     for g, u_of, p in zip(groups, u_ofs, group_params):

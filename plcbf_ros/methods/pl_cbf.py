@@ -127,11 +127,16 @@ def analyze(spec: FilterSpec, params: FilterParams, x, snapshot: Snapshot, u_nom
     args = (model, lib.groups, params.policy_params, x, env, ctx, snapshot, params.constraints, spec.dt,
             spec.horizon_steps, spec.integrator, spec.unroll)
     zoh = spec.policy_hold == "zoh"
+    # the forward layout may keep only the rollouts' positions where nothing below reads more (then
+    # xs comes back (P, N + 1, d) whenever h reads the positions alone)
+    positions_only = (spec.rollout_output == "positions" and spec.uncertified_selection != "latest_violation"
+                      and len(model.position_indices) < x.shape[0])
     if spec.cbf_condition == "sampled":
         u_chk = jnp.clip(u_nom_clean, params.u_min, params.u_max)
         H, H_next, dH_next, xs, u_pol, H_chk = library_values_and_step_derivatives(
             *args, zoh=zoh, u_check=u_chk, tangent_layout=spec.resolved_tangent_layout(),
-            precision=spec.rollout_precision, chunk=spec.policy_chunk)
+            precision=spec.rollout_precision, chunk=spec.policy_chunk,
+            positions_only=positions_only)
         # Secant check at the nominal: where the linear model over-predicts H_next(u_nom), tilt it
         # along d = u_nom - pi(x) so it is exact at both ends (never made more optimistic).
         d = u_chk[None, :] - u_pol                                         # (P, m)
@@ -163,7 +168,7 @@ def analyze(spec: FilterSpec, params: FilterParams, x, snapshot: Snapshot, u_nom
         sel_unc = select_held(H, jnp.asarray(-1 if previous is None else previous), params.uncertified_h_hysteresis)
     else:
         sel_unc = jnp.argmax(H)
-    if spec.rollout_output == "positions":
+    if spec.rollout_output == "positions" and xs.shape[-1] == x.shape[0]:
         xs = xs[:, :, jnp.asarray(model.position_indices)]
     # (P,): K_cbf = {u : a . u >= b} (eq. 11), tightened by barrier_margin: the sampled closed loop
     # then settles at H ~ eps instead of creeping a few O(dt^2) below 0 and losing certification.

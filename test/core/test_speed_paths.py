@@ -908,3 +908,37 @@ def test_policy_chunk_config_key():
     assert load_filter(QUAD_CFG, overrides={"library_count": 4, "policy_chunk": 0}).spec.policy_chunk == 0
     with pytest.raises(ConfigError, match=r"^policy_chunk"):
         load_filter(QUAD_CFG, overrides={"library_count": 4, "policy_chunk": -1})
+
+
+# ================================================================ 7. positions-only rollouts (forward layout)
+def test_positions_only_rollouts_match_full_states():
+    """positions_only: the scan keeps the rollouts' positions alone; every value equals the full-state run
+    (to 1e-12) and the rollouts are its position columns; with a state bound (h reads more than the
+    positions) the full states come back; in float32 too."""
+    filt = load_filter(QUAD_CFG, overrides={"library_file": "quadrotor_library_stop.yaml", "library_count": 3,
+                                            "sensing_range": 0.0})
+    spec, params = filt.spec, filt.params
+    n = spec.model.n
+    u_nom = np.array([3.0, -2.0, 1.0, 0.5])
+    snap = make_snapshot(QUAD_OBSTACLES, 1.0, spec.max_obstacles)
+    ctx = _ctx(spec.model, u_nom, W[:2], spec.max_path)
+    hi = np.full(n, np.inf)
+    hi[S["vx"]] = 2.6
+    bounded = make_constraint_params(n, QROBOT_R, None, None, hi, obstacle_box=[2.0, 98.0, 2.0, 98.0])
+
+    @jax.jit
+    def run(x, cp):
+        return [library_values_and_step_derivatives(spec.model, spec.library.groups, params.policy_params, x,
+                                                    default_env(), ctx, snap, cp, spec.dt, spec.horizon_steps,
+                                                    spec.integrator, u_check=jnp.asarray(u_nom),
+                                                    tangent_layout="forward", precision=prec, positions_only=po)
+                for prec in ("float64", "float32") for po in (False, True)]
+    names = ("H", "H_next", "dH_next", "rollouts", "u0", "H_next(u_check)")
+    for x0 in QUAD_STATES:
+        for cp, width in ((params.constraints, 2), (bounded, n)):
+            full64, pos64, full32, pos32 = run(jnp.asarray(x0), cp)
+            for full, po, tol in ((full64, pos64, 1e-12), (full32, pos32, 1e-5)):
+                assert full[3].shape[-1] == n and po[3].shape[-1] == width
+                for a, b, what in zip(full, po, names):
+                    want = np.asarray(a)[..., :width] if what == "rollouts" else np.asarray(a)
+                    np.testing.assert_allclose(np.asarray(b), want, rtol=0, atol=tol, err_msg=what)
