@@ -140,8 +140,8 @@ _FILTER = [
        "values; `auto` = `forward` (sensitivities carried forward, h evaluated after the rollout scan)",
        choices=TANGENT_LAYOUTS, methods=PL_CBF_OWN),
     _p("rollout_precision", str, "float64", "arithmetic of the sampled condition's rollouts (`tangent_layout` "
-       "`forward`): `float32` (in a frame centred on the robot for the quadrotor) makes the large-library "
-       "step ~1.4x faster and moves H_T and H_next by float32 rounding (~1e-5 m over the quadrotor's "
+       "`forward`): `float32` (in a frame centred on the robot for the quadrotor) makes the step "
+       "1.1-1.4x faster from 65 policies on and moves H_T and H_next by float32 rounding (~1e-5 m over the quadrotor's "
        "horizon) and, where two rollout samples nearly tie for the minimum, the input derivative to the "
        "other sample's; the QP, the secant check and `verify_step` stay float64",
        choices=ROLLOUT_PRECISIONS, methods=PL_CBF_OWN),
