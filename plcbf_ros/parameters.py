@@ -27,7 +27,7 @@ from pathlib import Path
 from . import methods
 from .core.rollout import INTEGRATORS
 from .methods.base import (CBF_CONDITIONS, GRADIENT_MODES, POLICY_HOLDS, QP_BACKENDS, ROLLOUT_OUTPUTS,
-                           TANGENT_LAYOUTS, UNCERTIFIED_SELECTIONS)
+                           ROLLOUT_PRECISIONS, TANGENT_LAYOUTS, UNCERTIFIED_SELECTIONS)
 from .models import MODELS
 
 # Choices of node parameters (the node layer imports them from here; runtime.py keeps its own MODES and
@@ -139,6 +139,15 @@ _FILTER = [
     _p("tangent_layout", str, "auto", "how the sampled condition's input derivatives are computed, the same "
        "values; `auto` = `forward` (sensitivities carried forward, h evaluated after the rollout scan)",
        choices=TANGENT_LAYOUTS, methods=PL_CBF_OWN),
+    _p("rollout_precision", str, "float64", "arithmetic of the sampled condition's rollouts (`tangent_layout` "
+       "`forward`): `float32` (in a frame centred on the robot for the quadrotor) makes the step "
+       "1.1-1.4x faster from 65 policies on and moves H_T and H_next by float32 rounding (~1e-5 m over the quadrotor's "
+       "horizon) and, where two rollout samples nearly tie for the minimum, the input derivative to the "
+       "other sample's; the QP, the secant check and `verify_step` stay float64",
+       choices=ROLLOUT_PRECISIONS, methods=PL_CBF_OWN),
+    _p("policy_chunk", int, 32, "sampled condition, `tangent_layout` `forward`: a policy type with more policies is "
+       "rolled out this many at a time, one chunk after another (the same values; a smaller working set per "
+       "scan step); 0 = all at once", low=0, methods=PL_CBF_OWN),
     _p("obstacle_box", list, None, "`[x_lo, x_hi, y_lo, y_hi]` [m]: walls the predicted obstacles bounce off, one "
        "mirror reflection each; an obstacle reported just outside a wall is mirrored too, at most ~2 v dt off; "
        "none: no walls", items=float),

@@ -12,7 +12,9 @@ than a vmap over jvp(scan): measured 1.7x faster for the 8-state vehicle (XLA ke
 body). The sampled condition's input derivatives (library_values_and_step_derivatives) default to
 tangent_layout 'forward': the scan carries only the dynamics, the policies and the m input
 sensitivities, and h is evaluated for all samples after it (constraints.h_on_samples), differentiated
-at the minimising sample only.
+at the minimising sample only. With 'forward', a policy group larger than the chunk size (policy_chunk)
+is rolled out in chunks one after another (by_chunks: the scan's working set stays in the core's cache),
+and precision 'float32' runs the rollout in float32 in a frame centred on the robot (recentre).
 """
 from __future__ import annotations
 
@@ -25,6 +27,7 @@ from .registry import PolicyContext
 from .snapshot import Snapshot
 
 INTEGRATORS = ("euler", "rk2", "rk4", "exact")
+PRECISIONS = ("float64", "float32")
 
 
 def integrate_step(model: ControlAffineModel, u_of, x, k, env: Env, dt, integrator: str, zoh: bool = True):
@@ -211,7 +214,8 @@ def library_values_and_lie_derivatives(model, groups, group_params, x0, env, ctx
 
 
 def library_values_and_step_derivatives(model, groups, group_params, x0, env, ctx, snapshot, cp, dt, steps,
-                                        integrator, unroll=1, zoh=True, u_check=None, tangent_layout="rows"):
+                                        integrator, unroll=1, zoh=True, u_check=None, tangent_layout="rows",
+                                        precision="float64", chunk=0, positions_only=False):
     """The sampled-data form of eq. 11: values now and one held control period later.
 
     With x_1(u) = x_0 advanced over dt with u held and the policy from x_1 on,
@@ -234,15 +238,33 @@ def library_values_and_step_derivatives(model, groups, group_params, x0, env, ct
     after the scan (_step_derivatives_forward): the fastest at every library size measured
     (bench/filter_step.py; docs/benchmarks.md). Same values; at an exact tie between rollout samples
     'forward' differentiates the earliest, the others average the tied samples' tangents.
+
+    precision: 'float64' (the values above to rounding) or 'float32' ('forward' only; _forward_float32):
+    the rollout, its sensitivities and h in float32, in a frame centred on x0's position where the model
+    is translation-invariant; the outputs are float64 (pi(x_0) recomputed in it), to float32 accuracy.
+
+    chunk ('forward' only; by_chunks): a policy group of more than chunk policies is rolled out chunk
+    policies at a time, the chunks one after another (0: every policy in one scan). The same values.
+    positions_only ('forward' only): where h reads the positions alone (no state bounds), the scan keeps
+    only the rollouts' positions and the rollouts returned are (P, N + 1, d) positions; the same values.
     """
     m = model.m
     check = u_check is not None
     if tangent_layout == "reverse":
         return _step_derivatives_reverse(model, groups, group_params, x0, env, ctx, snapshot, cp, dt, steps,
                                          integrator, unroll, zoh, u_check)
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision: unknown '{precision}' (known: {list(PRECISIONS)})")
+    if precision == "float32":
+        if tangent_layout != "forward":
+            raise ValueError("precision: 'float32' needs tangent_layout 'forward'")
+        return _forward_float32(model, groups, group_params, x0, env, ctx, snapshot, cp, dt, steps, integrator,
+                                unroll, zoh, u_check, chunk, positions_only)
     if tangent_layout == "forward":
-        return _step_derivatives_forward(model, groups, group_params, x0, env, ctx, snapshot, cp, dt, steps,
-                                         integrator, unroll, zoh, u_check)
+        return by_chunks(lambda gs, ps: _step_derivatives_forward(model, gs, ps, x0, env, ctx, snapshot, cp, dt, steps,
+                                                                  integrator, unroll, zoh, u_check,
+                                                                  positions_only),
+                         groups, group_params, chunk)
     if tangent_layout == "vmap":
         return _step_derivatives_vmapped(model, groups, group_params, x0, env, ctx, snapshot, cp, dt, steps,
                                          integrator, unroll, zoh, u_check)
@@ -384,7 +406,7 @@ def held_input_next_values(model, groups, group_params, x0, U, env, ctx, snapsho
 
 
 def _step_derivatives_forward(model, groups, group_params, x0, env, ctx, snapshot, cp, dt, steps, integrator,
-                              unroll, zoh, u_check):
+                              unroll, zoh, u_check, positions_only=False):
     """library_values_and_step_derivatives with tangent_layout 'forward' (same outputs): the input
     sensitivities are propagated forward with the rollout and h is evaluated after the scan.
 
@@ -397,12 +419,14 @@ def _step_derivatives_forward(model, groups, group_params, x0, env, ctx, snapsho
     constraints.h (at an exact tie between samples the earliest is used). The scan body holds the
     dynamics and the policies alone; every h(x_k, k dt) of the 2 start points (the policy's own first
     input, the held u_check) is one vectorised evaluation of (N + 1) x P x 2 samples after it. Without
-    state bounds only the position rows of Phi are kept (h reads the positions only)."""
+    state bounds only the position rows of Phi are kept (h reads the positions only), and with
+    positions_only only the position rows of the rollouts too (returned as (P, N + 1, d))."""
     m = model.m
     n = x0.shape[0]
     check = u_check is not None
     pos = jnp.asarray(model.position_indices)
     keep_rows = pos if cp.state_lower is None else jnp.arange(n)
+    rows_only = positions_only and cp.state_lower is None          # the scan stores positions only
     origin = jax.lax.stop_gradient(x0[pos])
     cp_world = cp._replace(frontier=None)
     u_chk = jnp.zeros(m, x0.dtype) if u_check is None else u_check
@@ -435,7 +459,8 @@ def _step_derivatives_forward(model, groups, group_params, x0, env, ctx, snapsho
                 return x_next, xc_next, s_next, phi_next
             Xn, Xcn, Sn, Phin = jax.vmap(one)(p, X, Xc, S, Phi)
             new.append((Xn, Xcn, Sn, Phin))
-            out.append((Xn, Xcn[:, keep_rows] if check else None, Phin[:, keep_rows, :]))
+            out.append((Xn[:, keep_rows] if rows_only else Xn, Xcn[:, keep_rows] if check else None,
+                        Phin[:, keep_rows, :]))
         return tuple(new), tuple(out)
 
     init = []
@@ -445,7 +470,7 @@ def _step_derivatives_forward(model, groups, group_params, x0, env, ctx, snapsho
         Xg = jnp.broadcast_to(x0, (G, n))
         init.append((Xg, Xg, S0, jnp.zeros((G, n, m), x0.dtype)))
     _, traj = jax.lax.scan(body, tuple(init), jnp.arange(steps + 1), unroll=unroll)
-    Xs = jnp.concatenate([t[0] for t in traj], axis=1)                     # (N + 1, P, n): samples 1 .. N + 1
+    Xs = jnp.concatenate([t[0] for t in traj], axis=1)                     # (N + 1, P, n or d): samples 1 .. N + 1
     Phis = jnp.concatenate([t[2] for t in traj], axis=1)                   # (N + 1, P, r, m)
     ks = jnp.arange(1, steps + 2)
 
@@ -471,7 +496,7 @@ def _step_derivatives_forward(model, groups, group_params, x0, env, ctx, snapsho
         """A kept-rows state back to (n,) (zeros elsewhere: h reads no other entry)."""
         return xr if cp.state_lower is not None else jnp.zeros(n, xr.dtype).at[pos].set(xr)
 
-    hH, hN = all_sample_values(Xs, False)                                 # (N + 1, P) each
+    hH, hN = all_sample_values(Xs, rows_only)                                 # (N + 1, P) each
     h0 = h_world(x0, 0)
     if cp.frontier is not None:
         h0 = jnp.minimum(h0, h_frontier(x0, 0))
@@ -480,6 +505,8 @@ def _step_derivatives_forward(model, groups, group_params, x0, env, ctx, snapsho
     kstar = jnp.argmin(hN, axis=0)                                         # (P,)
     P = kstar.shape[0]
     x_star = Xs[kstar, jnp.arange(P)]
+    if rows_only:
+        x_star = jax.vmap(expand)(x_star)
     phi_star = Phis[kstar, jnp.arange(P)]                                  # (P, r, m)
 
     def grad_at(x, k, ph):
@@ -488,7 +515,8 @@ def _step_derivatives_forward(model, groups, group_params, x0, env, ctx, snapsho
         return jax.vmap(lambda col: jax.jvp(hn_of, (x,), (expand(col) if cp.state_lower is None else col,))[1],
                         in_axes=1)(ph)
     dHn = jax.vmap(grad_at)(x_star, ks[kstar], phi_star)                  # (P, m)
-    xs = jnp.concatenate([x0[None, None].repeat(P, axis=1), Xs[:steps]]).swapaxes(0, 1)   # (P, N + 1, n)
+    start = x0[pos] if rows_only else x0
+    xs = jnp.concatenate([start[None, None].repeat(P, axis=1), Xs[:steps]]).swapaxes(0, 1)   # (P, N + 1, n or d)
     u0 = jnp.concatenate([jax.vmap(lambda pp, s, u_of=u_of: u_of(x0, 0, pp, s)[0])(p, S0)
                           for u_of, p, (_, _, S0, _) in zip(u_ofs, group_params, init)])
     if not check:
@@ -496,6 +524,91 @@ def _step_derivatives_forward(model, groups, group_params, x0, env, ctx, snapsho
     Xc = jnp.concatenate([t[1] for t in traj], axis=1)                     # (N + 1, P, r)
     Hc = jnp.min(all_sample_values(Xc, cp.state_lower is None)[1], axis=0)
     return H, Hn, dHn, xs, u0, Hc
+
+
+def recentre(model, x0, snapshot: Snapshot, cp: constraints.ConstraintParams, ctx: PolicyContext):
+    """(x0 - s, snapshot, cp, ctx) of the world translated by -s, s = x0's position coordinates (the
+    start at the origin): obstacle centres, walls (obstacle_box), half-plane offsets, state bounds and
+    the nominal path move with it, so every difference the constraints and the policies read is the
+    same. Only for model.translation_invariant (otherwise nothing moves); returns s (n,) too."""
+    pos = jnp.asarray(model.position_indices)
+    d = len(model.position_indices)
+    if not model.translation_invariant:
+        return x0, snapshot, cp, ctx, jnp.zeros_like(x0)
+    sp = x0[pos]
+    s = jnp.zeros_like(x0).at[pos].set(sp)
+    obstacles = jnp.asarray(snapshot.obstacles)
+    snapshot = snapshot._replace(obstacles=obstacles.at[:, :d].add(-sp.astype(obstacles.dtype)))
+    hp = jnp.asarray(cp.halfplanes)
+    cp = cp._replace(halfplanes=hp.at[:, 3].add(-(hp[:, :d] @ sp)))
+    if cp.obstacle_box is not None:
+        cp = cp._replace(obstacle_box=cp.obstacle_box - jnp.repeat(sp[:2], 2))
+    if cp.state_lower is not None:
+        cp = cp._replace(state_lower=cp.state_lower - s, state_upper=cp.state_upper - s)
+    if ctx.path is not None:
+        ctx = ctx._replace(path=ctx.path - sp[:ctx.path.shape[-1]])
+    return x0 - s, snapshot, cp, ctx, s
+
+
+def _as_dtype(tree, dtype):
+    return jax.tree_util.tree_map(
+        lambda a: a.astype(dtype) if hasattr(a, "dtype") and jnp.issubdtype(a.dtype, jnp.floating) else a, tree)
+
+
+def by_chunks(run, groups, group_params, chunk: int):
+    """run(groups, group_params) -> a tuple of (P, ...) arrays in concatenated group order, with every group
+    of more than ``chunk`` policies split into chunks of ``chunk`` policies (the last padded with copies of
+    its final policy, dropped again) that run one after another (lax.map: one compiled copy); the groups
+    of at most ``chunk`` run together as before. Per policy the arithmetic is the same; what changes is
+    the working set of each scan step, which for 1024 quadrotor policies (states, m tangents, the u_check
+    start point: ~0.6 MB in float64) leaves the core's cache (0: no chunks)."""
+    sizes = [int(p["_index"].shape[0]) for p in group_params]
+    if not chunk or max(sizes) <= chunk:
+        return run(groups, group_params)
+    parts = {}
+    small = [i for i, G in enumerate(sizes) if G <= chunk]
+    if small:
+        out = run(tuple(groups[i] for i in small), tuple(group_params[i] for i in small))
+        start = 0
+        for i in small:
+            parts[i] = tuple(o[start:start + sizes[i]] for o in out)
+            start += sizes[i]
+    for i, G in enumerate(sizes):
+        if G <= chunk:
+            continue
+        n = -(-G // chunk)
+
+        def split(a, G=G, n=n):
+            a = jnp.asarray(a)
+            if n * chunk > G:
+                a = jnp.concatenate([a, jnp.repeat(a[-1:], n * chunk - G, axis=0)])
+            return a.reshape((n, chunk) + a.shape[1:])
+        out = jax.lax.map(lambda p, g=groups[i]: run((g,), (p,)), jax.tree_util.tree_map(split, group_params[i]))
+        parts[i] = tuple(o.reshape((n * chunk,) + o.shape[2:])[:G] for o in out)
+    return tuple(jnp.concatenate([parts[i][j] for i in range(len(sizes))]) for j in range(len(parts[0])))
+
+
+def _forward_float32(model, groups, group_params, x0, env, ctx, snapshot, cp, dt, steps, integrator, unroll, zoh,
+                     u_check, chunk=0, positions_only=False):
+    """_step_derivatives_forward in float32 (library_values_and_step_derivatives, precision 'float32'):
+    the world recentred on x0's position (recentre), every input cast to float32, the outputs cast back
+    (the rollouts translated back) and pi(x_0) recomputed in x0's dtype (the QP and the secant check then
+    run in float64). Roughly half the float64 time of the scan; H, H_next and the rollouts to float32
+    accuracy (~1e-5 m over the quadrotor's 4 s horizon, test/core/test_speed_paths.py)."""
+    dtype = x0.dtype
+    xr, snap_r, cp_r, ctx_r, s = recentre(model, x0, snapshot, cp, ctx)
+    f32 = _as_dtype((xr, snap_r, cp_r, ctx_r, env, group_params, u_check), jnp.float32)
+    out = by_chunks(lambda gs, ps: _step_derivatives_forward(model, gs, ps, f32[0], f32[4], f32[3], f32[1], f32[2], dt,
+                                                             steps, integrator, unroll, zoh, f32[6], positions_only),
+                    groups, f32[5], chunk)
+    out = _as_dtype(out, dtype)
+    xs = out[3] + (s if out[3].shape[-1] == x0.shape[0] else s[jnp.asarray(model.position_indices)])
+    u_ofs = [clipped_policy(g, ctx) for g in groups]
+    u0 = []
+    for g, u_of, p in zip(groups, u_ofs, group_params):
+        S0 = jax.vmap(lambda pp, g=g: g.init_state(pp, ctx))(p) if g.stateful else None
+        u0.append(jax.vmap(lambda pp, sm, u_of=u_of: u_of(x0, 0, pp, sm)[0])(p, S0))
+    return out[:3] + (xs, jnp.concatenate(u0)) + out[5:]
 
 
 def library_values_and_gradients(model, groups, group_params, x0, env, ctx, snapshot, cp, dt, steps, integrator,
