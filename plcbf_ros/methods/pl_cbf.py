@@ -142,12 +142,15 @@ def moving_margin_snapshot(snapshot: Snapshot, margin: float) -> Snapshot:
 
 
 def rollout_clearance(spec: FilterSpec, params: FilterParams, snapshot: Snapshot, xs):
-    """(P,) min over each rollout xs (P, N + 1, n) of h against ``snapshot`` (no sensing frontier): H_T of the
-    same samples for another obstacle set (the uncertified rule with moving_obstacle_margin)."""
-    X = jnp.swapaxes(xs, 0, 1)                                             # (N + 1, P, n)
+    """(P,) min over each rollout xs (P, N + 1, n), or its positions (P, N + 1, d) when the forward layout kept
+    only those, of h against ``snapshot`` (no sensing frontier): H_T of the same samples for another
+    obstacle set (the uncertified rule with moving_obstacle_margin)."""
+    X = jnp.swapaxes(xs, 0, 1)                                             # (N + 1, P, n or d)
     ts = jnp.arange(X.shape[0]) * spec.dt
     cp = params.constraints._replace(frontier=None)
-    return jnp.min(constraints.h_on_samples(X, ts, snapshot, cp, spec.model.position_indices), axis=0)
+    full = X.shape[-1] == spec.model.n
+    idx = spec.model.position_indices if full else tuple(range(X.shape[-1]))
+    return jnp.min(constraints.h_on_samples(X, ts, snapshot, cp, idx), axis=0)
 
 
 def analyze(spec: FilterSpec, params: FilterParams, x, snapshot: Snapshot, u_nom, plan, plan_len, path=None,
@@ -171,10 +174,16 @@ def analyze(spec: FilterSpec, params: FilterParams, x, snapshot: Snapshot, u_nom
     args = (model, lib.groups, params.policy_params, x, env, ctx, snapshot, params.constraints, spec.dt,
             spec.horizon_steps, spec.integrator, spec.unroll)
     zoh = spec.policy_hold == "zoh"
+    # the forward layout may keep only the rollouts' positions where nothing below reads more (then
+    # xs comes back (P, N + 1, d) whenever h reads the positions alone)
+    positions_only = (spec.rollout_output == "positions" and spec.uncertified_selection != "latest_violation"
+                      and len(model.position_indices) < x.shape[0])
     if spec.cbf_condition == "sampled":
         u_chk = jnp.clip(u_nom_clean, params.u_min, params.u_max)
         H, H_next, dH_next, xs, u_pol, H_chk = library_values_and_step_derivatives(
-            *args, zoh=zoh, u_check=u_chk, tangent_layout=spec.resolved_tangent_layout())
+            *args, zoh=zoh, u_check=u_chk, tangent_layout=spec.resolved_tangent_layout(),
+            precision=spec.rollout_precision, chunk=spec.policy_chunk,
+            positions_only=positions_only)
         a, lfh = sampled_row(H, H_next, dH_next, u_pol, H_chk, u_chk, spec.dt)     # (P, m), (P,)
         grad_H = jnp.full((H.shape[0], x.shape[0]), jnp.nan, dtype=x.dtype)
     elif spec.gradient == "lie":
@@ -202,7 +211,7 @@ def analyze(spec: FilterSpec, params: FilterParams, x, snapshot: Snapshot, u_nom
         sel_unc = jnp.argmax(jax.lax.cond(any_safe, lambda: H, lambda: rollout_clearance(spec, params, as_given, xs)))
     else:
         sel_unc = jnp.argmax(H)
-    if spec.rollout_output == "positions":
+    if spec.rollout_output == "positions" and xs.shape[-1] == x.shape[0]:
         xs = xs[:, :, jnp.asarray(model.position_indices)]
     # (P,): K_cbf = {u : a . u >= b} (eq. 11), tightened by barrier_margin: the sampled closed loop
     # then settles at H ~ eps instead of creeping a few O(dt^2) below 0 and losing certification.
