@@ -129,6 +129,7 @@ class FilterSpec:
     verify_step: bool = False
     rollout_output: str = "states"
     uncertified_selection: str = "largest_h"
+    moving_obstacle_margin: float = 0.0     # m: every moving obstacle grown by this (pl_cbf.moving_margin_snapshot)
     rollout_precision: str = "float64"
     policy_chunk: int = 32
 
@@ -171,6 +172,8 @@ class FilterSpec:
         if self.uncertified_selection not in UNCERTIFIED_SELECTIONS:
             raise ValueError(f"uncertified_selection: unknown '{self.uncertified_selection}' "
                              f"(known: {list(UNCERTIFIED_SELECTIONS)})")
+        if not (np.isfinite(self.moving_obstacle_margin) and self.moving_obstacle_margin >= 0):
+            raise ValueError(f"moving_obstacle_margin: must be a finite number >= 0, got {self.moving_obstacle_margin!r}")
         if self.tangent_layout not in TANGENT_LAYOUTS:
             raise ValueError(f"tangent_layout: unknown '{self.tangent_layout}' (known: {list(TANGENT_LAYOUTS)})")
         if not (isinstance(self.policy_chunk, (int, np.integer)) and self.policy_chunk >= 0):

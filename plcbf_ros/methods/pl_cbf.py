@@ -109,6 +109,50 @@ class Analysis(NamedTuple):
     rollouts: jnp.ndarray
 
 
+def sampled_row(H, H_next, dH_next, u_pol, H_chk, u_chk, dt):
+    """(a, LfH) of the sampled condition (eq. 11 over one held step) from the rollout values: dH_next tilted
+    along d = u_chk - pi(x) where the linear model over-predicts the exactly rolled-out H_next(u_chk), so
+    it is exact at both ends (never made more optimistic). Per policy: (P,) / (P, m) arrays."""
+    d = u_chk[None, :] - u_pol                                             # (P, m)
+    lin = H_next + jnp.sum(dH_next * d, axis=1)
+    gap = jnp.minimum(H_chk - lin, 0.0)
+    dd = jnp.sum(d * d, axis=1)
+    dH_next = dH_next + jnp.where(dd > 1e-12, gap / jnp.where(dd > 1e-12, dd, 1.0), 0.0)[:, None] * d
+    return dH_next / dt, (H_next - H - jnp.sum(dH_next * u_pol, axis=1)) / dt
+
+
+def selected_rows(lib, params: FilterParams, sel):
+    """The parameter row of policy ``sel`` in every group (one row per group, so one small scan serves any
+    selection under jit) and (groups,) which group holds it."""
+    ones, holds = [], []
+    for g, gp in zip(lib.groups, params.policy_params):
+        here = jnp.asarray(g.indices) == sel
+        j = jnp.argmax(here)
+        ones.append(jax.tree_util.tree_map(lambda a, j=j: jax.lax.dynamic_slice_in_dim(a, j, 1), gp))
+        holds.append(jnp.any(here))
+    return tuple(ones), jnp.asarray(holds)
+
+
+def moving_margin_snapshot(snapshot: Snapshot, margin: float) -> Snapshot:
+    """The snapshot with the radius of every moving obstacle (a row with a non-zero velocity) grown by
+    ``margin``; rows at rest (a map's pillars, walls as obstacles) keep theirs."""
+    obs = jnp.asarray(snapshot.obstacles)
+    moving = jnp.any(obs[:, 3:6] != 0.0, axis=1)
+    return snapshot._replace(obstacles=obs.at[:, 6].add(jnp.where(moving, margin, 0.0)))
+
+
+def rollout_clearance(spec: FilterSpec, params: FilterParams, snapshot: Snapshot, xs):
+    """(P,) min over each rollout xs (P, N + 1, n), or its positions (P, N + 1, d) when the forward layout kept
+    only those, of h against ``snapshot`` (no sensing frontier): H_T of the same samples for another
+    obstacle set (the uncertified rule with moving_obstacle_margin)."""
+    X = jnp.swapaxes(xs, 0, 1)                                             # (N + 1, P, n or d)
+    ts = jnp.arange(X.shape[0]) * spec.dt
+    cp = params.constraints._replace(frontier=None)
+    full = X.shape[-1] == spec.model.n
+    idx = spec.model.position_indices if full else tuple(range(X.shape[-1]))
+    return jnp.min(constraints.h_on_samples(X, ts, snapshot, cp, idx), axis=0)
+
+
 def analyze(spec: FilterSpec, params: FilterParams, x, snapshot: Snapshot, u_nom, plan, plan_len, path=None,
             path_len=None, previous=None) -> Analysis:
     """Rollouts, H_T and gradients of all policies, volumes and selection (Alg. 1 lines 1-5).
@@ -123,6 +167,9 @@ def analyze(spec: FilterSpec, params: FilterParams, x, snapshot: Snapshot, u_nom
         nom_ok = nom_ok & jnp.all(jnp.isfinite(path))
     bad_input = ~(x_ok & snap_ok)
     x, snapshot, env, ctx = _context(spec, params, x, snapshot, u_nom, plan, plan_len, path, path_len)
+    as_given = snapshot
+    if spec.moving_obstacle_margin > 0:         # every moving obstacle grown: certification, rows, QP alike
+        snapshot = moving_margin_snapshot(snapshot, spec.moving_obstacle_margin)
     u_nom_clean = ctx.u_nom
     args = (model, lib.groups, params.policy_params, x, env, ctx, snapshot, params.constraints, spec.dt,
             spec.horizon_steps, spec.integrator, spec.unroll)
@@ -137,15 +184,7 @@ def analyze(spec: FilterSpec, params: FilterParams, x, snapshot: Snapshot, u_nom
             *args, zoh=zoh, u_check=u_chk, tangent_layout=spec.resolved_tangent_layout(),
             precision=spec.rollout_precision, chunk=spec.policy_chunk,
             positions_only=positions_only)
-        # Secant check at the nominal: where the linear model over-predicts H_next(u_nom), tilt it
-        # along d = u_nom - pi(x) so it is exact at both ends (never made more optimistic).
-        d = u_chk[None, :] - u_pol                                         # (P, m)
-        lin = H_next + jnp.sum(dH_next * d, axis=1)
-        gap = jnp.minimum(H_chk - lin, 0.0)
-        dd = jnp.sum(d * d, axis=1)
-        dH_next = dH_next + jnp.where(dd > 1e-12, gap / jnp.where(dd > 1e-12, dd, 1.0), 0.0)[:, None] * d
-        a = dH_next / spec.dt                                              # (P, m)
-        lfh = (H_next - H - jnp.sum(dH_next * u_pol, axis=1)) / spec.dt    # (P,)
+        a, lfh = sampled_row(H, H_next, dH_next, u_pol, H_chk, u_chk, spec.dt)     # (P, m), (P,)
         grad_H = jnp.full((H.shape[0], x.shape[0]), jnp.nan, dtype=x.dtype)
     elif spec.gradient == "lie":
         H, a, lfh, xs, u_pol = library_values_and_lie_derivatives(*args, zoh=zoh)
@@ -166,6 +205,10 @@ def analyze(spec: FilterSpec, params: FilterParams, x, snapshot: Snapshot, u_nom
         sel_unc = select_uncertified(tv, H, prev, params.uncertified_hysteresis / spec.dt - 1e-9)
     elif spec.uncertified_selection == "held_largest_h":
         sel_unc = select_held(H, jnp.asarray(-1 if previous is None else previous), params.uncertified_h_hysteresis)
+    elif spec.moving_obstacle_margin > 0:
+        # nothing certified: compare the rollouts' clearance with one inflation (the obstacles as given), so a
+        # policy about to enter a pillar's 0.4 m is not preferred to one inside a moving obstacle's extra margin
+        sel_unc = jnp.argmax(jax.lax.cond(any_safe, lambda: H, lambda: rollout_clearance(spec, params, as_given, xs)))
     else:
         sel_unc = jnp.argmax(H)
     if spec.rollout_output == "positions" and xs.shape[-1] == x.shape[0]:
@@ -248,16 +291,13 @@ def verify_step(spec: FilterSpec, params: FilterParams, an: Analysis, x, snapsho
     cands = jnp.clip(pi[None, :] + lam[:, None] * (u_qp - pi)[None, :], params.u_min, params.u_max)   # (C, m)
     xc, snap, env, ctx = _context(spec, params, x, snapshot, u_nom, plan, plan_len, path, path_len)
     # the selected policy's row of every group (one scan for all groups; only the group holding it counts)
-    ones, holds = [], []
-    for g, gp in zip(lib.groups, params.policy_params):
-        here = jnp.asarray(g.indices) == sel
-        j = jnp.argmax(here)
-        ones.append(jax.tree_util.tree_map(lambda a, j=j: jax.lax.dynamic_slice_in_dim(a, j, 1), gp))
-        holds.append(jnp.any(here))
+    ones, holds = selected_rows(lib, params, sel)
+    if spec.moving_obstacle_margin > 0:         # as in analyze
+        snap = moving_margin_snapshot(snap, spec.moving_obstacle_margin)
     hn = held_input_next_values(model, lib.groups, tuple(ones), xc, cands, env, ctx, snap, params.constraints,
                                 spec.dt, spec.horizon_steps, spec.integrator, VERIFY_UNROLL,
                                 spec.policy_hold == "zoh")                       # hn: (groups, C)
-    h_next = jnp.sum(jnp.where(jnp.asarray(holds)[:, None], hn, 0.0), axis=0)
+    h_next = jnp.sum(jnp.where(holds[:, None], hn, 0.0), axis=0)
     eps = params.barrier_margin
     need = (1.0 - params.alphas[sel] * spec.dt) * (an.H[sel] - eps) + eps
     ok = h_next >= need
