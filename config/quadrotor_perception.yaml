@@ -20,3 +20,4 @@ robust:
   position_error_bound: 0.15
   obstacle_position_error_bound: 0.15
   obstacle_velocity_error_bound: 0.15
+  map_obstacles_exact: true      # the pillars (zero velocity) come from the map: e_x only

@@ -214,6 +214,7 @@ def build_filter(cfg: dict, base_dir=None, extra_keys=()):
                              position_error_bound=v["position_error_bound"],
                              obstacle_position_error_bound=v["obstacle_position_error_bound"],
                              obstacle_velocity_error_bound=v["obstacle_velocity_error_bound"],
+                             map_obstacles_exact=v["map_obstacles_exact"],
                              friction_error_bound=v["friction_error_bound"], friction_floor=v["friction_floor"])
     except ValueError as exc:
         raise ConfigError(str(exc)) from None

@@ -183,6 +183,9 @@ _FILTER = [
        "position; lowers every obstacle term", low=0.0, unit="m"),
     _p("obstacle_velocity_error_bound", float, 0.0, "robust margin: the largest error of a reported obstacle "
        "velocity; lowers every obstacle term by this times the prediction time", low=0.0, unit="m/s"),
+    _p("map_obstacles_exact", bool, False, "robust margin: obstacle rows with zero velocity come from a map and "
+       "are exact, so the two obstacle error bounds lower only the rows with a velocity (tracked obstacles); "
+       "the position error bound still lowers every term"),
     _p("friction_error_bound", float, 0.0, "robust margin: how much the friction estimate may exceed the true "
        "friction (bias, and the change of surface during its delay); the rollouts use max(mu - this, "
        "`friction_floor`); 0 = the estimate as given", live=True, low=0.0),

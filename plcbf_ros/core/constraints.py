@@ -7,8 +7,9 @@ h is the hard minimum of
     bounce off known walls, as in the warehouse),
   * half-planes n . p >= offset + r_robot (road edges, walls),
   * state bounds lower_j <= x_j <= upper_j (e.g. |beta| <= 45 deg), unused with +-inf.
-With perception error bounds (``error_bound`` [e_x, e_o, e_v], ``make_error_bound``) every obstacle term
-is lowered by e_x + e_o + e_v t and every half-plane term by e_x (the robust margin, ``error_margin``).
+With perception error bounds (``error_bound`` [e_x, e_o, e_v, s], ``make_error_bound``) every obstacle term
+is lowered by e_x + e_o + e_v t and every half-plane term by e_x (the robust margin, ``error_margin``); with
+s = 1 (map obstacles exact) an obstacle row with zero velocity is lowered by e_x only.
 A hard min is used on purpose: a smooth min (log-sum-exp) over-estimates the min and
 must never certify safety.
 
@@ -45,8 +46,8 @@ class ConstraintParams(NamedTuple):
       obstacle_box: (4,) [x_lo, x_hi, y_lo, y_hi] walls the predicted obstacles bounce off, or None.
       frontier: (4,) [R_s, v_u, r_u, tau] of the sensing frontier (``frontier_value``), or None (full
         knowledge: what is not in the snapshot does not exist).
-      error_bound: (3,) [e_x, e_o, e_v] perception error bounds of the robust margin (``error_margin``), or
-        None (exact perception).
+      error_bound: (4,) [e_x, e_o, e_v, s] perception error bounds of the robust margin (``error_margin``;
+        s = 1: rows with zero velocity are map obstacles, exact), or None (exact perception).
     """
 
     robot_radius: jnp.ndarray
@@ -64,13 +65,14 @@ def make_constraint_params(n: int, robot_radius: float = 0.0, halfplanes=None,
                            unseen_obstacle_speed: float = 0.0, unseen_obstacle_radius: float = 0.0,
                            unseen_obstacle_window: float = np.inf, position_error_bound: float = 0.0,
                            obstacle_position_error_bound: float = 0.0,
-                           obstacle_velocity_error_bound: float = 0.0) -> ConstraintParams:
+                           obstacle_velocity_error_bound: float = 0.0,
+                           map_obstacles_exact: bool = False) -> ConstraintParams:
     """Build ConstraintParams from plain lists (validated here, before jit).
 
     sensing_range > 0 adds the sensing frontier (``frontier_value``) with the assumed speed and radius of
     obstacles the snapshot does not contain and the window tau [s] of rollout time it covers (inf: the
-    whole horizon); 0 leaves it out (every obstacle is in the snapshot). The three error bounds set the
-    robust margin (``make_error_bound``; all 0: none)."""
+    whole horizon); 0 leaves it out (every obstacle is in the snapshot). The three error bounds and
+    map_obstacles_exact set the robust margin (``make_error_bound``; all bounds 0: none)."""
     hp = np.zeros((0, 4)) if halfplanes is None or len(halfplanes) == 0 else np.asarray(halfplanes, float)
     if hp.ndim != 2 or hp.shape[1] != 4:
         raise ValueError(f"halfplanes: each entry must be [nx, ny, nz, offset], got shape {hp.shape}")
@@ -99,7 +101,8 @@ def make_constraint_params(n: int, robot_radius: float = 0.0, halfplanes=None,
         box = jnp.asarray(box)
     frontier = make_frontier(sensing_range, unseen_obstacle_speed, unseen_obstacle_radius, unseen_obstacle_window,
                              robot_radius)
-    errors = make_error_bound(position_error_bound, obstacle_position_error_bound, obstacle_velocity_error_bound)
+    errors = make_error_bound(position_error_bound, obstacle_position_error_bound, obstacle_velocity_error_bound,
+                              map_obstacles_exact)
     if not np.any(np.isfinite(lo)) and not np.any(np.isfinite(hi)):
         return ConstraintParams(jnp.asarray(float(robot_radius)), jnp.asarray(hp), jnp.asarray(mask), None, None, box,
                                 frontier, errors)
@@ -107,19 +110,32 @@ def make_constraint_params(n: int, robot_radius: float = 0.0, halfplanes=None,
                             jnp.asarray(lo), jnp.asarray(hi), box, frontier, errors)
 
 
-def make_error_bound(position: float, obstacle_position: float, obstacle_velocity: float):
-    """(3,) [e_x, e_o, e_v] of the robust margin, or None when all three are 0; raises ValueError naming the key."""
+def make_error_bound(position: float, obstacle_position: float, obstacle_velocity: float,
+                     map_obstacles_exact: bool = False):
+    """(4,) [e_x, e_o, e_v, s] of the robust margin (s = 1.0 when map obstacles are exact), or None when the
+    three bounds are 0; raises ValueError naming the key."""
     for key, v in (("position_error_bound", position), ("obstacle_position_error_bound", obstacle_position),
                    ("obstacle_velocity_error_bound", obstacle_velocity)):
         if not (np.isfinite(v) and v >= 0):
             raise ValueError(f"{key}: must be a finite number >= 0, got {v!r}")
+    if not isinstance(map_obstacles_exact, (bool, np.bool_)):
+        raise ValueError(f"map_obstacles_exact: must be true or false, got {map_obstacles_exact!r}")
     if position == 0 and obstacle_position == 0 and obstacle_velocity == 0:
         return None
-    return jnp.asarray([float(position), float(obstacle_position), float(obstacle_velocity)])
+    return jnp.asarray([float(position), float(obstacle_position), float(obstacle_velocity),
+                        1.0 if map_obstacles_exact else 0.0])
 
 
-def error_margin(t, cp: ConstraintParams):
-    """(obstacle margin, half-plane margin) at snapshot time t of the robust margin (perception errors).
+def obstacle_error_weight(obstacles, cp: ConstraintParams):
+    """(M,) 1 where the robust margin's obstacle errors (e_o, e_v t) apply to a row, 0 where they do not:
+    with map obstacles exact (error_bound[3] = 1) a row with zero velocity is a map obstacle."""
+    moving = jnp.any(jnp.asarray(obstacles)[:, 3:6] != 0.0, axis=1)
+    return jnp.where(moving, 1.0, 1.0 - cp.error_bound[3])
+
+
+def error_margin(t, cp: ConstraintParams, obstacles):
+    """(obstacle margin (..., M), half-plane margin) at snapshot time t (() or (S,)) of the robust margin
+    (perception errors).
 
     With the robot's rollout positions within e_x of the true ones (its position estimate's error plus what
     the state error does to the rollout over the horizon, e.g. + e_vel / kp_v for a velocity loop of gain
@@ -128,12 +144,15 @@ def error_margin(t, cp: ConstraintParams):
     triangle inequality
         ||p_true(t) - c_true(t)|| - r - r_robot >= ||p(t) - c(t)|| - r - r_robot - (e_x + e_o + e_v t)
     and for a half-plane n . p_true - offset - r_robot >= n . p - offset - r_robot - e_x (n unit). Lowering
-    each term by its margin makes H_T > 0 on the estimates imply H_T > 0 for the truth. (0, 0) without
-    bounds. A mirrored prediction (obstacle_box) keeps the bound: a reflection is a 1-Lipschitz map."""
+    each term by its margin makes H_T > 0 on the estimates imply H_T > 0 for the truth. A map obstacle
+    (exact centre, zero velocity; ``obstacle_error_weight``) needs e_x only. (0, 0) without bounds. A
+    mirrored prediction (obstacle_box) keeps the bound: a reflection is a 1-Lipschitz map."""
     if cp.error_bound is None:
         return 0.0, 0.0
     e = cp.error_bound
-    return e[0] + e[1] + e[2] * t, e[0]
+    w = obstacle_error_weight(obstacles, cp)
+    t = jnp.asarray(t)
+    return e[0] + (e[1] + e[2] * t[..., None]) * w, e[0]
 
 
 def make_frontier(sensing_range, speed, radius, window, robot_radius):
@@ -183,7 +202,7 @@ def constraint_terms(x, t, snapshot: Snapshot, cp: ConstraintParams, position_in
     p = x[jnp.asarray(position_indices)]
     d = p.shape[0]
     centres = predicted_centres(snapshot.obstacles, t, d, cp.obstacle_box)[0]
-    m_obs, m_hp = error_margin(t, cp)
+    m_obs, m_hp = error_margin(t, cp, snapshot.obstacles)
     h_obs = _safe_norm(p[None, :] - centres) - snapshot.obstacles[:, 6] - cp.robot_radius - m_obs
     h_obs = jnp.where(snapshot.obstacle_mask, h_obs, FAR)
     h_hp = cp.halfplanes[:, :d] @ p - cp.halfplanes[:, 3] - cp.robot_radius - m_hp
@@ -209,9 +228,9 @@ def h_on_samples(X, ts, snapshot: Snapshot, cp: ConstraintParams, position_indic
     obstacles, mask = jnp.asarray(snapshot.obstacles), jnp.asarray(snapshot.obstacle_mask)
     coords = [X[..., i] for i in idx]
     value = jnp.full(X.shape[:-1], FAR, X.dtype)
-    m_obs, m_hp = error_margin(ts, cp)
-    radius = cp.robot_radius + (m_obs[:, None] if cp.error_bound is not None else 0.0)    # (S, 1) or ()
+    m_obs, m_hp = error_margin(ts, cp, obstacles)                                         # (S, M) or ()
     for j in range(obstacles.shape[0]):
+        radius = cp.robot_radius + (m_obs[:, j][:, None] if cp.error_bound is not None else 0.0)  # (S, 1) or ()
         sq = sum((c - centres[:, j, a][:, None]) ** 2 for a, c in enumerate(coords))
         safe = jnp.where(sq > 1e-18, sq, 1.0)
         dist = jnp.where(sq > 1e-18, jnp.sqrt(safe), 0.0)
@@ -284,7 +303,7 @@ def _hard_min_jvp(position_indices, primals, tangents):
     e = jnp.where(dist > 0, diff / jnp.where(dist > 0, dist, 1.0), 0.0)
     d_obs = jnp.dot(e, dp - dt_ * rate)
     if cp.error_bound is not None:
-        d_obs = d_obs - cp.error_bound[2] * dt_          # the margin's e_v t
+        d_obs = d_obs - cp.error_bound[2] * obstacle_error_weight(obstacles, cp)[jo] * dt_   # the margin's e_v t
     d_obs = jnp.where(obstacle_mask[jo], d_obs, 0.0)
     jh = jnp.clip(j - M, 0, K - 1)
     d_hp = jnp.where(jnp.asarray(cp.halfplane_mask)[jh], jnp.dot(jnp.asarray(cp.halfplanes)[jh, :d], dp), 0.0)

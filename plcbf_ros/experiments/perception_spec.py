@@ -19,7 +19,8 @@ from . import UsageError
 
 ROBUST_KEYS = ("position_error_bound", "obstacle_position_error_bound", "obstacle_velocity_error_bound",
                "friction_error_bound")
-FIXED_KEYS = ("friction_floor",)     # robust settings that do not scale with the level
+FIXED_KEYS = ("friction_floor", "map_obstacles_exact")     # robust settings that do not scale with the level
+FLAG_KEYS = ("map_obstacles_exact",)
 ROBUST = "+robust"            # suffix of a row's fallback: the row's filter with the file's robust margin
 
 
@@ -44,11 +45,14 @@ def load_spec(path, state_names) -> dict:
     if bad:
         raise UsageError(f"--perception {path}: robust: unknown key(s) {bad}; known: {list(ROBUST_KEYS + FIXED_KEYS)}")
     for k, v in robust.items():
-        if not isinstance(v, (int, float)) or not v >= 0:
+        if k in FLAG_KEYS:
+            if not isinstance(v, bool):
+                raise UsageError(f"--perception {path}: robust.{k}: must be true or false, got {v!r}")
+        elif isinstance(v, bool) or not isinstance(v, (int, float)) or not v >= 0:
             raise UsageError(f"--perception {path}: robust.{k}: must be a number >= 0, got {v!r}")
     return {"file": path.name, "scale": 1.0, "perception": model.to_dict(),
             "robust": {k: float(robust.get(k, 0.0)) for k in ROBUST_KEYS},
-            "fixed": {k: float(robust[k]) for k in FIXED_KEYS if k in robust}}
+            "fixed": {k: (robust[k] if k in FLAG_KEYS else float(robust[k])) for k in FIXED_KEYS if k in robust}}
 
 
 def at_scale(spec: dict, s: float) -> dict:

@@ -375,7 +375,7 @@ def make_params(model: ControlAffineModel, library: Library, robot_radius: float
                 uncertified_hysteresis: float = 0.0, uncertified_h_hysteresis: float = 0.0,
                 position_error_bound: float = 0.0, obstacle_position_error_bound: float = 0.0,
                 obstacle_velocity_error_bound: float = 0.0, friction_error_bound: float = 0.0,
-                friction_floor: float = 0.05) -> FilterParams:
+                friction_floor: float = 0.05, map_obstacles_exact: bool = False) -> FilterParams:
     """Assemble FilterParams from a model, a validated library and constraint settings (sensing_range > 0:
     the sensing frontier, constraints.frontier_value; the error bounds: the robust margin,
     constraints.error_margin)."""
@@ -384,7 +384,8 @@ def make_params(model: ControlAffineModel, library: Library, robot_radius: float
         raise ValueError(f"fallback_command: must be {model.m} finite numbers")
     cp = make_constraint_params(model.n, robot_radius, halfplanes, state_lower, state_upper, obstacle_box,
                                 sensing_range, unseen_obstacle_speed, unseen_obstacle_radius, unseen_obstacle_window,
-                                position_error_bound, obstacle_position_error_bound, obstacle_velocity_error_bound)
+                                position_error_bound, obstacle_position_error_bound, obstacle_velocity_error_bound,
+                                map_obstacles_exact)
     if not (np.isfinite(uncertified_hysteresis) and uncertified_hysteresis >= 0):
         raise ValueError(f"uncertified_hysteresis: must be a finite number >= 0 s, got {uncertified_hysteresis!r}")
     if not (np.isfinite(uncertified_h_hysteresis) and uncertified_h_hysteresis >= 0):

@@ -16,31 +16,37 @@ from plcbf_ros.core.status import Status
 E_X, E_O, E_V = 0.05, 0.1, 0.1
 
 
-def numpy_h(p, t, obstacles, halfplanes, robot_radius, ex, eo, ev):
-    """h(p, t) from eq. 6 with the margin, obstacles at constant velocity (no walls)."""
+def numpy_h(p, t, obstacles, halfplanes, robot_radius, ex, eo, ev, map_exact=False):
+    """h(p, t) from eq. 6 with the margin, obstacles at constant velocity (no walls); map_exact: a row with
+    zero velocity is lowered by ex only."""
     vals = []
     for o in obstacles:
         c = o[:2] + t * o[3:5]
-        vals.append(np.hypot(*(p - c)) - o[6] - robot_radius - (ex + eo + ev * t))
+        static = not np.any(o[3:6] != 0)
+        vals.append(np.hypot(*(p - c)) - o[6] - robot_radius - (ex if (map_exact and static) else ex + eo + ev * t))
     for hp in halfplanes:
         n = hp[:2] / np.linalg.norm(hp[:3])
         vals.append(n @ p - hp[3] / np.linalg.norm(hp[:3]) - robot_radius - ex)
     return min(vals)
 
 
-def test_h_and_h_on_samples_match_numpy_with_the_margin():
+@pytest.mark.parametrize("map_exact", [False, True])
+def test_h_and_h_on_samples_match_numpy_with_the_margin(map_exact):
+    """With map_obstacles_exact the third row (a pillar: zero velocity) is lowered by e_x only."""
     rng = np.random.default_rng(3)
-    obstacles = np.array([[1.0, 2.0, 0, 0.5, -0.3, 0, 0.7], [-2.0, 0.5, 0, 0.0, 0.4, 0, 1.2]])
+    obstacles = np.array([[1.0, 2.0, 0, 0.5, -0.3, 0, 0.7], [-2.0, 0.5, 0, 0.0, 0.4, 0, 1.2],
+                          [0.5, -1.0, 0, 0.0, 0.0, 0, 0.9]])
     halfplanes = [[0.0, 1.0, 0.0, -4.0], [0.0, -2.0, 0.0, -8.0]]
     cp = constraints.make_constraint_params(4, 0.3, halfplanes, position_error_bound=E_X,
-                                            obstacle_position_error_bound=E_O, obstacle_velocity_error_bound=E_V)
+                                            obstacle_position_error_bound=E_O, obstacle_velocity_error_bound=E_V,
+                                            map_obstacles_exact=map_exact)
     snap = make_snapshot(obstacles, 1.0, max_obstacles=4)
     X = rng.uniform(-5, 5, (6, 3, 4))
     ts = np.linspace(0.0, 2.5, 6)
     got = np.asarray(constraints.h_on_samples(jnp.asarray(X), jnp.asarray(ts), snap, cp, (0, 1)))
     for s in range(6):
         for b in range(3):
-            ref = numpy_h(X[s, b, :2], ts[s], obstacles, np.asarray(halfplanes), 0.3, E_X, E_O, E_V)
+            ref = numpy_h(X[s, b, :2], ts[s], obstacles, np.asarray(halfplanes), 0.3, E_X, E_O, E_V, map_exact)
             assert got[s, b] == pytest.approx(ref, abs=1e-12)
             one = float(constraints.h(jnp.asarray(X[s, b]), ts[s], snap, cp, (0, 1)))
             assert one == pytest.approx(ref, abs=1e-12)
@@ -110,8 +116,33 @@ def test_hand_worked_case_the_exact_certificate_fails_the_robust_one_holds(di_sh
 
 
 def test_without_bounds_the_constraint_params_carry_no_margin():
-    cp = constraints.make_constraint_params(4, 0.3)
-    assert cp.error_bound is None and constraints.error_margin(1.0, cp) == (0.0, 0.0)
+    cp = constraints.make_constraint_params(4, 0.3, map_obstacles_exact=True)
+    assert cp.error_bound is None and constraints.error_margin(1.0, cp, np.zeros((2, 7))) == (0.0, 0.0)
+
+
+@pytest.mark.parametrize("map_exact", [False, True])
+def test_the_time_derivative_of_a_map_obstacle_term(map_exact):
+    """The active term is a pillar (zero velocity): its margin grows with t (tangent -e_v) unless map
+    obstacles are exact (tangent 0); finite differences of h as the reference."""
+    obstacles = np.array([[2.0, 0.0, 0, 0.0, 0.0, 0, 1.0], [30.0, 0.0, 0, -1.0, 0.0, 0, 1.0]])
+    cp = constraints.make_constraint_params(4, 0.5, None, position_error_bound=E_X,
+                                            obstacle_position_error_bound=E_O, obstacle_velocity_error_bound=E_V,
+                                            map_obstacles_exact=map_exact)
+    snap = make_snapshot(obstacles, 1.0, max_obstacles=2)
+    x, t = jnp.asarray([0.0, 0.4, 0.3, 0.1]), 0.7
+
+    def f(t_):
+        return constraints.h(x, t_, snap, cp, (0, 1))
+
+    _, dt_ = jax.jvp(f, (jnp.asarray(t),), (jnp.asarray(1.0),))
+    fd = (float(f(t + 1e-6)) - float(f(t - 1e-6))) / 2e-6
+    assert float(dt_) == pytest.approx(fd, abs=1e-6)
+    assert float(dt_) == pytest.approx(0.0 if map_exact else -E_V, abs=1e-9)
+
+
+def test_map_obstacles_exact_must_be_a_flag():
+    with pytest.raises(ValueError, match="map_obstacles_exact"):
+        constraints.make_constraint_params(4, 0.3, position_error_bound=0.1, map_obstacles_exact=1.0)
 
 
 def test_the_friction_margin_plans_with_the_lowered_estimate(tmp_path):
