@@ -223,8 +223,7 @@ def build_filter(cfg: dict, base_dir=None, extra_keys=()):
                       max_path=v["max_path"], unroll=v["unroll"], qp_backend=v["qp_backend"],
                       qp_solver=v["qp_solver"], gradient=v["gradient"], policy_hold=v["policy_hold"],
                       cbf_condition=v["cbf_condition"], tangent_layout=v["tangent_layout"],
-                      verify_step=v["verify_step"], recover_when_infeasible=v["recover_when_infeasible"],
-                      rollout_output=v["rollout_output"],
+                      verify_step=v["verify_step"], rollout_output=v["rollout_output"],
                       uncertified_selection=v["uncertified_selection"],
                       moving_obstacle_margin=float(v["moving_obstacle_margin"]),
                       rollout_precision=v["rollout_precision"], policy_chunk=v["policy_chunk"])

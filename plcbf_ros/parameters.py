@@ -136,10 +136,6 @@ _FILTER = [
     _p("verify_step", bool, False, "sampled condition only: the QP's input is checked by an exact rollout of "
        "the selected policy and backtracked toward the policy's own input where it fails (closed-form QP only)",
        methods=PL_CBF_OWN),
-    _p("recover_when_infeasible", bool, False, "where the QP is infeasible, apply the best of `verify_step`'s "
-       "exactly checked inputs between the policy's own input and the box input that raises H_next most, "
-       "instead of the policy's own input ([methods.md](methods.md#when-the-qp-is-infeasible-recover_when_infeasible)); "
-       "needs `verify_step`", methods=PL_CBF_OWN),
     _p("tangent_layout", str, "auto", "how the sampled condition's input derivatives are computed, the same "
        "values; `auto` = `forward` (sensitivities carried forward, h evaluated after the rollout scan)",
        choices=TANGENT_LAYOUTS, methods=PL_CBF_OWN),

@@ -127,7 +127,6 @@ class FilterSpec:
     cbf_condition: str = "continuous"
     tangent_layout: str = "auto"
     verify_step: bool = False
-    recover_when_infeasible: bool = False   # verify_step's best checked input instead of pi_i*(x) (pl_cbf.finalize)
     rollout_output: str = "states"
     uncertified_selection: str = "largest_h"
     moving_obstacle_margin: float = 0.0     # m: every moving obstacle grown by this (pl_cbf.moving_margin_snapshot)
@@ -170,8 +169,6 @@ class FilterSpec:
             raise ValueError(f"rollout_output: unknown '{self.rollout_output}' (known: {list(ROLLOUT_OUTPUTS)})")
         if self.verify_step and (self.cbf_condition != "sampled" or self.qp_backend != "closed_form"):
             raise ValueError("verify_step: needs cbf_condition 'sampled' and qp_backend 'closed_form'")
-        if self.recover_when_infeasible and not self.verify_step:
-            raise ValueError("recover_when_infeasible: needs verify_step true (the recovery input is checked by it)")
         if self.uncertified_selection not in UNCERTIFIED_SELECTIONS:
             raise ValueError(f"uncertified_selection: unknown '{self.uncertified_selection}' "
                              f"(known: {list(UNCERTIFIED_SELECTIONS)})")

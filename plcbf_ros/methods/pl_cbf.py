@@ -22,9 +22,7 @@ Defined behaviour off the nominal path (``FilterInfo.status``):
     ('latest_violation', select_uncertified; the previous choice is the step state PLCBFState), or the
     largest H_i with the previous choice held unless another's H_i is larger by uncertified_h_hysteresis
     ('held_largest_h', select_held);
-  * QP infeasible: the selected policy's own control pi_i*(x) is applied (QP_INFEASIBLE); with
-    recover_when_infeasible the best input verify_step checked on the segment from pi_i*(x) to the box
-    input that maximises a_i* . u (the largest exact H_next, pi_i*(x) among the candidates);
+  * QP infeasible: the selected policy's own control pi_i*(x) is applied (QP_INFEASIBLE);
   * non-finite nominal: the selected policy's control replaces u_nom (NONFINITE_NOMINAL);
   * non-finite state or snapshot: the configured ``fallback_u`` is applied (NONFINITE_*).
 The command returned is always finite and inside the input box.
@@ -231,13 +229,10 @@ def analyze(spec: FilterSpec, params: FilterParams, x, snapshot: Snapshot, u_nom
     return Analysis(H, grad_H, safe, vol, sel, u_pol, a, b, lfh, u_nom_eff, status, bad_input, xs)
 
 
-def finalize(params: FilterParams, an: Analysis, u_qp, feasible, verify_scale=1.0, apply_qp=None):
-    """Apply the fallback rules to a QP solution and assemble the command and FilterInfo.
-
-    apply_qp (default: feasible): where u_qp is applied, else the selected policy's own input; with
-    recover_when_infeasible it is always true, u_qp being verify_step's best checked input."""
+def finalize(params: FilterParams, an: Analysis, u_qp, feasible, verify_scale=1.0):
+    """Apply the fallback rules to a QP solution and assemble the command and FilterInfo."""
     u_pol_sel = an.u_policy[an.selected]
-    u = jnp.where(feasible if apply_qp is None else apply_qp, u_qp, u_pol_sel)
+    u = jnp.where(feasible, u_qp, u_pol_sel)
     u = jnp.where(an.bad_input, jnp.clip(params.fallback_u, params.u_min, params.u_max), u)
     u = jnp.clip(u, params.u_min, params.u_max)
     status = jnp.where((an.status == int(Status.OK)) & ~feasible, int(Status.QP_INFEASIBLE), an.status)
@@ -265,8 +260,7 @@ def pure_step_with_state(spec: FilterSpec, params: FilterParams, state: PLCBFSta
     scale = jnp.ones((), u_qp.dtype)
     if spec.verify_step:
         u_qp, scale = verify_step(spec, params, an, x, snapshot, u_nom, plan, plan_len, path, path_len, u_qp)
-    u, info = finalize(params, an, u_qp, feasible, scale,
-                       apply_qp=(feasible | spec.recover_when_infeasible) if spec.verify_step else feasible)
+    u, info = finalize(params, an, u_qp, feasible, scale)
     ok = ~an.bad_input
     return u, info, PLCBFState(jnp.where(ok, an.selected, -1).astype(jnp.int32))
 

@@ -674,68 +674,14 @@ def np_box_qp(u_nom, a, b, lo=-U_MAX, hi=U_MAX):
 VERIFY_TRIAL, VERIFY_STEPS = 4, 64     # close encounters with moving obstacles from step ~40 on
 
 
-@pytest.fixture(scope="module")
-def big_recover():
-    """``big`` with recover_when_infeasible."""
-    return load_filter(QUAD_CFG, overrides={"library": LIB20, "sensing_range": 0.0, "recover_when_infeasible": True})
-
-
-def _check_verify_rule(filt, x, info, u, path, obstacles, counts, recover=False):
-    """One step of verify_step's rule against NumPy (see the test below); counts what the step exercised."""
-    eps = float(filt.params.barrier_margin)
+def test_verify_step_applies_the_backtracking_rule(big):
+    """Each step of a sampled warehouse closed loop: u_qp from an independent solve of the selected policy's
+    QP (FilterInfo a = LgH, b = -alpha (H - eps) - LfH), the candidates u(l) = pi + l (u_qp - pi), their exact
+    H_next(u(l)) from a NumPy rollout of the selected policy with u(l) held over the first step; the applied
+    command must be the candidate with the largest l for which H_next(u(l)) - eps >= (1 - alpha dt)(H - eps),
+    else the one with the largest H_next."""
+    assert BACKTRACK == (1.0, 0.5, 0.25, 0.125, 0.0)
     lam = np.asarray(BACKTRACK)
-    assert int(info.status) in (int(Status.OK), int(Status.NO_SAFE_POLICY), int(Status.QP_INFEASIBLE))
-    sel = int(info.selected)
-    law = LAWS20[sel]
-    pi = np_law(law, x[None], path)[0]
-    np.testing.assert_allclose(info.u_policy[sel], pi, rtol=0, atol=1e-9)
-    a = info.LgH[sel]
-    b = -QALPHA * (info.H[sel] - eps) - info.LfH[sel]
-    u_qp = np_box_qp(info.u_nom, a, b)
-    if u_qp is None or not info.qp_feasible:
-        assert u_qp is None and not info.qp_feasible
-        counts["infeasible"] += 1
-        if not recover:
-            np.testing.assert_allclose(u, pi, rtol=0, atol=1e-12)           # the policy's own control
-            return
-        # recover_when_infeasible: the rule on the segment from pi to the box input maximising a . u
-        u_qp = np.where(a > 0, U_MAX, np.where(a < 0, -U_MAX, np.clip(info.u_nom, -U_MAX, U_MAX)))
-    counts["qp_active"] += np.linalg.norm(u_qp - np.clip(info.u_nom, -U_MAX, U_MAX)) > 1e-9
-    cands = np.clip(pi[None] + lam[:, None] * (u_qp - pi)[None], -U_MAX, U_MAX)
-    traj = np_quad_rollout(law, x, cands, path)
-    H, Hn, _ = np_values(traj, obstacles, box=_box(filt))
-    assert info.H[sel] == pytest.approx(H[-1], abs=1e-9)                     # the l = 0 row is the policy
-    need = (1.0 - QALPHA * QDT) * (H[-1] - eps) + eps
-    ok = Hn >= need
-    if np.any(np.abs(Hn - need) < 1e-7):                                      # the rule is decided by rounding
-        counts["ambiguous"] += 1
-        return
-    pick = int(np.argmax(ok)) if np.any(ok) else int(np.argmax(Hn))
-    np.testing.assert_allclose(u, cands[pick], rtol=0, atol=1e-6, err_msg=f"l = {lam[pick]}")
-    # the applied command is one of the candidates, and away from pi it meets the exact condition
-    assert min(np.abs(cands - u).max(axis=1)) < 1e-6
-    if not info.qp_feasible:
-        assert Hn[pick] >= Hn[-1]                                             # never below the policy's own
-        counts["recovered"] += int(np.abs(u - pi).max() > 1e-6 and Hn[pick] > Hn[-1] + 1e-9)
-    elif np.abs(u - pi).max() > 1e-6 and int(info.status) == int(Status.OK):
-        if np.any(ok):
-            assert Hn[pick] >= need
-            counts["changed_ok"] += 1
-        else:
-            # typically 0 < H < eps, where the tightened condition asks H_next > H and no candidate meets
-            # it: the rule then applies the largest H_next, often away from pi (status OK), so 'u != pi
-            # implies the exact condition' does not hold on such steps (10 of the 64 here)
-            counts["fallback_off_policy"] += 1
-    counts["backtracked"] += pick > 0 and np.abs(cands[pick] - cands[0]).max() > 1e-6
-    counts["fallback"] += not np.any(ok)
-
-
-def _new_counts():
-    return dict(qp_active=0, backtracked=0, fallback=0, fallback_off_policy=0, changed_ok=0, infeasible=0,
-                ambiguous=0, recovered=0)
-
-
-def _verify_loop(filt):
     world = WarehouseWorld.sampled(np.random.default_rng([0, VERIFY_TRIAL]))
     planner = WaypointPlanner()
     record = []
@@ -744,43 +690,53 @@ def _verify_loop(filt):
         t = k * world.dt
         record.append((x.copy(), info, planner.path.copy(), world.visible_obstacles(x, t)))
 
-    ep = run_episode(world, planner, filt, steps=VERIFY_STEPS, on_step=on_step)
+    ep = run_episode(world, planner, big, steps=VERIFY_STEPS, on_step=on_step)
     assert len(record) == VERIFY_STEPS and not ep.collided
-    return record, ep.u
-
-
-def test_verify_step_applies_the_backtracking_rule(big):
-    """Each step of a sampled warehouse closed loop: u_qp from an independent solve of the selected policy's
-    QP (FilterInfo a = LgH, b = -alpha (H - eps) - LfH), the candidates u(l) = pi + l (u_qp - pi), their exact
-    H_next(u(l)) from a NumPy rollout of the selected policy with u(l) held over the first step; the applied
-    command must be the candidate with the largest l for which H_next(u(l)) - eps >= (1 - alpha dt)(H - eps),
-    else the one with the largest H_next; where the QP is infeasible, the policy's own control."""
-    assert BACKTRACK == (1.0, 0.5, 0.25, 0.125, 0.0)
-    record, applied = _verify_loop(big)
-    counts = _new_counts()
-    for (x, info, path, obstacles), u in zip(record, applied):
+    counts = dict(qp_active=0, backtracked=0, fallback=0, fallback_off_policy=0, changed_ok=0, infeasible=0,
+                  ambiguous=0)
+    for k, ((x, info, path, obstacles), u) in enumerate(zip(record, ep.u)):
         assert len(obstacles) <= big.spec.max_obstacles                     # the snapshot dropped none
-        _check_verify_rule(big, x, info, u, path, obstacles, counts)
+        assert int(info.status) in (int(Status.OK), int(Status.NO_SAFE_POLICY), int(Status.QP_INFEASIBLE))
+        sel = int(info.selected)
+        law = LAWS20[sel]
+        pi = np_law(law, x[None], path)[0]
+        np.testing.assert_allclose(info.u_policy[sel], pi, rtol=0, atol=1e-9)
+        a = info.LgH[sel]
+        b = -QALPHA * (info.H[sel] - QEPS) - info.LfH[sel]
+        u_qp = np_box_qp(info.u_nom, a, b)
+        if u_qp is None or not info.qp_feasible:
+            assert u_qp is None and not info.qp_feasible
+            np.testing.assert_allclose(u, pi, rtol=0, atol=1e-12)           # the policy's own control
+            counts["infeasible"] += 1
+            continue
+        counts["qp_active"] += np.linalg.norm(u_qp - np.clip(info.u_nom, -U_MAX, U_MAX)) > 1e-9
+        cands = np.clip(pi[None] + lam[:, None] * (u_qp - pi)[None], -U_MAX, U_MAX)
+        traj = np_quad_rollout(law, x, cands, path)
+        H, Hn, _ = np_values(traj, obstacles, box=_box(big))
+        assert info.H[sel] == pytest.approx(H[-1], abs=1e-9)                 # the l = 0 row is the policy
+        need = (1.0 - QALPHA * QDT) * (H[-1] - QEPS) + QEPS
+        ok = Hn >= need
+        if np.any(np.abs(Hn - need) < 1e-7):                                  # the rule is decided by rounding
+            counts["ambiguous"] += 1
+            continue
+        pick = int(np.argmax(ok)) if np.any(ok) else int(np.argmax(Hn))
+        np.testing.assert_allclose(u, cands[pick], rtol=0, atol=1e-6, err_msg=f"step {k}: l = {lam[pick]}")
+        # the applied command is one of the candidates, and away from pi it meets the exact condition
+        assert min(np.abs(cands - u).max(axis=1)) < 1e-6
+        if np.abs(u - pi).max() > 1e-6 and int(info.status) == int(Status.OK):
+            if np.any(ok):
+                assert Hn[pick] >= need
+                counts["changed_ok"] += 1
+            else:
+                # typically 0 < H < eps, where the tightened condition asks H_next > H and no candidate meets
+                # it: the rule then applies the largest H_next, often away from pi (status OK), so 'u != pi
+                # implies the exact condition' does not hold on such steps (10 of the 64 here)
+                counts["fallback_off_policy"] += 1
+        counts["backtracked"] += pick > 0 and np.abs(cands[pick] - cands[0]).max() > 1e-6
+        counts["fallback"] += not np.any(ok)
     # the loop exercised the rule: active QPs, backtracking below l = 1, and almost no undecidable steps
     assert counts["qp_active"] >= 10 and counts["backtracked"] >= 5 and counts["changed_ok"] >= 10, counts
     assert counts["ambiguous"] <= 2, counts
-
-
-def test_recover_when_infeasible_applies_the_rule_toward_the_most_raising_input(big, big_recover):
-    """recover_when_infeasible: where the QP is infeasible, the rule above on the segment from pi to the box
-    input maximising a . u (NumPy H_next; never below the policy's own). Infeasible QPs are made by a
-    crossing obstacle put 7 m ahead of the robot on recorded states of the closed loop, moving at it at 4 m/s."""
-    record, _ = _verify_loop(big)
-    counts = _new_counts()
-    for x, _, path, obstacles in record[20::4]:
-        v = x[3:5] / max(np.linalg.norm(x[3:5]), 1e-6)
-        intruder = np.r_[x[:2] + 7.0 * v, 0.0, -4.0 * v, 0.0, 0.5]
-        obs = np.vstack([np.asarray(obstacles, float).reshape(-1, 7), intruder])
-        snap = make_snapshot(obs, 1.0, big_recover.spec.max_obstacles)
-        u_nom = np.zeros(4)
-        u, info = big_recover.step(x, snap, u_nom, path=path)
-        _check_verify_rule(big_recover, x, info, np.asarray(u), path, obs, counts, recover=True)
-    assert counts["infeasible"] >= 2 and counts["recovered"] >= 1, counts
 
 
 def test_verify_step_config_errors():
@@ -792,8 +748,6 @@ def test_verify_step_config_errors():
     # without it the same configurations load
     for overrides in ({"cbf_condition": "continuous"}, {"qp_backend": "osqp"}):
         assert not load_filter(QUAD_CFG, overrides=dict(overrides, library_count=4, verify_step=False)).spec.verify_step
-    with pytest.raises(ConfigError, match=r"^recover_when_infeasible"):
-        load_filter(QUAD_CFG, overrides={"library_count": 4, "verify_step": False, "recover_when_infeasible": True})
 
 
 # ================================================================ 5. rollout_precision float32 (recentred)
