@@ -1,5 +1,6 @@
 """plcbf-eval highway --perception: levels, the +robust row, level 0 = exact perception, the perception file."""
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -59,10 +60,25 @@ def test_at_scale_multiplies_the_errors_and_the_bounds():
     assert split_robust("library+robust") == ("library", True) and split_robust("stop") == ("stop", False)
 
 
+def test_the_map_flag_reaches_the_robust_filter_and_does_not_scale():
+    """config/quadrotor_perception.yaml keeps the pillars exact: the +robust row's filter gets the flag
+    (error_bound[3] = 1) at every level, the bounds scaled."""
+    from plcbf_ros.experiments.perception_spec import robust_overrides
+    from plcbf_ros.experiments.quadrotor.trial import PARAMS_ROW, filter_for
+    from plcbf_ros.scenarios.quadrotor import STATE_NAMES as QUAD_STATES
+
+    spec = at_scale(load_spec("config/quadrotor_perception.yaml", QUAD_STATES), 2.0)
+    assert spec["fixed"] == {"map_obstacles_exact": True}
+    filt = filter_for("PL-CBF", PARAMS_ROW + "quadrotor.yaml", Path("config"), robust_overrides(spec, True))
+    np.testing.assert_allclose(np.asarray(filt.params.constraints.error_bound), [0.3, 0.3, 0.3, 1.0])
+
+
 @pytest.mark.parametrize("text,match", [
     ("perception: {state_noise: {speed: 0.1}}\n", "unknown state"),
     ("robust: {position_error: 0.1}\n", "unknown key"),
     ("robust: {position_error_bound: -1}\n", "position_error_bound"),
+    ("robust: {map_obstacles_exact: 1}\n", "map_obstacles_exact: must be true or false"),
+    ("robust: {position_error_bound: true}\n", "position_error_bound: must be a number"),
     ("sensors: {}\n", "unknown section"),
 ])
 def test_a_bad_perception_file_is_refused_by_name(tmp_path, text, match):
