@@ -87,15 +87,24 @@ def test_per_layout_sweep_stops_at_each_layouts_first_failure(tmp_path):
     """--sweep-vref --per-layout on layout 0 of seed 0 with the grid 10, 20, 10.5 m/s (given out of order on
     purpose): the paper's library passes at 10 (Table I) and collides at 20 m/s (its physical limit, 19.5 m/s,
     docs/highway_speed.md, is below); the scan stops there, so 10.5, which it would pass, is not run and
-    v_ref^max is 10."""
+    v_ref^max is 10. Every trial run goes to the stream, with the record of its episode."""
+    from plcbf_ros.experiments.campaign import TrialStream
     from plcbf_ros.experiments.highway.evaluate import PAPER_GRID, parse_grid, sweep_vref_layouts
+    from plcbf_ros.experiments.highway.trial import TrialResult
 
     assert parse_grid("10:20:0.5") == tuple(10.0 + 0.5 * k for k in range(21))
     assert parse_grid("0.25:10:0.25") == PAPER_GRID
     from plcbf_ros.config import resolve_path
 
     seen = []
+    stream = TrialStream(tmp_path / "trials.jsonl", TrialResult)
     res = sweep_vref_layouts("PL-CBF", "library", 1, 0, str(resolve_path("highway.yaml", key="config").parent),
-                             "mpcc", 1, seen.append, (10.0, 20.0, 10.5))
+                             "mpcc", 1, seen.append, (10.0, 20.0, 10.5), stream=stream)
+    stream.close()
     assert res == [{"trial": 0, "vref_max": 10.0, "failed_at": 20.0, "failure": "collision"}]
     assert [r.v_ref for r in seen] == [10.0, 20.0]
+    recs = [json.loads(line) for line in (tmp_path / "trials.jsonl").read_text().splitlines()]
+    assert [(r["job"][4], r["result"]["failure"]) for r in recs] == [(10.0, None), (20.0, "collision")]
+    # the 10 m/s trial ran its 280 steps and ended past the obstacles (x 80.1 m); the 20 m/s one stopped at the hit
+    assert recs[0]["result"]["steps"] == 280 and recs[0]["result"]["final_x"] > 85.0
+    assert recs[1]["result"]["steps"] < 280

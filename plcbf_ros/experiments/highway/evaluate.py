@@ -185,19 +185,21 @@ def sweep_vref(methods, layouts: int, seed: int, config_dir: str, planner: str, 
 
 
 def sweep_vref_layouts(method: str, fallback: str, layouts: int, seed: int, config_dir: str, planner: str,
-                       workers: int, progress, grid, engine=None, library=None) -> list:
+                       workers: int, progress, grid, engine=None, library=None, stream=None) -> list:
     """The closed-loop v_ref^max of every layout: the highest grid speed at which the layout's trial passes
     (no collision, off-road, loss of control), and so does every grid speed below it from grid[0] (an upward
     scan: all still-passing layouts run at the next speed, a layout stops at its first failure; no
     monotonicity assumed). Per layout {'trial', 'vref_max' (None: fails at grid[0]), 'failed_at',
-    'failure' (at failed_at; None: passed the whole grid)}."""
+    'failure' (at failed_at; None: passed the whole grid)}. ``stream`` (a TrialStream): every trial's
+    TrialResult is appended to it as it finishes (and, resumed, the trials it holds are not run again)."""
     out = [{"trial": t, "vref_max": None, "failed_at": None, "failure": None} for t in range(layouts)]
     open_ = list(range(layouts))
     for v in grid:
         if not open_:
             break
         jobs = [(method, fallback, t, seed, float(v)) for t in open_]
-        res, failed = split_failures(_parallel(jobs, config_dir, planner, workers, progress, engine, library=library))
+        res, failed = split_failures(_parallel(jobs, config_dir, planner, workers, progress, engine, stream,
+                                               library))
         if failed:
             raise CampaignError(f"--per-layout: {len(failed)} trial(s) failed to run at v_ref {v}: {failed[0].error}")
         for r in res:
@@ -341,6 +343,8 @@ def _per_layout(args, methods, config_dir, out, engine, describe, library) -> in
     doc = {"seed": args.seed, "grid": list(grid), "planner": args.planner, "library": library[0],
            "filter_set": library[1], "rows": {}}
     lines = []
+    # every trial of the scan (final_x, clearance, uncertified steps, ...), kept across --resume
+    stream = TrialStream(out / "trials.jsonl", TrialResult, resume=getattr(args, "resume", False))
     for method, fallback in methods:
         key = f"{method}:{fallback}"
         print(f"plcbf-eval highway --sweep-vref --per-layout {key}: {args.trials} layouts of seed {args.seed}, "
@@ -348,7 +352,7 @@ def _per_layout(args, methods, config_dir, out, engine, describe, library) -> in
         progress = Progress(None, describe)
         try:
             res = sweep_vref_layouts(method, fallback, args.trials, args.seed, config_dir, args.planner,
-                                     args.workers, progress, grid, engine, library)
+                                     args.workers, progress, grid, engine, library, stream)
         finally:
             progress.close()
         doc["rows"][key] = res
@@ -360,6 +364,7 @@ def _per_layout(args, methods, config_dir, out, engine, describe, library) -> in
             lines.append(f"| {r['trial']} | {v} | "
                          f"{'-' if r['failed_at'] is None else format(r['failed_at'], 'g') + ' m/s: ' + r['failure']} |")
         lines.append("")
+    stream.close()
     (out / "vref_max_layouts.json").write_text(json.dumps(doc, indent=1))
     md = "\n".join(lines)
     (out / "vref_max_layouts.md").write_text(md)
