@@ -61,7 +61,8 @@ def main(argv=None) -> int:
                          "from the friction transition; writes vref_max_offline.json)")
     hw.add_argument("--per-layout", action="store_true",
                     help="with --sweep-vref: every layout's own closed-loop v_ref^max on --vref-grid (default "
-                         "10:20:0.5; an upward scan to each layout's first failure; writes vref_max_layouts.json/.md)")
+                         "10:20:0.5; an upward scan to each layout's first failure; writes vref_max_layouts.json/.md, "
+                         "every trial to trials.jsonl; --resume reuses them)")
     hw.add_argument("--vref-grid", default=None, metavar="START:STOP:STEP",
                     help="the speeds of --sweep-vref (default the paper's 0.25:10:0.25) and --physical-limit "
                          "(default 10:20:0.5)")
