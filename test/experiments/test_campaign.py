@@ -9,6 +9,7 @@ at the end) with the test hook crashing trial 1 once and trial 2 always must rep
 field by field and report trial 2 as failed.
 """
 import json
+import re
 import os
 import secrets
 import socket
@@ -197,5 +198,7 @@ def test_ray_cluster_same_trials_as_the_pool_and_a_dead_worker_costs_its_trial(r
     (row,) = json.loads((out / "results.json").read_text())
     assert (row["trials"], row["errors"], row["failures"]) == (2, 1, 0)
     assert "1 trial(s) failed to run" in (out / "results.md").read_text()
-    progress = [ln for ln in text.splitlines() if ln.startswith("  [")]
-    assert len(progress) == 3 and progress[-1].startswith("  [   3/3] crashed 1 ETA 0m00s"), text
+    # the raylet's own stderr (a dead worker's report) can end without a newline right before a progress
+    # line, so the entries are found anywhere in the text, not only at line starts
+    progress = re.findall(r"  \[ *(\d+)/3\] crashed (\d+) ETA (\d+m\d+s)", text)
+    assert [p[0] for p in progress] == ["1", "2", "3"] and progress[-1][1:] == ("1", "0m00s"), text
